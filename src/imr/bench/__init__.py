@@ -1,0 +1,1 @@
+"""Benchmarks run by ``imr bench``; they print figures and are recorded in docs/benchmarks.md."""

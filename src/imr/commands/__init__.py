@@ -1,0 +1,1 @@
+"""CLI subcommands: argument parsing only; each calls one library function."""

@@ -1,0 +1,1 @@
+"""The IMR model: a pure nn.Module mapping a `Batch` to a `Prediction`."""

@@ -1,0 +1,23 @@
+"""Shared fixtures: paths to the real data beside the project (``$IMR_SHARED_DATA``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from imr.paths import shared_data_dir
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    d = shared_data_dir()
+    if not d.is_dir():
+        pytest.skip(f"shared data not found at {d} (set IMR_SHARED_DATA)")
+    return d
+
+
+@pytest.fixture(scope="session")
+def av2_dirs(shared_data: Path) -> list[Path]:
+    """Every AV2 scenario folder in the shared data (train and test splits)."""
+    return sorted(p for p in (shared_data / "av2").glob("*/*") if p.is_dir())
