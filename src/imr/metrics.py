@@ -1,0 +1,177 @@
+"""Argoverse 2 motion-forecasting metrics in numpy (single- and multi-agent).
+
+Shapes: ``N`` agents (single-agent), ``M`` scored actors of one scene (multi-agent),
+``K`` predicted modes / worlds, ``T`` future steps. Metric names carry ``K`` the way the
+leaderboard does (``minFDE6`` for K = 6); the ``1`` variants use the most likely mode/world.
+
+Definitions (equal to ``av2.datasets.motion_forecasting.eval.metrics`` on full futures, which
+``tests/test_metrics.py`` checks):
+
+- single-agent, per agent: ``minFDE_K = min_k FDE[k]``; ``minADE_K`` = ADE at the minFDE mode
+  (``ade_of="fde"``, the convention of the AV1/AV2 challenges and QCNet) or ``min_k ADE[k]``
+  (``ade_of="own"``); ``MR_K`` = ``minFDE_K > 2 m``; ``brier-minFDE_K = FDE + (1 - p)^2`` at the
+  minFDE mode with ``p`` normalised over the K modes; ``*1`` = the same for the top mode only.
+  Averaged over agents.
+- multi-agent, per scene: ``worldFDE[k]`` / ``worldADE[k]`` = mean over actors of FDE / ADE in
+  world k; best world ``k* = argmin worldFDE``; ``avgMinFDE_K = worldFDE[k*]``; ``avgMinADE_K`` =
+  ``worldADE[k*]`` (``ade_of="fde"``) or ``min_k worldADE`` (``ade_of="own"``);
+  ``avgBrierMinFDE_K = worldFDE[k*] + (1 - p[k*])^2``; ``*1`` at the most likely world.
+  Averaged over scenes. ``actorMR_K``: actors whose FDE in world k* exceeds 2 m; ``actorCR_K``:
+  actors that come within 1 m of another scored actor at the same step in world k*. Both are
+  pooled over all actors of the dataset (``pooling="actor"``, default) or averaged per scene
+  first (``pooling="scene"``); the official server's choice is not published.
+
+Partially observed futures (``valid`` given): ADE averages the valid steps and FDE is taken at
+the last valid step, which equals the av2 functions applied to the valid prefix. Agents without
+any valid future step get NaN and must be left out by the caller.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Literal
+
+import numpy as np
+
+from imr.constants import AV2_COLLISION_THRESHOLD_M, AV2_MISS_THRESHOLD_M
+
+AdeOf = Literal["fde", "own"]
+Pooling = Literal["actor", "scene"]
+
+
+def displacement_errors(
+    traj: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """ADE and FDE ``[..., K]`` of ``traj [..., K, T, 2]`` against ``gt [..., T, 2]``.
+
+    ``valid [..., T]`` (optional) masks ground-truth steps: ADE over valid steps, FDE at the last
+    valid one; NaN where an agent has no valid step.
+    """
+    dist = np.linalg.norm(traj - gt[..., None, :, :], axis=-1)  # [..., K, T]
+    if valid is None:
+        return dist.mean(-1), dist[..., -1]
+    valid = np.asarray(valid, dtype=bool)
+    n = valid.sum(-1)  # [...]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ade = np.where(valid[..., None, :], dist, 0.0).sum(-1) / n[..., None]  # [..., K]
+    last = valid.shape[-1] - 1 - np.argmax(valid[..., ::-1], axis=-1)  # [...]
+    fde = np.take_along_axis(dist, np.broadcast_to(last[..., None, None], dist.shape[:-1] + (1,)), -1)[..., 0]
+    fde = np.where(n[..., None] > 0, fde, np.nan)
+    ade = np.where(n[..., None] > 0, ade, np.nan)
+    return ade, fde
+
+
+def _normalise(p: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64)
+    if (p < 0).any() or not np.isfinite(p).all():
+        raise ValueError(f"probabilities must be finite and >= 0, got min {p.min()}")
+    return p / p.sum(-1, keepdims=True)
+
+
+# --- single-agent -------------------------------------------------------------------------
+
+
+def single_agent_errors(
+    traj: np.ndarray,
+    gt: np.ndarray,
+    prob: np.ndarray,
+    valid: np.ndarray | None = None,
+    ade_of: AdeOf = "fde",
+    miss_threshold: float = AV2_MISS_THRESHOLD_M,
+) -> dict[str, np.ndarray]:
+    """Per-agent single-agent metrics ``[N]`` of ``traj [N, K, T, 2]``, ``gt [N, T, 2]``, ``prob [N, K]``."""
+    if ade_of not in ("fde", "own"):
+        raise ValueError(f"ade_of must be 'fde' or 'own', got {ade_of!r}")
+    K = traj.shape[1]
+    ade, fde = displacement_errors(traj, gt, valid)  # [N, K]
+    p = _normalise(prob)  # [N, K]
+    rows = np.arange(traj.shape[0])
+    best = np.argmin(fde, -1)  # [N]
+    top = np.argmax(p, -1)  # [N]
+    min_fde = fde[rows, best]
+    out = {
+        f"minFDE{K}": min_fde,
+        f"minADE{K}": ade[rows, best] if ade_of == "fde" else ade.min(-1),
+        f"MR{K}": (min_fde > miss_threshold).astype(np.float64),
+        f"brier-minFDE{K}": min_fde + (1.0 - p[rows, best]) ** 2,
+        "minFDE1": fde[rows, top],
+        "minADE1": ade[rows, top],
+        "MR1": (fde[rows, top] > miss_threshold).astype(np.float64),
+    }
+    return out
+
+
+def single_agent_metrics(
+    traj: np.ndarray,
+    gt: np.ndarray,
+    prob: np.ndarray,
+    valid: np.ndarray | None = None,
+    ade_of: AdeOf = "fde",
+) -> dict[str, float]:
+    """Single-agent metrics averaged over the ``N`` agents (see `single_agent_errors`)."""
+    errs = single_agent_errors(traj, gt, prob, valid, ade_of)
+    return {k: float(np.mean(v)) for k, v in errs.items()} | {"num_agents": int(traj.shape[0])}
+
+
+# --- multi-agent --------------------------------------------------------------------------
+
+
+def collisions(world_traj: np.ndarray, threshold: float = AV2_COLLISION_THRESHOLD_M) -> np.ndarray:
+    """``[M, K]`` bool: actor m comes within ``threshold`` of another actor at one step of world k.
+
+    ``world_traj [M, K, T, 2]``; the same as av2's ``compute_world_collisions``.
+    """
+    M = world_traj.shape[0]
+    d = np.linalg.norm(world_traj[:, None] - world_traj[None, :], axis=-1)  # [M, M, K, T]
+    d[np.arange(M), np.arange(M)] = np.inf
+    return d.min(-1).min(1) < threshold  # [M, K]
+
+
+def world_errors(
+    traj: np.ndarray,
+    gt: np.ndarray,
+    world_prob: np.ndarray,
+    valid: np.ndarray | None = None,
+    ade_of: AdeOf = "fde",
+    miss_threshold: float = AV2_MISS_THRESHOLD_M,
+    collision_threshold: float = AV2_COLLISION_THRESHOLD_M,
+) -> dict[str, float | np.ndarray]:
+    """Multi-agent metrics of one scene: ``traj [M, K, T, 2]``, ``gt [M, T, 2]``, ``world_prob [K]``.
+
+    Returns scene values (floats) and per-actor ``missed`` / ``collided`` ``[M]`` at the best world.
+    """
+    if ade_of not in ("fde", "own"):
+        raise ValueError(f"ade_of must be 'fde' or 'own', got {ade_of!r}")
+    K = traj.shape[1]
+    ade, fde = displacement_errors(traj, gt, valid)  # [M, K]
+    world_ade, world_fde = ade.mean(0), fde.mean(0)  # [K]
+    p = _normalise(world_prob)  # [K]
+    best, top = int(np.argmin(world_fde)), int(np.argmax(p))
+    return {
+        f"avgMinFDE{K}": float(world_fde[best]),
+        "avgMinFDE1": float(world_fde[top]),
+        f"avgMinADE{K}": float(world_ade[best] if ade_of == "fde" else world_ade.min()),
+        "avgMinADE1": float(world_ade[top]),
+        f"avgBrierMinFDE{K}": float(world_fde[best] + (1.0 - p[best]) ** 2),
+        "missed": fde[:, best] > miss_threshold,  # [M]
+        "collided": collisions(traj[:, best : best + 1], collision_threshold)[:, 0],  # [M]
+    }
+
+
+def aggregate_world_errors(scenes: Iterable[dict], num_worlds: int, pooling: Pooling = "actor") -> dict[str, float]:
+    """Dataset multi-agent metrics from per-scene `world_errors` results."""
+    if pooling not in ("actor", "scene"):
+        raise ValueError(f"pooling must be 'actor' or 'scene', got {pooling!r}")
+    scenes = list(scenes)
+    K = num_worlds
+    if not scenes:
+        raise ValueError("no scene with scored actors to evaluate")
+    keys = [f"avgMinFDE{K}", "avgMinFDE1", f"avgMinADE{K}", "avgMinADE1", f"avgBrierMinFDE{K}"]
+    out = {k: float(np.mean([s[k] for s in scenes])) for k in keys}
+    for name, field in ((f"actorMR{K}", "missed"), (f"actorCR{K}", "collided")):
+        if pooling == "actor":
+            out[name] = float(np.concatenate([s[field] for s in scenes]).mean())
+        else:
+            out[name] = float(np.mean([s[field].mean() for s in scenes]))
+    out["num_scenes"] = len(scenes)
+    out["num_actors"] = int(sum(len(s["missed"]) for s in scenes))
+    return out
