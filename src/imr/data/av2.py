@@ -1,0 +1,192 @@
+"""Argoverse 2 motion-forecasting scenario (parquet + map JSON) → `Scene`, vectorised.
+
+The parquet is read with pyarrow (only the columns used), tracks are indexed with one
+dictionary encoding and every row is scattered into the ``[A, T]`` grids at once; no
+per-row or per-track Python and no pandas. Both released parquet variants work (16-column
+pyarrow files and 18-column fastparquet files with ``map_id``/``slice_id``).
+
+Choices (where AV2 leaves it open):
+- agents are **all** tracks, sorted by ``track_id`` as strings (the order of the official
+  loader, which groups with pandas ``groupby("track_id")``); type and category are taken
+  from each track's first row;
+- ``T`` = ``num_timestamps`` (110), except on the test split, whose files say 110 but hold
+  only the observed steps: when no row lies at or after ``AV2_NUM_HISTORY``, ``T`` = 50;
+- position, heading and velocity are float64 at their timestep and 0 where ``valid`` is
+  False; ``focal_index`` / ``av_index`` index the focal track and the ego track ``"AV"``
+  (``av_index`` = -1 if a file has no ego track).
+The map is read by `imr.data.av2_map.read_map` (see there for its layout).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from imr.constants import AV2_FREQ_HZ, AV2_NUM_HISTORY, AV_TRACK_ID, OBJECT_TYPE_BY_NAME, TrackCategory
+from imr.data.av2_map import read_map
+from imr.data.scene import Agents, Scene, SceneError
+
+__all__ = ["find_scenario_files", "read_map", "read_scenario", "read_tracks", "REQUIRED_COLUMNS"]
+
+# parquet columns the reader uses (the release also has observed, start/end_timestamp, ...)
+REQUIRED_COLUMNS = (
+    "track_id", "object_type", "object_category", "timestep",
+    "position_x", "position_y", "heading", "velocity_x", "velocity_y",
+    "scenario_id", "num_timestamps", "focal_track_id", "city",
+)  # fmt: skip
+_KINEMATICS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+
+
+def find_scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
+    """The ``(scenario_<id>.parquet, log_map_archive_<id>.json)`` of one AV2 scenario folder."""
+    d = Path(scenario_dir)
+    if not d.is_dir():
+        raise SceneError(f"{d}: not a scenario folder (expected scenario_<id>.parquet and log_map_archive_<id>.json)")
+    parquet, json = d / f"scenario_{d.name}.parquet", d / f"log_map_archive_{d.name}.json"
+    if not parquet.is_file():
+        found = sorted(d.glob("scenario_*.parquet"))
+        if len(found) != 1:
+            what = "no" if not found else f"{len(found)}"
+            raise SceneError(f"{d}: {what} scenario_<id>.parquet file(s) in the scenario folder; expected exactly one")
+        parquet = found[0]
+    if not json.is_file():
+        found = sorted(d.glob("log_map_archive_*.json"))
+        if len(found) != 1:
+            what = "no" if not found else f"{len(found)}"
+            raise SceneError(f"{d}: {what} map file(s) log_map_archive_<id>.json in the scenario folder; "
+                             "expected exactly one (copy the map that came with the scenario)")
+        json = found[0]
+    return parquet, json
+
+
+def _read_table(path: Path) -> pa.Table:
+    """The used columns of a scenario parquet; a corrupt file or missing column is a SceneError."""
+    try:
+        pf = pq.ParquetFile(path)
+        names = set(pf.schema_arrow.names)
+        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        if missing:
+            raise SceneError(f"{path}: parquet lacks required column(s) {missing}; an AV2 scenario has {list(REQUIRED_COLUMNS)}")
+        return pf.read(columns=list(REQUIRED_COLUMNS))
+    except SceneError:
+        raise
+    except (OSError, pa.ArrowException, ValueError) as e:
+        raise SceneError(f"{path}: cannot read parquet ({type(e).__name__}: {e}); the file is truncated or corrupt, "
+                         "re-download it") from None
+
+
+def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
+    """Dictionary-encode a column → (codes [n] int64 in first-appearance order, dictionary values)."""
+    arr = column.combine_chunks()
+    if pa.types.is_dictionary(arr.type):
+        arr = arr.dictionary_decode()
+    enc = arr.dictionary_encode()
+    return enc.indices.to_numpy(zero_copy_only=False).astype(np.int64), enc.dictionary.to_pylist()
+
+
+def _first(column: pa.ChunkedArray):
+    return column.chunk(0)[0].as_py() if column.num_chunks and len(column.chunk(0)) else column[0].as_py()
+
+
+def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) -> tuple[dict, Agents]:
+    """Read a scenario parquet → (meta ``{scenario_id, city, focal_track_id}``, `Agents`).
+
+    ``Agents``: ``A`` tracks sorted by id, ``T`` steps (see the module docstring); arrays
+    ``position [A, T, 2]``, ``heading [A, T]``, ``velocity [A, T, 2]``, ``valid [A, T]``.
+    """
+    path = Path(parquet_path)
+    table = _read_table(path)
+    n = table.num_rows
+    if n == 0:
+        raise SceneError(f"{path}: parquet has no rows; an AV2 scenario has one row per track and timestep")
+    # --- tracks: first-appearance codes -> rank of the id in sorted order
+    code, ids = _codes(table.column("track_id"))  # [n], [A]
+    if any(i is None for i in ids):
+        raise SceneError(f"{path}: track_id has null values")
+    order = np.argsort(np.array(ids, dtype=object), kind="stable")
+    rank = np.empty(len(ids), np.int64)
+    rank[order] = np.arange(len(ids))
+    agent = rank[code]  # [n] agent index of every row
+    track_id = np.array(ids, dtype=object)[order]  # [A] sorted
+    A = len(ids)
+    first_row = np.empty(A, np.int64)
+    first_row[agent[::-1]] = np.arange(n - 1, -1, -1)  # repeated indices: the last write (first row) wins
+    # --- types and categories from each track's first row
+    type_code, type_names = _codes(table.column("object_type"))
+    try:
+        type_lut = np.array([OBJECT_TYPE_BY_NAME[t] for t in type_names], np.int64)
+    except KeyError as e:
+        raise SceneError(f"{path}: unknown object_type {e.args[0]!r}; expected one of {sorted(OBJECT_TYPE_BY_NAME)}") from None
+    category = table.column("object_category").to_numpy()[first_row].astype(np.int64)  # [A]
+    if category.min() < 0 or category.max() > max(TrackCategory):
+        raise SceneError(f"{path}: object_category outside 0..{int(max(TrackCategory))}")
+    # --- steps
+    ts = table.column("timestep").to_numpy().astype(np.int64)  # [n]
+    num_timestamps = int(_first(table.column("num_timestamps")))
+    T = num_timestamps if int(ts.max()) >= num_history else num_history
+    if ts.min() < 0 or ts.max() >= T:
+        raise SceneError(f"{path}: timestep outside 0..{T - 1} (num_timestamps = {num_timestamps})")
+    flat = agent * T + ts  # [n] cell of every row in the [A, T] grid
+    counts = np.bincount(flat, minlength=A * T)
+    if counts.max() > 1:
+        cell = int(np.argmax(counts))
+        raise SceneError(f"{path}: duplicate rows for track {track_id[cell // T]!r} at timestep {cell % T} "
+                         f"({int(counts.max())} rows); each (track_id, timestep) must appear once")
+    kin = np.stack([table.column(c).to_numpy() for c in _KINEMATICS], 1).astype(np.float64, copy=False)  # [n, 5]
+    finite = np.isfinite(kin)
+    if not finite.all():
+        r, c = map(int, np.argwhere(~finite)[0])
+        where = "observed" if ts[r] < num_history else "future"
+        raise SceneError(f"{path}: non-finite {_KINEMATICS[c]} ({kin[r, c]}) in {where} row of track "
+                         f"{track_id[agent[r]]!r} at timestep {int(ts[r])}")
+    grid = np.zeros((A * T, 5), np.float64)
+    grid[flat] = kin
+    grid = grid.reshape(A, T, 5)
+    valid = (counts > 0).reshape(A, T)
+    meta = {
+        "scenario_id": str(_first(table.column("scenario_id"))),
+        "city": str(_first(table.column("city"))),
+        "focal_track_id": _first(table.column("focal_track_id")),
+    }
+    agents = Agents(
+        track_id=track_id,
+        type=type_lut[type_code[first_row]],
+        category=category,
+        position=grid[..., 0:2].copy(),
+        heading=grid[..., 2].copy(),
+        velocity=grid[..., 3:5].copy(),
+        valid=valid,
+    )
+    return meta, agents
+
+
+def _index_of(track_id: np.ndarray, key) -> int:
+    """Index of ``key`` in the sorted ``track_id [A]``, -1 if absent."""
+    i = int(np.searchsorted(track_id, key)) if key is not None else len(track_id)
+    return i if i < len(track_id) and track_id[i] == key else -1
+
+
+def read_scenario(scenario_dir: str | Path, num_history: int = AV2_NUM_HISTORY) -> Scene:
+    """Read one AV2 scenario folder (``scenario_<id>.parquet`` + ``log_map_archive_<id>.json``) → `Scene`.
+
+    Agents ``[A, T]`` in the global city frame (module docstring), map as in `read_map`.
+    Raises `SceneError` naming the file and the problem for anything unreadable.
+    """
+    parquet, json = find_scenario_files(scenario_dir)
+    meta, agents = read_tracks(parquet, num_history)
+    focal = _index_of(agents.track_id, meta["focal_track_id"])
+    if focal < 0:
+        raise SceneError(f"{parquet}: focal_track_id {meta['focal_track_id']!r} is not among the {agents.num_agents} tracks")
+    return Scene(
+        scenario_id=meta["scenario_id"],
+        city=meta["city"],
+        agents=agents,
+        map=read_map(json),
+        focal_index=focal,
+        av_index=_index_of(agents.track_id, AV_TRACK_ID),
+        num_history=num_history,
+        freq_hz=float(AV2_FREQ_HZ),
+    )
