@@ -49,14 +49,14 @@ def find_scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
     if not parquet.is_file():
         found = sorted(d.glob("scenario_*.parquet"))
         if len(found) != 1:
-            what = "no" if not found else f"{len(found)}"
-            raise SceneError(f"{d}: {what} scenario_<id>.parquet file(s) in the scenario folder; expected exactly one")
+            what = "no scenario_<id>.parquet file" if not found else f"{len(found)} scenario_*.parquet files"
+            raise SceneError(f"{d}: {what} in the scenario folder; expected exactly one")
         parquet = found[0]
     if not json.is_file():
         found = sorted(d.glob("log_map_archive_*.json"))
         if len(found) != 1:
-            what = "no" if not found else f"{len(found)}"
-            raise SceneError(f"{d}: {what} map file(s) log_map_archive_<id>.json in the scenario folder; "
+            what = "no map file log_map_archive_<id>.json" if not found else f"{len(found)} log_map_archive_*.json files"
+            raise SceneError(f"{d}: {what} in the scenario folder; "
                              "expected exactly one (copy the map that came with the scenario)")
         json = found[0]
     return parquet, json
@@ -74,7 +74,8 @@ def _read_table(path: Path) -> pa.Table:
     except SceneError:
         raise
     except (OSError, pa.ArrowException, ValueError) as e:
-        raise SceneError(f"{path}: cannot read parquet ({type(e).__name__}: {e}); the file is truncated or corrupt, "
+        msg = " ".join(str(e).split())
+        raise SceneError(f"{path}: cannot read parquet ({type(e).__name__}: {msg}); the file is truncated or corrupt, "
                          "re-download it") from None
 
 
