@@ -1,0 +1,240 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from av2.datasets.motion_forecasting.eval import metrics as av2m
+
+from imr.batch import Batch, Prediction
+from imr.geometry import to_global
+from imr.metrics_torch import ForecastMetrics
+
+
+def make_batch(target, score_mask, focal_index, target_valid=None, agent_origin=None,
+               agent_theta=None) -> Batch:  # fmt: skip
+    """A Batch with targets [B, A, T_f, 2] in agent frames; history and map are empty stubs."""
+    b, a, t, _ = target.shape
+    th = 2
+    if target_valid is None:
+        target_valid = torch.ones(b, a, t, dtype=torch.bool)
+    z = lambda *s, dt=torch.float32: torch.zeros(*s, dtype=dt)  # noqa: E731
+    return Batch(
+        scenario_id=[f"s{i}" for i in range(b)],
+        city=["c"] * b,
+        track_id=[[str(j) for j in range(a)] for _ in range(b)],
+        origin=torch.full((b, 2), 1000.0, dtype=torch.float64),
+        agent_position=z(b, a, th, 2),
+        agent_heading=z(b, a, th),
+        agent_velocity=z(b, a, th, 2),
+        agent_valid=torch.ones(b, a, th, dtype=torch.bool),
+        agent_type=z(b, a, dt=torch.int64),
+        agent_category=torch.full((b, a), 2, dtype=torch.int64),
+        agent_mask=torch.ones(b, a, dtype=torch.bool),
+        agent_origin=z(b, a, 2, dt=torch.float64) if agent_origin is None else agent_origin,
+        agent_theta=z(b, a, dt=torch.float64) if agent_theta is None else agent_theta,
+        target=target.float(),
+        target_valid=target_valid,
+        predict_mask=target_valid.any(-1),
+        score_mask=score_mask,
+        focal_index=torch.as_tensor(focal_index, dtype=torch.int64),
+        av_index=torch.full((b,), -1, dtype=torch.int64),
+        polygon_position=z(b, 0, 2),
+        polygon_orientation=z(b, 0),
+        polygon_type=z(b, 0, dt=torch.int64),
+        polygon_is_intersection=z(b, 0, dt=torch.int64),
+        polygon_valid=z(b, 0, dt=torch.bool),
+        polygon_relation=z(b, 0, 0, dt=torch.int64),
+        point_position=z(b, 0, 0, 2),
+        point_orientation=z(b, 0, 0),
+        point_magnitude=z(b, 0, 0),
+        point_type=z(b, 0, 0, dt=torch.int64),
+        point_side=z(b, 0, 0, dt=torch.int64),
+        point_valid=z(b, 0, 0, dt=torch.bool),
+    )
+
+
+def make_pred(loc, world_logits, mode_logits) -> Prediction:
+    """loc [B, A, K, T, 2] as the final (only) iteration."""
+    return Prediction(loc=loc[None].float(), scale=torch.ones_like(loc[None]).float(),
+                      world_logits=world_logits, mode_logits=mode_logits)  # fmt: skip
+
+
+def random_case(seed, b=4, a=5, k=6, t=12):
+    g = torch.Generator().manual_seed(seed)
+    target = torch.randn(b, a, t, 2, generator=g).cumsum(2)
+    noise = torch.randn(b, a, k, t, 2, generator=g).cumsum(3) / math.sqrt(t)
+    loc = target[:, :, None] + 1.5 * noise
+    score = torch.rand(b, a, generator=g) > 0.4
+    score[:, 0] = True
+    focal = torch.zeros(b, dtype=torch.int64)
+    focal[-1] = -1  # the last scene has no focal track: its scored agents are single-agent cases
+    origin = 1000.0 + 3.0 * torch.randn(b, a, 2, generator=g, dtype=torch.float64)
+    theta = (torch.rand(b, a, generator=g, dtype=torch.float64) - 0.5) * 2 * math.pi
+    # scene 0: agent 1 shadows agent 0 within 0.3 m, so both collide in every world
+    origin[0, 1], theta[0, 1], score[0, 1] = origin[0, 0], theta[0, 0], True
+    target[0, 1] = target[0, 0]
+    loc[0, 1] = loc[0, 0] + 0.1 * torch.randn(k, t, 2, generator=g)
+    wl, ml = torch.randn(b, k, generator=g), torch.randn(b, a, k, generator=g)
+    batch = make_batch(target, score, focal, agent_origin=origin, agent_theta=theta)
+    return make_pred(loc, wl, ml), batch
+
+
+def av2_reference(pred: Prediction, batch: Batch) -> dict[str, float]:
+    """The same metrics from the official av2 functions, on global-frame numpy arrays."""
+    o, th = batch.agent_origin.numpy(), batch.agent_theta.numpy()
+    gp = to_global(pred.loc[-1].double().numpy(), o[:, :, None, None], th[:, :, None, None])
+    gg = to_global(batch.target.double().numpy(), o[:, :, None], th[:, :, None])
+    pm = pred.mode_logits.double().softmax(-1).numpy()
+    pw = pred.world_logits.double().softmax(-1).numpy()
+    sa, ma, actors = [], [], []
+    for s in range(batch.num_scenes):
+        scored = np.flatnonzero(batch.score_mask[s].numpy())
+        f = int(batch.focal_index[s])
+        for i in [f] if f >= 0 else scored:
+            fde = av2m.compute_fde(gp[s, i], gg[s, i])
+            ade = av2m.compute_ade(gp[s, i], gg[s, i])
+            brier = av2m.compute_brier_fde(gp[s, i], gg[s, i], pm[s, i])
+            miss = av2m.compute_is_missed_prediction(gp[s, i], gg[s, i])
+            k, k1 = fde.argmin(), pm[s, i].argmax()
+            sa.append([ade[k], fde[k], miss[k], brier[k], ade[k1], fde[k1], miss[k1]])
+        w_fde = av2m.compute_world_fde(gp[s, scored], gg[s, scored])
+        w_ade = av2m.compute_world_ade(gp[s, scored], gg[s, scored])
+        w_brier = av2m.compute_world_brier_fde(gp[s, scored], gg[s, scored], pw[s])
+        w_miss = av2m.compute_world_misses(gp[s, scored], gg[s, scored])
+        w_coll = av2m.compute_world_collisions(gp[s, scored])
+        k, k1 = w_fde.argmin(), pw[s].argmax()
+        ma.append([w_ade[k], w_fde[k], w_brier[k], w_ade[k1], w_fde[k1]])
+        actors += list(zip(w_miss[:, k], w_coll[:, k], w_miss[:, k1]))
+    sa, ma, actors = np.mean(sa, 0), np.mean(ma, 0), np.mean(actors, 0)
+    names_sa = ["minADE6", "minFDE6", "MR6", "brierMinFDE6", "minADE1", "minFDE1", "MR1"]
+    names_ma = ["avgMinADE6", "avgMinFDE6", "avgBrierMinFDE6", "avgMinADE1", "avgMinFDE1"]
+    out = dict(zip(names_sa, sa)) | dict(zip(names_ma, ma))
+    return out | dict(zip(["actorMR6", "actorCR6", "actorMR1"], actors))
+
+
+def computed(metric: ForecastMetrics) -> dict[str, float]:
+    return {k: float(v) for k, v in metric.compute().items()}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_equals_official_av2_functions(seed):
+    pred, batch = random_case(seed)
+    m = ForecastMetrics()
+    m.update(pred, batch)
+    ours, ref = computed(m), av2_reference(pred, batch)
+    assert set(ref) <= set(ours)
+    for key, value in ref.items():
+        assert ours[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
+    # the test is not vacuous: misses and collisions both occur and not everywhere
+    assert 0 < ref["MR6"] + ref["actorMR6"] and 0 < ref["actorCR6"] < 1
+
+
+def test_perfect_prediction_scores_zero():
+    pred, batch = random_case(3)
+    pred.loc[-1] = batch.target[:, :, None]
+    m = ForecastMetrics()
+    m.update(pred, batch)
+    out = computed(m)
+    for key in ("minADE6", "minFDE6", "MR6", "avgMinADE6", "avgMinFDE6", "actorMR6",
+                "minADE1", "minFDE1", "avgMinFDE1"):  # fmt: skip
+        assert out[key] == pytest.approx(0.0, abs=1e-6), key
+
+
+def test_hand_made_scene():
+    # 1 scene, 2 scored agents (agent 0 focal), 2 worlds, 2 steps, errors along x.
+    # agent 0: world 0 -> (0, 1), world 1 -> (2, 3); agent 1: world 0 -> (0, 5), world 1 -> (0, 1)
+    target = torch.zeros(1, 2, 2, 2)
+    loc = torch.zeros(1, 2, 2, 2, 2)
+    loc[0, 0, 0, :, 0] = torch.tensor([0.0, 1.0])
+    loc[0, 0, 1, :, 0] = torch.tensor([2.0, 3.0])
+    loc[0, 1, 0, :, 0] = torch.tensor([0.0, 5.0])
+    loc[0, 1, 1, :, 0] = torch.tensor([0.0, 1.0])
+    wl = torch.tensor([[0.0, math.log(3.0)]])  # p_world = (1/4, 3/4)
+    ml = torch.tensor([[[math.log(4.0), 0.0], [0.0, 0.0]]])  # focal p_mode = (4/5, 1/5)
+    batch = make_batch(target, torch.ones(1, 2, dtype=torch.bool), [0])
+    m = ForecastMetrics(num_modes=2)
+    m.update(make_pred(loc, wl, ml), batch)
+    out = computed(m)
+    assert out["minFDE2"] == pytest.approx(1.0) and out["minADE2"] == pytest.approx(0.5)
+    assert out["brierMinFDE2"] == pytest.approx(1.0 + (1 / 5) ** 2)
+    assert out["MR2"] == 0.0
+    # worlds: mean FDE (3, 2) -> world 1; mean ADE there (2.5 + 0.5) / 2
+    assert out["avgMinFDE2"] == pytest.approx(2.0) and out["avgMinADE2"] == pytest.approx(1.5)
+    assert out["avgBrierMinFDE2"] == pytest.approx(2.0 + (1 / 4) ** 2)
+    assert out["actorMR2"] == pytest.approx(0.5)  # agent 0 misses (FDE 3 > 2) in world 1
+    assert out["avgMinFDE1"] == pytest.approx(2.0) and out["minFDE1"] == pytest.approx(1.0)
+    # in world 1 the two agents (same frame) stay 2 m apart: a collision only above 2 m
+    assert out["actorCR2"] == 0.0
+    m3 = ForecastMetrics(num_modes=2, collision_threshold=2.5)
+    m3.update(make_pred(loc, wl, ml), batch)
+    assert computed(m3)["actorCR2"] == pytest.approx(1.0)
+    m2 = ForecastMetrics(num_modes=2, ade_criterion="ade")
+    m2.update(make_pred(loc, wl, ml), batch)
+    assert computed(m2)["avgMinADE2"] == pytest.approx(1.5)  # world ADEs (1.5, 1.5)
+
+
+def test_two_updates_equal_one_on_the_union():
+    pred, batch = random_case(4, b=4)
+    halves = []
+    for sl in (slice(0, 2), slice(2, 4)):
+        sub = make_batch(batch.target[sl], batch.score_mask[sl], batch.focal_index[sl],
+                         agent_origin=batch.agent_origin[sl], agent_theta=batch.agent_theta[sl])
+        part = make_pred(pred.loc[-1, sl], pred.world_logits[sl], pred.mode_logits[sl])
+        halves.append((part, sub))
+    m_all, m_parts = ForecastMetrics(), ForecastMetrics()
+    m_all.update(pred, batch)
+    for p, bt in halves:
+        m_parts.update(p, bt)
+    # what DDP does: each rank holds one half, states are summed
+    m_rank0, m_rank1 = ForecastMetrics(), ForecastMetrics()
+    m_rank0.update(*halves[0])
+    m_rank1.update(*halves[1])
+    m_rank0.merge_state(m_rank1)
+    a, b, c = computed(m_all), computed(m_parts), computed(m_rank0)
+    for key in a:
+        assert b[key] == pytest.approx(a[key], rel=1e-9), key
+        assert c[key] == pytest.approx(a[key], rel=1e-9), key
+    assert computed(m_rank1)["minFDE6"] != pytest.approx(a["minFDE6"])
+
+
+def test_missing_final_step_is_skipped():
+    pred, batch = random_case(5)
+    valid = batch.target_valid.clone()
+    valid[:, 1, -1] = False  # agent 1 loses its final step
+    pred2 = make_pred(pred.loc[-1].clone(), pred.world_logits, pred.mode_logits)
+    pred2.loc[-1, :, 1] = 1e4  # ... and is predicted very badly: must not matter
+    skipped = make_batch(batch.target, batch.score_mask, batch.focal_index, valid,
+                         batch.agent_origin, batch.agent_theta)  # fmt: skip
+    score = batch.score_mask.clone()
+    score[:, 1] = False
+    removed = make_batch(batch.target, score, batch.focal_index, None,
+                         batch.agent_origin, batch.agent_theta)  # fmt: skip
+    m1, m2 = ForecastMetrics(), ForecastMetrics()
+    m1.update(pred2, skipped)
+    m2.update(pred, removed)
+    a, b = computed(m1), computed(m2)
+    for key in a:
+        assert a[key] == pytest.approx(b[key], rel=1e-6), key
+
+
+def test_extra_modes_keep_most_probable():
+    pred, batch = random_case(6, k=6)
+    loc = torch.cat([pred.loc[-1], batch.target[:, :, None].expand(-1, -1, 2, -1, -1)], 2)
+    low = torch.full((4, 2), -30.0)
+    wl = torch.cat([pred.world_logits, low], 1)
+    ml = torch.cat([pred.mode_logits, low[:, None].expand(-1, 5, -1)], 2)
+    m, ref = ForecastMetrics(num_modes=6), ForecastMetrics(num_modes=6)
+    m.update(make_pred(loc, wl, ml), batch)  # 8 outputs; the 2 perfect ones are improbable
+    ref.update(pred, batch)
+    a, b = computed(m), computed(ref)
+    for key in a:
+        assert a[key] == pytest.approx(b[key], rel=1e-5), key
+
+
+def test_no_cases_is_nan():
+    pred, batch = random_case(7)
+    batch.score_mask[:] = False
+    batch.focal_index[:] = -1
+    m = ForecastMetrics()
+    m.update(pred, batch)
+    assert all(math.isnan(v) for v in computed(m).values())
