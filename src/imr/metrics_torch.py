@@ -141,7 +141,7 @@ class ForecastMetrics(Metric):
         top = prob.argmax(-1)
         min_fde = _pick(fde, best)
         min_ade = _pick(ade, best) if self.ade_criterion == "fde" else ade.amin(-1)
-        self._add("sa_cases", torch.tensor(float(best.numel())))
+        self._add("sa_cases", torch.ones_like(min_fde))
         self._add("sa_fde", min_fde)
         self._add("sa_ade", min_ade)
         self._add("sa_miss", min_fde > self.miss_threshold)
@@ -173,7 +173,7 @@ class ForecastMetrics(Metric):
         best = world_fde.argmin(-1)  # [S]
         top = prob.argmax(-1)
         min_fde = _pick(world_fde, best)
-        self._add("ma_scenes", torch.tensor(float(best.numel())))
+        self._add("ma_scenes", torch.ones_like(min_fde))
         self._add("ma_actors", n)
         self._add("ma_fde", min_fde)
         by_fde = self.ade_criterion == "fde"
