@@ -132,3 +132,97 @@ def test_hand_computed_values():
     assert e["minFDE2"][0] == 1.0 and e["minADE2"][0] == 1.25 and e["minFDE1"][0] == 3.0
     assert e["brier-minFDE2"][0] == pytest.approx(1.0 + 0.8**2)
     assert e["MR2"][0] == 0.0 and e["MR1"][0] == 1.0
+
+
+# --- evaluate: which agents count, errors, synthetic coverage -----------------------------
+
+from types import SimpleNamespace  # noqa: E402
+
+from imr.data.scene import Agents, MapFeatures, Scene  # noqa: E402
+from imr.evaluate import EvaluationError, evaluate, load_ground_truth  # noqa: E402
+from imr.predictions import PredictionSet, ScenePrediction  # noqa: E402
+
+H = 50
+
+
+def _scene(sid, rng, categories=(3, 2, 1, 0), T_f=T):
+    A = len(categories)
+    pos = np.cumsum(rng.normal(size=(A, H + T_f, 2)), axis=1) + np.arange(A)[:, None, None] * 50.0
+    valid = np.ones((A, H + T_f), dtype=bool)
+    valid[-1, H + 10 :] = False  # the last track's future is partial
+    agents = Agents(
+        track_id=np.array([f"{sid}-{a}" for a in range(A)], dtype=object), type=np.zeros(A, np.int64),
+        category=np.array(categories, np.int64), position=pos, heading=np.zeros((A, H + T_f)),
+        velocity=np.zeros((A, H + T_f, 2)), valid=valid,
+    )
+    return Scene(sid, "x", agents, MapFeatures.empty(), focal_index=0, av_index=-1, num_history=H)
+
+
+def _perfect(scenes, K=6, shift=0.0):
+    out = []
+    for s in scenes:
+        A = s.agents.num_agents
+        traj = np.repeat(s.agents.position[:, None, H:], K, axis=1).copy()
+        traj[:, 1:] += 20.0  # worlds 1.. are far off
+        traj[:, 0, :, 0] += shift
+        wp = np.full(K, 1.0 / K)
+        out.append(ScenePrediction(s.scenario_id, s.agents.track_id.copy(), s.agents.category.copy(), traj, wp, np.tile(wp, (A, 1))))
+    return PredictionSet(out, num_worlds=K, num_future=T)
+
+
+def test_evaluate_perfect_and_shifted():
+    rng = np.random.default_rng(0)
+    scenes = [_scene(f"s{i}", rng) for i in range(3)]
+    r = evaluate(_perfect(scenes), scenes)
+    assert r["multi"]["avgMinFDE6"] == 0 and r["multi"]["actorMR6"] == 0 and r["single"]["minADE6"] == 0
+    assert r["multi"]["num_actors"] == 6 and r["single"]["num_agents"] == 3  # categories 2 and 3 only
+    r = evaluate(_perfect(scenes, shift=3.0), scenes, benchmark="multi")
+    assert r["multi"]["avgMinFDE6"] == pytest.approx(3.0) and r["multi"]["actorMR6"] == 1.0 and "single" not in r
+    assert r["multi"]["avgBrierMinFDE6"] == pytest.approx(3.0 + (5 / 6) ** 2)
+
+
+def test_evaluate_refuses_mismatches():
+    rng = np.random.default_rng(1)
+    scenes = [_scene(f"s{i}", rng) for i in range(2)]
+    pset = _perfect(scenes)
+    with pytest.raises(EvaluationError, match="not in the ground truth"):
+        evaluate(pset, scenes[:1])
+    with pytest.raises(EvaluationError, match="have no prediction.*partial"):
+        evaluate(PredictionSet(pset.scenes[:1], 6, T), scenes)
+    assert evaluate(PredictionSet(pset.scenes[:1], 6, T), scenes, partial=True)["num_scenes"] == 1
+    short = [_scene(f"s{i}", rng, T_f=30) for i in range(2)]
+    with pytest.raises(EvaluationError, match="60 future steps, the ground truth 30"):
+        evaluate(pset, short)
+    s0 = pset.scenes[0]
+    keep = [0, 2, 3]  # drop the scored track 1
+    pset.scenes[0] = ScenePrediction(s0.scenario_id, s0.track_id[keep], s0.category[keep], s0.trajectory[keep],
+                                     s0.world_probability, s0.mode_probability[keep])
+    with pytest.raises(EvaluationError, match=r"s0.*\['s0-1'\] have no prediction"):
+        evaluate(pset, scenes)
+
+
+def test_mode_coverage_on_route_alternatives():
+    rng = np.random.default_rng(2)
+    scene = _scene("s0", rng)
+    routes = {  # focal: 3 alternatives (one impossible), world 0 reaches the first, nobody the second
+        "s0-0": SimpleNamespace(futures=np.stack([scene.agents.position[0, H:]] * 3) + np.array([[[0.0, 0.0]], [[50.0, 0.0]], [[0.5, 0.0]]]),
+                                probabilities=np.array([0.7, 0.3, 0.0]), taken=0),
+    }
+    r = evaluate(_perfect([scene]), [(scene, routes)], benchmark="multi")
+    assert r["synthetic"]["mode_coverage"] == 0.5 and r["synthetic"]["num_alternatives"] == 2
+    assert r["synthetic"]["mode_coverage_weighted"] == pytest.approx(0.7)
+    assert r["multi"]["collision_rate"] == 0 and r["multi"]["gt_collision_rate"] == 0  # tracks 50 m apart
+
+
+def test_evaluate_real_av2_scenarios(shared_data):
+    gt = load_ground_truth(shared_data / "av2" / "train")
+    scenes = [s for s, _ in gt]
+    r = evaluate(_perfect(scenes), gt)
+    n_scored = sum(int((np.isin(s.agents.category, [2, 3]) & s.agents.valid[:, H:].all(-1)).sum()) for s in scenes)
+    assert r["num_scenes"] == len(scenes) == 2 and r["multi"]["num_actors"] == n_scored > 2
+    assert r["multi"]["avgMinFDE6"] == 0 and r["single"]["minFDE6"] == 0
+    test_scene = next(iter(load_ground_truth(shared_data / "av2" / "test")))[0]
+    with pytest.raises(EvaluationError, match="no future steps"):
+        pset = PredictionSet([ScenePrediction(test_scene.scenario_id, np.array(["x"], object), np.array([3]),
+                                              np.zeros((1, 6, T, 2)), np.full(6, 1 / 6), np.full((1, 6), 1 / 6))], 6, T)
+        evaluate(pset, [test_scene])

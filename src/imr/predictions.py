@@ -257,7 +257,7 @@ def from_model_output(batch: "Batch", pred: "Prediction", iteration: int = -1, s
     """
     import torch
 
-    from imr.geometry import to_global
+    from imr.data.dataset import to_global
 
     I = pred.num_iterations
     it = iteration if iteration >= 0 else I + iteration
@@ -265,9 +265,7 @@ def from_model_output(batch: "Batch", pred: "Prediction", iteration: int = -1, s
         raise IndexError(f"iteration {iteration} out of range: the prediction has {I} decoder iterations")
     with torch.no_grad():
         loc = pred.loc[it].detach().to("cpu", torch.float64)  # [B, A, K, T_f, 2]
-        origin = batch.agent_origin.detach().to("cpu", torch.float64)  # [B, A, 2]
-        theta = batch.agent_theta.detach().to("cpu", torch.float64)  # [B, A]
-        glob = to_global(loc, origin[:, :, None, None, :], theta[:, :, None, None]).numpy()  # [B, A, K, T_f, 2]
+        glob = to_global(loc, batch.to("cpu")).numpy()  # [B, A, K, T_f, 2] float64
         world_p = torch.softmax(pred.world_logits.detach().to("cpu", torch.float64), -1).numpy()  # [B, K]
         mode_p = torch.softmax(pred.mode_logits.detach().to("cpu", torch.float64), -1).numpy()  # [B, A, K]
         predict = batch.predict_mask.detach().cpu().numpy()  # [B, A]
