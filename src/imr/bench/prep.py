@@ -1,0 +1,130 @@
+"""``imr bench prep``: how much a full Scene costs over merely reading the files.
+
+For the same AV2 scenario folders, in one run:
+(a) the floor: ``pyarrow.parquet.read_table`` of the parquet + ``orjson.loads`` of the map bytes;
+(b) the full `Scene` from `imr.data.av2.read_scenario`; and their ratio b/a (target <= 2.0);
+(c) end-to-end ``imr prep`` (`imr.data.cache.prep`) throughput in scenarios/s with 1 worker
+    and with ``--workers`` (default: all cores), on ``--copies`` copies of each scenario
+    (folders of symlinks in a temporary directory; nothing is copied), caches in a temp dir.
+(a) and (b) alternate within every repetition so that both see the same machine load; the
+figures are medians over ``--repeat`` repetitions of the whole scenario set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import orjson
+import pyarrow.parquet as pq
+
+from imr.data.av2 import find_scenario_files, read_scenario
+from imr.paths import shared_data_dir
+
+DEFAULT_REPEAT = 300  # ~5 s for (a) + (b) on the three shared samples
+DEFAULT_COPIES = 128  # inputs per scenario for (c)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--raw", type=Path, default=None,
+                        help="folder holding AV2 scenario folders, searched recursively (default: shared data av2/)")
+    parser.add_argument("--repeat", type=int, default=DEFAULT_REPEAT, help=f"repetitions for (a), (b) (default {DEFAULT_REPEAT})")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="workers for the parallel (c) run (default: all cores)")
+    parser.add_argument("--copies", type=int, default=DEFAULT_COPIES, help=f"copies of each scenario fed to imr prep in (c) (default {DEFAULT_COPIES})")
+
+
+def scenario_dirs(raw: Path) -> list[Path]:
+    """Every folder under ``raw`` holding a ``scenario_*.parquet``, sorted."""
+    return sorted({p.parent for p in raw.rglob("scenario_*.parquet")})
+
+
+def read_floor(parquet: Path, json: Path) -> None:
+    """What any reader must pay: the parquet table and the parsed JSON."""
+    pq.read_table(parquet)
+    orjson.loads(json.read_bytes())
+
+
+def time_read(dirs: list[Path], repeat: int) -> tuple[list[float], list[float]]:
+    """Per repetition, seconds for (a) the floor and (b) full Scenes of all ``dirs`` → two [repeat] lists."""
+    files = [find_scenario_files(d) for d in dirs]
+    for d, (p, j) in zip(dirs, files):  # warm-up: imports, page cache
+        read_floor(p, j)
+        read_scenario(d)
+    floor, full = [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for p, j in files:
+            read_floor(p, j)
+        t1 = time.perf_counter()
+        for d in dirs:
+            read_scenario(d)
+        t2 = time.perf_counter()
+        floor.append(t1 - t0)
+        full.append(t2 - t1)
+    return floor, full
+
+
+def _replicate(dirs: list[Path], copies: int, root: Path) -> Path:
+    """``root/raw/<k>_<name>/`` folders of symlinks to the files of ``dirs``, ``copies`` times."""
+    raw = root / "raw"
+    for k in range(copies):
+        for d in dirs:
+            dst = raw / f"{k:04d}_{d.name}"
+            dst.mkdir(parents=True)
+            for f in find_scenario_files(d):
+                (dst / f.name).symlink_to(f.resolve())
+    return raw
+
+
+def time_prep(dirs: list[Path], copies: int, workers: int) -> list[tuple[int, float, int]] | str:
+    """End-to-end ``imr prep`` → [(workers, scenarios/s, inputs)] for 1 and ``workers``, or why skipped."""
+    try:
+        from imr.data.cache import prep
+    except ImportError:
+        return "skipped: imr.data.cache not available"
+    out = []
+    with tempfile.TemporaryDirectory(prefix="imr_bench_prep_") as tmp:
+        raw = _replicate(dirs, copies, Path(tmp))
+        n = copies * len(dirs)
+        shard_size = max(1, math.ceil(n / (4 * max(workers, 1))))  # same chunks for both runs
+        for w in sorted({1, workers}):
+            t0 = time.perf_counter()
+            summary = prep("av2", raw, Path(tmp) / f"cache_w{w}", workers=w, shard_size=shard_size, progress=False)
+            dt = time.perf_counter() - t0
+            if summary.num_failed:
+                return f"skipped: imr prep failed on {summary.num_failed} inputs: {summary.failures[:1]}"
+            out.append((w, summary.num_scenes / dt, n))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2"
+    dirs = scenario_dirs(raw)
+    if not dirs:
+        print(f"imr bench prep: no scenario folders (scenario_*.parquet) under {raw}")
+        return 2
+    if args.repeat < 1 or args.copies < 1 or args.workers < 1:
+        print("imr bench prep: --repeat, --copies and --workers must be >= 1")
+        return 2
+    n = len(dirs)
+    print(f"imr bench prep: {n} AV2 scenarios under {raw}, {args.repeat} repetitions, medians")
+    floor, full = time_read(dirs, args.repeat)
+    a = statistics.median(floor) / n * 1e3
+    b = statistics.median(full) / n * 1e3
+    ratio = statistics.median(f / r for f, r in zip(full, floor))
+    print(f"(a) read parquet + JSON (floor): {a:7.3f} ms/scenario")
+    print(f"(b) full Scene (read_scenario):   {b:7.3f} ms/scenario")
+    print(f"    ratio b/a: {b / a:.2f} (median of per-repetition ratios {ratio:.2f}; target <= 2.0)")
+    res = time_prep(dirs, args.copies, args.workers)
+    if isinstance(res, str):
+        print(f"(c) imr prep end to end: {res}")
+    else:
+        for w, rate, total in res:
+            print(f"(c) imr prep end to end, {w} worker{'s' if w > 1 else ''}: {rate:7.1f} scenarios/s "
+                  f"({total} inputs, incl. worker start-up and cache writes)")
+    return 0
