@@ -1,0 +1,65 @@
+"""``imr prep``: raw scenarios -> scene cache (or ``--merge`` the parts of a sharded run)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+MAX_LISTED_FAILURES = 20
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: need 0 <= I < N")
+    return i, n
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--source", choices=["av2", "synth", "eth_ucy"], help="raw data format")
+    parser.add_argument("--raw", type=Path, help="folder of scenario folders (av2, synth) or *.txt files (eth_ucy)")
+    parser.add_argument("--out", type=Path, required=True, help="cache folder (created; reused to resume)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--strict", action="store_true", help="exit non-zero if any input fails")
+    parser.add_argument("--shard", type=_shard, default=None, metavar="I/N",
+                        help="build only part I of N (chunk-level split, for several machines)")
+    parser.add_argument("--shard-size", type=int, default=256, help="inputs per shard file (default 256)")
+    parser.add_argument("--merge", type=Path, nargs="+", metavar="PART",
+                        help="instead of reading raw data, merge these --shard part caches into --out")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from imr.data.cache import CacheError, PrepError, merge_caches, prep
+
+    try:
+        if args.merge:
+            summary = merge_caches(args.merge, args.out)
+        else:
+            if args.source is None or args.raw is None:
+                print("imr prep: --source and --raw are required (or use --merge PART...)", file=sys.stderr)
+                return 2
+            summary = prep(args.source, args.raw, args.out, workers=args.workers, strict=args.strict,
+                           shard=args.shard, shard_size=args.shard_size, progress=not args.no_progress)
+        code = 0
+    except PrepError as e:
+        if e.summary is None:
+            print(f"imr prep: {e}", file=sys.stderr)
+            return 2
+        summary, code = e.summary, 1
+    except CacheError as e:
+        print(f"imr prep: {e}", file=sys.stderr)
+        return 2
+    for path, reason in summary.failures[:MAX_LISTED_FAILURES]:
+        print(f"imr prep: skipped {path}: {reason}", file=sys.stderr)
+    if summary.num_failed > MAX_LISTED_FAILURES:
+        print(f"imr prep: ... and {summary.num_failed - MAX_LISTED_FAILURES} more (all in {args.out}/index.json)",
+              file=sys.stderr)
+    print(f"imr prep: {summary.line()} -> {args.out}")
+    if code:
+        print("imr prep: --strict: failing because some inputs were skipped", file=sys.stderr)
+    return code

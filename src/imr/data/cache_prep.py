@@ -1,0 +1,330 @@
+"""`prep`: raw split -> scene cache, in worker processes, resumable, one shard per chunk.
+
+The order of the cache is the order of the sorted input paths (relative to ``raw``), never
+the order in which workers finish: input ``i`` belongs to chunk ``i // shard_size`` and each
+chunk becomes one shard. A chunk is finished when its status JSON exists, names the same
+source and inputs, and its shard file has the recorded size and scenario ids; a rerun
+keeps finished chunks untouched (not even rewritten) and builds only the others, so a
+killed run continues where it stopped and ends with the same cache as an uninterrupted one.
+``shard=(I, N)`` builds only chunks ``c`` with ``c % N == I``; `merge_caches` joins parts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from imr.data.cache_format import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    INDEX_NAME,
+    TMP_SUFFIX,
+    CacheError,
+    ShardReader,
+    ShardWriter,
+    atomic_write_bytes,
+    read_json,
+    shard_path,
+    status_path,
+    write_json,
+)
+from imr.data.scene import Scene, SceneError
+
+# source -> "module:function" reading one input into a Scene or a list of Scenes.
+READERS: dict[str, str] = {
+    "av2": "imr.data.av2:read_scenario",
+    "synth": "imr.data.av2:read_scenario",  # the synthetic world writes the exact AV2 layout
+    "eth_ucy": "imr.data.eth_ucy:read_file",
+}
+DEFAULT_SHARD_SIZE = 256
+
+
+class PrepError(RuntimeError):
+    """``imr prep`` cannot start or (with ``strict``) some inputs failed; see ``summary``."""
+
+    def __init__(self, message: str, summary: "PrepSummary | None" = None) -> None:
+        super().__init__(message)
+        self.summary = summary
+
+
+@dataclass
+class PrepSummary:
+    """What one `prep` (or `merge_caches`) call produced; counts cover its part of the inputs."""
+
+    num_inputs: int
+    num_scenes: int
+    num_failed: int
+    failures: list[tuple[str, str]] = field(default_factory=list)  # (input path, reason)
+    num_skipped_done: int = 0  # inputs whose chunk was already finished and reused
+    elapsed: float = 0.0  # seconds
+    num_chunks: int = 0
+    num_chunks_reused: int = 0
+
+    def line(self) -> str:
+        return (
+            f"{self.num_inputs} inputs -> {self.num_scenes} scenes, {self.num_failed} failed, "
+            f"{self.num_skipped_done} reused ({self.num_chunks_reused}/{self.num_chunks} shards) "
+            f"in {self.elapsed:.1f} s"
+        )
+
+
+# --- inputs and chunks ---------------------------------------------------------------------
+
+
+def list_inputs(source: str, raw: Path) -> list[str]:
+    """Sorted input paths relative to ``raw`` (posix): scenario folders for av2/synth, *.txt for eth_ucy."""
+    if source not in READERS:
+        raise PrepError(f"unknown source {source!r}; use one of {sorted(READERS)}")
+    if not raw.is_dir():
+        raise PrepError(f"--raw {raw}: not a folder")
+    found = set()
+    seen = set()  # real folders visited: symlinked folders are followed, cycles are not
+    for folder, subdirs, files in os.walk(raw, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            subdirs.clear()
+            continue
+        seen.add(real)
+        rel = Path(folder).relative_to(raw)
+        if source == "eth_ucy":
+            found.update((rel / f).as_posix() for f in files if f.endswith(".txt"))
+        elif any(f.startswith("scenario_") and f.endswith(".parquet") for f in files):
+            found.add(rel.as_posix())
+    if not found:
+        what = "*.txt files" if source == "eth_ucy" else "scenario folders (scenario_*.parquet)"
+        raise PrepError(f"--raw {raw}: no {what} found for source {source!r}")
+    return sorted(found)
+
+
+def chunk_inputs(inputs: list[str], shard_size: int) -> list[list[str]]:
+    return [inputs[i : i + shard_size] for i in range(0, len(inputs), shard_size)]
+
+
+def _load_reader(spec: str) -> Callable[[Path], Any]:
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def build_chunk(job: dict) -> dict:
+    """Read one chunk's inputs, write its shard and then its status; return the status.
+
+    Runs in a worker process. A failing input is recorded with its reason and skipped.
+    """
+    reader = _load_reader(job["reader"])
+    raw, out, chunk = Path(job["raw"]), Path(job["out"]), job["chunk"]
+    writer, failures, ids = ShardWriter(chunk), [], []
+    for rel in job["inputs"]:
+        path = raw / rel
+        try:
+            got = reader(path)
+            scenes = [got] if isinstance(got, Scene) else list(got)
+            for s in scenes:
+                if not isinstance(s, Scene):
+                    raise SceneError(f"{path}: reader returned {type(s).__name__}, not a Scene")
+            writer.add_all(scenes)
+        except (SceneError, CacheError) as e:
+            failures.append([rel, str(e)])
+        except Exception as e:  # an unexpected reader bug: keep going, name the input
+            failures.append([rel, f"{type(e).__name__}: {e}"])
+        else:
+            ids.extend(s.scenario_id for s in scenes)
+    status = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "source": job["source"],
+        "chunk": chunk,
+        "inputs": job["inputs"],
+        "num_scenes": len(ids),
+        "scenario_ids": ids,
+        "failures": failures,
+        "shard": None,
+        "shard_bytes": 0,
+    }
+    if ids:
+        data = writer.to_bytes()
+        atomic_write_bytes(shard_path(out, chunk), data)
+        status["shard"], status["shard_bytes"] = shard_path(out, chunk).name, len(data)
+    write_json(status_path(out, chunk), status)  # the commit marker, after the shard
+    return status
+
+
+def finished_status(out: Path, chunk: int, source: str | None, inputs: list[str] | None) -> dict | None:
+    """The status of a finished, valid chunk in ``out``, or None if it must be (re)built."""
+    try:
+        st = read_json(status_path(out, chunk))
+    except (FileNotFoundError, CacheError):
+        return None
+    ok = (
+        isinstance(st, dict)
+        and st.get("format") == FORMAT_NAME
+        and st.get("version") == FORMAT_VERSION
+        and st.get("chunk") == chunk
+        and (source is None or st.get("source") == source)
+        and (inputs is None or st.get("inputs") == inputs)
+    )
+    if not ok:
+        return None
+    if st["shard"] is None:
+        return st if st["num_scenes"] == 0 else None
+    path = out / st["shard"]
+    try:
+        if path.stat().st_size != st["shard_bytes"] or ShardReader(path).scenario_ids != st["scenario_ids"]:
+            return None
+    except (OSError, CacheError):
+        return None
+    return st
+
+
+# --- index ---------------------------------------------------------------------------------
+
+
+def inputs_digest(inputs: list[str]) -> str:
+    return hashlib.sha256("\n".join(inputs).encode()).hexdigest()
+
+
+def build_index(meta: dict, statuses: list[dict]) -> dict:
+    """The cache index from run-level ``meta`` and the chunk statuses (any order)."""
+    statuses = sorted(statuses, key=lambda s: s["chunk"])
+    shards = [
+        {
+            "chunk": s["chunk"],
+            "file": s["shard"],
+            "num_inputs": len(s["inputs"]),
+            "num_scenes": s["num_scenes"],
+            "scenario_ids": s["scenario_ids"],
+        }
+        for s in statuses
+    ]
+    return {
+        **meta,
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "num_scenes": sum(s["num_scenes"] for s in statuses),
+        "failures": [f for s in statuses for f in s["failures"]],
+        "shards": shards,
+    }
+
+
+class _Lock:
+    """An exclusive lock on ``out/.lock`` so two runs never write one cache at once."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / ".lock"
+
+    def __enter__(self) -> "_Lock":
+        self._f = open(self.path, "a+b")
+        try:
+            import fcntl
+
+            fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except ImportError:  # not POSIX: no lock
+            pass
+        except OSError as e:
+            self._f.close()
+            raise PrepError(f"{self.path.parent}: another `imr prep` is writing this cache ({e})") from e
+        for tmp in self.path.parent.glob(f".*{TMP_SUFFIX}"):  # leftovers of a killed run
+            tmp.unlink(missing_ok=True)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._f.close()
+
+
+def _run_jobs(jobs: list[dict], workers: int) -> Iterator[dict]:
+    """Statuses of ``jobs`` as they finish; in-process for one worker, else a spawn pool."""
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield build_chunk(job)
+        return
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"))
+    try:
+        pending = {pool.submit(build_chunk, job) for job in jobs}
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield fut.result()
+    finally:  # on error or interrupt: drop queued chunks, let running ones finish their atomic writes
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def prep(
+    source: str,
+    raw: Path,
+    out: Path,
+    workers: int = 1,
+    strict: bool = False,
+    shard: tuple[int, int] | None = None,
+    shard_size: int = DEFAULT_SHARD_SIZE,
+    progress: bool = True,
+    *,
+    _reader: str | None = None,
+    _stop_after: int | None = None,
+) -> PrepSummary:
+    """Turn the raw split ``raw`` of ``source`` (av2 | synth | eth_ucy) into a cache at ``out``.
+
+    ``workers`` processes build chunks of ``shard_size`` inputs; ``shard=(I, N)`` builds
+    only this machine's part. Finished chunks are reused. Failing inputs are skipped and
+    listed in the summary; with ``strict`` a `PrepError` is raised after the cache is
+    written. ``_reader`` ("module:function") and ``_stop_after`` (raise after that many
+    chunks, simulating a kill) are for tests.
+    """
+    t0 = time.perf_counter()
+    raw, out = Path(raw), Path(out)
+    if shard_size < 1 or workers < 1:
+        raise PrepError(f"--shard-size ({shard_size}) and --workers ({workers}) must be >= 1")
+    if shard is not None and not (shard[1] >= 1 and 0 <= shard[0] < shard[1]):
+        raise PrepError(f"--shard {shard[0]}/{shard[1]}: need 0 <= I < N")
+    inputs = list_inputs(source, raw)
+    chunks = chunk_inputs(inputs, shard_size)
+    mine = [c for c in range(len(chunks)) if shard is None or c % shard[1] == shard[0]]
+    out.mkdir(parents=True, exist_ok=True)
+    with _Lock(out):
+        statuses = {}
+        for c in mine:
+            st = finished_status(out, c, source, chunks[c])
+            if st is not None:
+                statuses[c] = st
+        reused = sum(len(chunks[c]) for c in statuses)
+        jobs = [
+            {"reader": _reader or READERS[source], "source": source, "raw": str(raw), "out": str(out),
+             "chunk": c, "inputs": chunks[c]}
+            for c in mine if c not in statuses
+        ]
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(len(chunks[c]) for c in mine), initial=reused, unit="input", desc=f"prep {source}",
+                   file=sys.stderr, disable=not progress, dynamic_ncols=True)
+        try:
+            for n_done, st in enumerate(_run_jobs(jobs, workers), start=1):
+                statuses[st["chunk"]] = st
+                bar.update(len(st["inputs"]))
+                if _stop_after is not None and n_done >= _stop_after:
+                    raise PrepError(f"stopped after {n_done} chunks (test hook)")
+        finally:
+            bar.close()
+        meta = {"source": source, "shard_size": shard_size, "num_inputs": len(inputs),
+                "inputs_sha256": inputs_digest(inputs), "num_chunks": len(chunks),
+                "part": list(shard) if shard is not None else None}
+        index = build_index(meta, list(statuses.values()))
+        write_json(out / INDEX_NAME, index)
+    summary = PrepSummary(
+        num_inputs=sum(len(chunks[c]) for c in mine),
+        num_scenes=index["num_scenes"],
+        num_failed=len(index["failures"]),
+        failures=[(str(raw / rel), reason) for rel, reason in index["failures"]],
+        num_skipped_done=reused,
+        elapsed=time.perf_counter() - t0,
+        num_chunks=len(mine),
+        num_chunks_reused=len(mine) - len(jobs),
+    )
+    if strict and summary.num_failed:
+        raise PrepError(f"{summary.num_failed} inputs failed (--strict); the others are cached in {out}", summary)
+    return summary

@@ -1,0 +1,141 @@
+"""`imr prep`: resumable, parallel and sharded runs give the same cache; bad inputs are skipped."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from imr.cli import main
+from imr.data.cache import CacheError, PrepError, SceneCache, merge_caches, prep
+from imr.data.cache_format import scene_differences, shard_path
+from imr.data.eth_ucy import read_file
+
+
+def link_raw(dirs: list[Path], raw: Path) -> Path:
+    for d in dirs:
+        (raw / d.parent.name).mkdir(parents=True, exist_ok=True)
+        (raw / d.parent.name / d.name).symlink_to(d, target_is_directory=True)
+    return raw
+
+
+def files(cache: Path) -> dict[str, bytes]:
+    """Every cache file (not the lock) by name, with its bytes."""
+    return {p.name: p.read_bytes() for p in sorted(cache.iterdir()) if p.name != ".lock"}
+
+
+@pytest.fixture
+def raw(tmp_path, av2_dirs) -> Path:
+    return link_raw(av2_dirs, tmp_path / "raw")
+
+
+@pytest.fixture
+def reference(tmp_path, raw) -> Path:
+    """An uninterrupted single-process run, one input per shard."""
+    prep("av2", raw, tmp_path / "ref", shard_size=1, progress=False)
+    return tmp_path / "ref"
+
+
+def test_killed_run_resumes_without_redoing_work(tmp_path, raw, reference):
+    out = tmp_path / "out"
+    with pytest.raises(PrepError, match="test hook"):
+        prep("av2", raw, out, shard_size=1, progress=False, _stop_after=1)
+    assert not (out / "index.json").exists()
+    first = shard_path(out, 0).stat()
+    # a kill in the middle of a write leaves a temp file and maybe a shard without its status
+    (out / ".shard-000001.safetensors.999.tmp").write_bytes(b"partial")
+    shutil.copyfile(shard_path(reference, 2), shard_path(out, 2))
+    summary = prep("av2", raw, out, shard_size=1, progress=False)
+    assert (summary.num_skipped_done, summary.num_chunks_reused, summary.num_scenes) == (1, 1, 3)
+    again = shard_path(out, 0).stat()
+    assert (again.st_ino, again.st_mtime_ns) == (first.st_ino, first.st_mtime_ns)  # not rewritten
+    assert files(out) == files(reference)  # byte-for-byte, temp file gone
+    summary = prep("av2", raw, out, shard_size=1, progress=False)
+    assert summary.num_skipped_done == 3 and files(out) == files(reference)
+
+
+def test_damaged_or_changed_chunks_are_rebuilt(tmp_path, raw, reference):
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    shard_path(out, 1).write_bytes(shard_path(out, 1).read_bytes()[:-10])  # truncated shard
+    summary = prep("av2", raw, out, shard_size=1, progress=False)
+    assert summary.num_chunks_reused == 2 and files(out) == files(reference)
+    summary = prep("av2", raw, out, shard_size=2, progress=False)  # other chunking: nothing matches
+    assert summary.num_chunks_reused == 0 and len(SceneCache(out)) == 3
+
+
+def test_two_workers_equal_one(tmp_path, raw, reference):
+    summary = prep("av2", raw, tmp_path / "w2", workers=2, shard_size=1, progress=False)
+    assert summary.num_scenes == 3
+    assert files(tmp_path / "w2") == files(reference)
+
+
+def test_shard_parts_merge_into_the_full_cache(tmp_path, raw, reference):
+    parts = [tmp_path / "p0", tmp_path / "p1"]
+    s0 = prep("av2", raw, parts[0], shard=(0, 2), shard_size=1, progress=False)
+    s1 = prep("av2", raw, parts[1], shard=(1, 2), shard_size=1, progress=False)
+    assert (s0.num_inputs, s1.num_inputs) == (2, 1)
+    assert len(SceneCache(parts[0])) == 2
+    with pytest.raises(CacheError, match="missing|in no part"):
+        merge_caches(parts[:1], tmp_path / "bad")
+    summary = merge_caches(parts, tmp_path / "merged")
+    assert summary.num_scenes == 3
+    assert files(tmp_path / "merged") == files(reference)
+    assert main(["prep", "--merge", *map(str, parts), "--out", str(parts[0])]) == 0  # merge into a part
+    assert files(parts[0]) == files(reference)
+
+
+def test_bad_inputs_are_reported_skipped_and_strict_fails(tmp_path, raw, av2_dirs, capsys):
+    good = av2_dirs[1]
+    truncated = raw / "bad" / "truncated"
+    truncated.mkdir(parents=True)
+    for f in good.iterdir():
+        data = f.read_bytes()
+        (truncated / f.name).write_bytes(data[: len(data) // 3] if f.suffix == ".parquet" else data)
+    no_map = raw / "bad" / "no_map"
+    no_map.mkdir()
+    parquet = next(good.glob("scenario_*.parquet"))
+    (no_map / parquet.name).symlink_to(parquet)
+
+    out = tmp_path / "out"
+    summary = prep("av2", raw, out, shard_size=2, progress=False)
+    assert (summary.num_inputs, summary.num_scenes, summary.num_failed) == (5, 3, 2)
+    assert sorted(p for p, _ in summary.failures) == [str(no_map), str(truncated)]
+    assert all(reason for _, reason in summary.failures)
+    cache = SceneCache(out)
+    assert sorted(cache.scenario_ids) == sorted(d.name for d in av2_dirs)
+
+    assert main(["prep", "--source", "av2", "--raw", str(raw), "--out", str(out), "--shard-size", "2",
+                 "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert str(truncated) in captured.err and str(no_map) in captured.err
+    assert "3 scenes, 2 failed, 5 reused" in captured.out  # failures of reused chunks still count
+
+    with pytest.raises(PrepError) as err:
+        prep("av2", raw, out, shard_size=2, progress=False, strict=True)
+    assert err.value.summary.num_failed == 2
+    assert main(["prep", "--source", "av2", "--raw", str(raw), "--out", str(out), "--shard-size", "2",
+                 "--strict", "--no-progress"]) == 1
+    assert len(SceneCache(out)) == 3  # nothing cached is lost
+
+
+def test_eth_ucy_file_becomes_its_windows(tmp_path, shared_data):
+    src = shared_data / "eth_ucy" / "eth" / "test" / "biwi_eth.txt"
+    raw = tmp_path / "raw"
+    (raw / "eth" / "test").mkdir(parents=True)  # the reader names the city after <scene>/<split>/
+    os.symlink(src, raw / "eth" / "test" / src.name)
+    summary = prep("eth_ucy", raw, tmp_path / "out", progress=False)
+    want = read_file(src)
+    cache = SceneCache(tmp_path / "out")
+    assert summary.num_inputs == 1 and summary.num_scenes == len(cache) == len(want) > 1
+    for i in (0, len(want) // 2, len(want) - 1):
+        assert scene_differences(want[i], cache[i]) == []
+
+
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
+    assert main(["prep", "--source", "av2", "--raw", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "no scenario folders" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["prep", "--source", "av2", "--raw", str(tmp_path), "--out", str(tmp_path), "--shard", "2/2"])
