@@ -70,7 +70,7 @@ def _read_table(path: Path) -> pa.Table:
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
             raise SceneError(f"{path}: parquet lacks required column(s) {missing}; an AV2 scenario has {list(REQUIRED_COLUMNS)}")
-        return pf.read(columns=list(REQUIRED_COLUMNS))
+        return pf.read(columns=list(REQUIRED_COLUMNS), use_threads=False, use_pandas_metadata=False)
     except SceneError:
         raise
     except (OSError, pa.ArrowException, ValueError) as e:

@@ -29,6 +29,7 @@ import math
 from itertools import chain
 from operator import itemgetter
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import orjson
@@ -47,6 +48,11 @@ from imr.data.scene import MapFeatures, SceneError
 NUM_CENTERLINE_INTERP_PTS = 10  # av2.geometry.interpolate.NUM_CENTERLINE_INTERP_PTS
 CROSSWALK_CENTERLINE_STEP_M = 2.0  # QCNet: one crosswalk centre-line vector per ~2 m
 
+_LANE_KEYS = (
+    "id", "lane_type", "left_lane_mark_type", "right_lane_mark_type", "is_intersection",
+    "left_lane_boundary", "right_lane_boundary", "predecessors", "successors",
+    "left_neighbor_id", "right_neighbor_id",
+)  # fmt: skip
 _xy = itemgetter("x", "y")
 _xyz = itemgetter("x", "y", "z")
 
@@ -94,23 +100,27 @@ def _lookup(sorted_ids: np.ndarray, order: np.ndarray, query: np.ndarray) -> np.
     return np.where(sorted_ids[pos] == query, order[pos], -1)
 
 
-def _lane_graph(lanes: list[dict], lane_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lane-graph edges → ``edge_index [2, M]``, ``edge_type [M]`` (relation of dst to src)."""
+def _lane_graph(cols: dict[str, tuple], lane_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lane-graph edges → ``edge_index [2, M]``, ``edge_type [M]`` (relation of dst to src).
+
+    ``cols``: the lanes' JSON fields by name (one tuple per field, ``L`` values each).
+    """
+    L = len(lane_ids)
     order = np.argsort(lane_ids, kind="stable")
     sorted_ids = lane_ids[order]
     src, dst, rel = [], [], []
     for key, relation in (("predecessors", PolygonRelation.PREDECESSOR), ("successors", PolygonRelation.SUCCESSOR)):
-        lists = [ls[key] or () for ls in lanes]
-        counts = np.fromiter(map(len, lists), np.int64, len(lists))
+        lists = [x or () for x in cols[key]]
+        counts = np.fromiter(map(len, lists), np.int64, L)
         ids = np.fromiter(chain.from_iterable(lists), np.int64, int(counts.sum()))
-        src.append(np.repeat(np.arange(len(lanes)), counts))
+        src.append(np.repeat(np.arange(L), counts))
         dst.append(_lookup(sorted_ids, order, ids))
         rel.append(np.full(len(ids), int(relation), np.int64))
     for key, relation in (("left_neighbor_id", PolygonRelation.LEFT), ("right_neighbor_id", PolygonRelation.RIGHT)):
-        ids = np.fromiter((-1 if ls[key] is None else ls[key] for ls in lanes), np.int64, len(lanes))
-        src.append(np.arange(len(lanes)))
+        ids = np.array([-1 if x is None else x for x in cols[key]], np.int64).reshape(L)
+        src.append(np.arange(L))
         dst.append(np.where(ids < 0, -1, _lookup(sorted_ids, order, ids)))
-        rel.append(np.full(len(lanes), int(relation), np.int64))
+        rel.append(np.full(L, int(relation), np.int64))
     src_a, dst_a, rel_a = np.concatenate(src), np.concatenate(dst), np.concatenate(rel)
     keep = dst_a >= 0
     return np.stack([src_a[keep], dst_a[keep]]).astype(np.int64), rel_a[keep]
@@ -192,7 +202,7 @@ def _lane_centerlines(lanes: list[dict], path: Path) -> list:
     return out
 
 
-def _name_codes(names: list[str], table: dict[str, int], what: str, path: Path) -> np.ndarray:
+def _name_codes(names: Sequence[str], table: dict[str, int], what: str, path: Path) -> np.ndarray:
     """Vocabulary codes of ``names``; unknown names raise a SceneError."""
     try:
         return np.fromiter(map(table.__getitem__, names), np.int64, len(names))
@@ -206,16 +216,17 @@ def map_from_dict(data: dict, path: Path) -> MapFeatures:
         lanes = list(data["lane_segments"].values())
         crossings = list(data.get("pedestrian_crossings", {}).values())
         areas = list(data.get("drivable_areas", {}).values())
+        cols = dict(zip(_LANE_KEYS, zip(*map(itemgetter(*_LANE_KEYS), lanes)))) if lanes else dict.fromkeys(_LANE_KEYS, ())
         centres = _lane_centerlines(lanes, path)
-        lane_ids = np.fromiter((ls["id"] for ls in lanes), np.int64, len(lanes))
-        lane_type = _name_codes([ls["lane_type"] for ls in lanes], LANE_TYPE_BY_NAME, "lane_type", path)
-        left_type = _name_codes([ls["left_lane_mark_type"] for ls in lanes], MARK_TYPE_BY_NAME, "lane mark type", path)
-        right_type = _name_codes([ls["right_lane_mark_type"] for ls in lanes], MARK_TYPE_BY_NAME, "lane mark type", path)
-        is_inter = np.fromiter((bool(ls["is_intersection"]) for ls in lanes), bool, len(lanes))
-        lane_lines = [pl for ls, cl in zip(lanes, centres) for pl in (ls["left_lane_boundary"], ls["right_lane_boundary"], cl)]
+        lane_ids = np.array(cols["id"], np.int64).reshape(len(lanes))
+        lane_type = _name_codes(cols["lane_type"], LANE_TYPE_BY_NAME, "lane_type", path)
+        left_type = _name_codes(cols["left_lane_mark_type"], MARK_TYPE_BY_NAME, "lane mark type", path)
+        right_type = _name_codes(cols["right_lane_mark_type"], MARK_TYPE_BY_NAME, "lane mark type", path)
+        is_inter = np.array(cols["is_intersection"], bool).reshape(len(lanes))
+        lane_lines = list(chain.from_iterable(zip(cols["left_lane_boundary"], cols["right_lane_boundary"], centres)))
         lane_xy = _coords(lane_lines)  # [N_lane, 2]
         cw_lines, cw_pos, cw_ori = _crosswalk_polylines(crossings)
-        edge_index, edge_type = _lane_graph(lanes, lane_ids)
+        edge_index, edge_type = _lane_graph(cols, lane_ids)
         da = [_coords([a["area_boundary"]]) for a in areas]
         cw_ids = np.fromiter((cw["id"] for cw in crossings), np.int64, len(crossings))
     except (KeyError, TypeError, AttributeError, ValueError) as e:
