@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -139,3 +143,42 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
     assert "no scenario folders" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["prep", "--source", "av2", "--raw", str(tmp_path), "--out", str(tmp_path), "--shard", "2/2"])
+
+
+HOLD_READER = '''
+import os, time
+from pathlib import Path
+from imr.data.av2 import read_scenario
+
+def read(path):
+    """The real reader, but the last input waits while HOLD exists (so the run can be killed there)."""
+    if path.name.startswith("0a1e6f0a"):
+        while Path(os.environ["HOLD"]).exists():
+            time.sleep(0.05)
+    return read_scenario(path)
+'''
+
+
+def test_sigkilled_parallel_run_resumes(tmp_path, raw, reference):
+    """A real kill (SIGKILL of the whole process group, workers included) loses nothing finished."""
+    (tmp_path / "hold_reader.py").write_text(HOLD_READER)
+    (tmp_path / "hold").touch()
+    out = tmp_path / "out"
+    code = (f"from imr.data.cache import prep; prep('av2', {str(raw)!r}, {str(out)!r}, workers=2, "
+            "shard_size=1, progress=False, _reader='hold_reader:read')")
+    env = {**os.environ, "HOLD": str(tmp_path / "hold"), "PYTHONPATH": str(tmp_path)}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not ((out / "shard-000000.json").exists() and (out / "shard-000001.json").exists()):
+            assert proc.poll() is None and time.monotonic() < deadline, "prep ended or stalled before the kill"
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not (out / "index.json").exists() and not (out / "shard-000002.json").exists()
+    before = [shard_path(out, c).stat().st_mtime_ns for c in (0, 1)]
+    summary = prep("av2", raw, out, shard_size=1, progress=False)
+    assert summary.num_chunks_reused == 2
+    assert [shard_path(out, c).stat().st_mtime_ns for c in (0, 1)] == before
+    assert files(out) == files(reference)

@@ -54,6 +54,9 @@ def run(args: argparse.Namespace) -> int:
     except CacheError as e:
         print(f"imr prep: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # disk full, permissions: finished shards stay valid
+        print(f"imr prep: {e}; finished shards are kept, rerun the same command to resume", file=sys.stderr)
+        return 2
     for path, reason in summary.failures[:MAX_LISTED_FAILURES]:
         print(f"imr prep: skipped {path}: {reason}", file=sys.stderr)
     if summary.num_failed > MAX_LISTED_FAILURES:

@@ -20,12 +20,13 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import orjson
 from safetensors import safe_open
 from safetensors.numpy import save as save_safetensors
+from safetensors.numpy import save_file as save_safetensors_file
 
 from imr.data.scene import Agents, MapFeatures, Scene
 
@@ -50,18 +51,23 @@ def status_path(out: Path, chunk: int) -> Path:
     return out / f"shard-{chunk:06d}.json"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``."""
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Run ``write(tmp)`` on a temp file beside ``path``, fsync it, then ``os.replace`` it onto ``path``."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    atomic_write(path, lambda tmp: tmp.write_bytes(data))
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -173,10 +179,10 @@ class ShardWriter:
         self._records.extend(records)
         self._ids.extend(s.scenario_id for s in scenes)
 
-    def to_bytes(self) -> bytes:
-        """The shard file. Its one metadata entry ``"imr"`` is the scene records back to back,
-        a newline, then a JSON header with the format, scenario ids and record offsets (one
-        entry, because safetensors writes several in a random order and shards must be
+    def _contents(self) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+        """Tensors and metadata. The one metadata entry ``"imr"`` is the scene records back to
+        back, a newline, then a JSON header with the format, scenario ids and record offsets
+        (one entry, because safetensors writes several in a random order and shards must be
         byte-reproducible)."""
         texts = [r.decode() for r in self._records]
         offsets = [0]
@@ -189,8 +195,17 @@ class ShardWriter:
             "scenario_ids": self._ids,
             "record_offsets": offsets,
         }
-        meta = "".join(texts) + "\n" + orjson.dumps(header).decode()
-        return save_safetensors(self._packer.tensors(), metadata={"imr": meta})
+        return self._packer.tensors(), {"imr": "".join(texts) + "\n" + orjson.dumps(header).decode()}
+
+    def to_bytes(self) -> bytes:
+        tensors, metadata = self._contents()
+        return save_safetensors(tensors, metadata=metadata)
+
+    def write(self, path: Path) -> int:
+        """Write the shard atomically to ``path`` (no extra copy in memory); return its size in bytes."""
+        tensors, metadata = self._contents()
+        atomic_write(path, lambda tmp: save_safetensors_file(tensors, str(tmp), metadata=metadata))
+        return path.stat().st_size
 
 
 # --- decode ------------------------------------------------------------------------------
@@ -204,8 +219,9 @@ class ShardReader:
         try:
             self._file = safe_open(str(path), framework="numpy")
             self._meta: str = (self._file.metadata() or {}).get("imr", "")
-            self._header = orjson.loads(self._meta[self._meta.rindex("\n") + 1 :])
-        except Exception as e:  # the Rust reader raises its own error types; ValueError if no header
+            cut = self._meta.rfind("\n")
+            self._header = orjson.loads(self._meta[cut + 1 :]) if cut >= 0 else None
+        except Exception as e:  # the Rust reader raises its own error types
             raise CacheError(f"{path}: unreadable shard ({e}); delete it and rerun `imr prep`") from e
         if not isinstance(self._header, dict) or (self._header.get("format"), self._header.get("version")) != (
             FORMAT_NAME,

@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -30,7 +31,6 @@ from imr.data.cache_format import (
     CacheError,
     ShardReader,
     ShardWriter,
-    atomic_write_bytes,
     read_json,
     shard_path,
     status_path,
@@ -86,13 +86,12 @@ def list_inputs(source: str, raw: Path) -> list[str]:
     if not raw.is_dir():
         raise PrepError(f"--raw {raw}: not a folder")
     found = set()
-    seen = set()  # real folders visited: symlinked folders are followed, cycles are not
-    for folder, subdirs, files in os.walk(raw, followlinks=True):
-        real = os.path.realpath(folder)
-        if real in seen:
-            subdirs.clear()
-            continue
-        seen.add(real)
+    for folder, subdirs, files in os.walk(raw, followlinks=True):  # symlinked folders count
+        if os.path.islink(folder):  # but a link to one of its own ancestors is a cycle: skip it
+            real, up = os.path.realpath(folder), os.path.realpath(os.path.dirname(folder))
+            if up == real or up.startswith(real + os.sep):
+                subdirs.clear()
+                continue
         rel = Path(folder).relative_to(raw)
         if source == "eth_ucy":
             found.update((rel / f).as_posix() for f in files if f.endswith(".txt"))
@@ -149,9 +148,8 @@ def build_chunk(job: dict) -> dict:
         "shard_bytes": 0,
     }
     if ids:
-        data = writer.to_bytes()
-        atomic_write_bytes(shard_path(out, chunk), data)
-        status["shard"], status["shard_bytes"] = shard_path(out, chunk).name, len(data)
+        size = writer.write(shard_path(out, chunk))
+        status["shard"], status["shard_bytes"] = shard_path(out, chunk).name, size
     write_json(status_path(out, chunk), status)  # the commit marker, after the shard
     return status
 
@@ -250,7 +248,12 @@ def _run_jobs(jobs: list[dict], workers: int) -> Iterator[dict]:
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                yield fut.result()
+                try:
+                    status = fut.result()
+                except BrokenProcessPool as e:
+                    raise PrepError(f"a worker process died ({e}); finished shards are kept, "
+                                    "rerun the same command to resume") from e
+                yield status
     finally:  # on error or interrupt: drop queued chunks, let running ones finish their atomic writes
         pool.shutdown(wait=True, cancel_futures=True)
 
