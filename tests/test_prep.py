@@ -125,17 +125,33 @@ def test_bad_inputs_are_reported_skipped_and_strict_fails(tmp_path, raw, av2_dir
     assert len(SceneCache(out)) == 3  # nothing cached is lost
 
 
-def test_eth_ucy_file_becomes_its_windows(tmp_path, shared_data):
+def test_eth_ucy_file_becomes_its_windows(tmp_path, shared_data, capsys):
     src = shared_data / "eth_ucy" / "eth" / "test" / "biwi_eth.txt"
     raw = tmp_path / "raw"
     (raw / "eth" / "test").mkdir(parents=True)  # the reader names the city after <scene>/<split>/
     os.symlink(src, raw / "eth" / "test" / src.name)
-    summary = prep("eth_ucy", raw, tmp_path / "out", progress=False)
+    assert main(["prep", "--source", "eth_ucy", "--raw", str(raw), "--out", str(tmp_path / "out")]) == 0
+    captured = capsys.readouterr()
+    assert "prep eth_ucy" in captured.err  # the progress bar, on stderr
     want = read_file(src)
     cache = SceneCache(tmp_path / "out")
-    assert summary.num_inputs == 1 and summary.num_scenes == len(cache) == len(want) > 1
+    assert len(cache) == len(want) > 1
+    assert f"1 inputs -> {len(want)} scenes, 0 failed" in captured.out
     for i in (0, len(want) // 2, len(want) - 1):
         assert scene_differences(want[i], cache[i]) == []
+
+
+def test_synthetic_world_round_trips(tmp_path):
+    """`--source synth` reads the AV2-layout folders of the synthetic world (route sidecars ignored)."""
+    from imr.data.av2 import read_scenario
+    from imr.data.synth import generate_dataset
+
+    ids = generate_dataset(tmp_path / "raw", 1, seed=3, progress=False)
+    summary = prep("synth", tmp_path / "raw", tmp_path / "out", workers=1, progress=False)
+    cache = SceneCache(tmp_path / "out")
+    assert summary.num_scenes == 1 and cache.scenario_ids == ids
+    for i, sid in enumerate(cache.scenario_ids):
+        assert scene_differences(read_scenario(tmp_path / "raw" / sid), cache[i]) == []
 
 
 def test_cli_rejects_bad_arguments(tmp_path, capsys):
