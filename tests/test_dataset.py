@@ -242,3 +242,69 @@ def test_eth_ucy_scenes_collate(shared_data: Path):
     for b, s in enumerate(scenes):
         n = s.agents.num_agents
         assert (back[b, :n] - torch.from_numpy(s.agents.position[:, 8:])).abs().max() < 1e-5
+
+
+# --- real AV2 scenarios (the project reader) -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def av2_scenes(av2_dirs: list[Path]) -> list[Scene]:
+    from imr.data.av2 import read_scenario
+
+    if not av2_dirs:
+        pytest.skip("no AV2 scenarios in the shared data")
+    return [read_scenario(d) for d in av2_dirs]
+
+
+def test_av2_shapes_and_masks(av2_scenes: list[Scene]):
+    batch = collate(av2_scenes)  # mixes train (110 steps) and test (50 steps) scenarios
+    b = len(av2_scenes)
+    a = max(s.agents.num_agents for s in av2_scenes)
+    p = max(s.map.num_polygons for s in av2_scenes)
+    assert batch.agent_position.shape == (b, a, 50, 2) and batch.target.shape == (b, a, 60, 2)
+    assert batch.polygon_relation.shape == (b, p, p) and batch.point_valid.shape[:2] == (b, p)
+    for i, s in enumerate(av2_scenes):
+        ag, n = s.agents, s.agents.num_agents
+        now = ag.valid[:, 49]
+        scored = np.isin(ag.category, [CAT.SCORED_TRACK, CAT.FOCAL_TRACK])
+        if s.num_future:
+            expect = now & ag.valid[:, 50:].any(1)
+            future_only = ~ag.valid[:, :50].any(1) & ag.valid[:, 50:].any(1)
+            assert not batch.predict_mask[i, :n][torch.from_numpy(future_only)].any()
+            assert not batch.target_valid[i, :n][torch.from_numpy(future_only)].any()
+            np.testing.assert_array_equal(batch.target_valid[i, :n, : s.num_future].numpy(), ag.valid[:, 50:] & now[:, None])
+        else:
+            expect = now & scored
+            assert not batch.target_valid[i].any()
+        np.testing.assert_array_equal(batch.predict_mask[i, :n].numpy(), expect)
+        np.testing.assert_array_equal(batch.score_mask[i, :n].numpy(), expect & scored)
+        assert not batch.predict_mask[i, n:].any() and not batch.agent_mask[i, n:].any()
+        assert batch.score_mask[i, s.focal_index]  # the focal track is always scored
+        np.testing.assert_array_equal(batch.agent_valid[i, :n].numpy(), ag.valid[:, :50])
+        assert batch.point_valid[i].sum() == s.map.point_polygon.size
+        assert batch.polygon_relation[i].count_nonzero() == np.unique(s.map.edge_index, axis=1).shape[1]
+        torch.testing.assert_close(batch.origin[i], torch.from_numpy(ag.position[s.focal_index, 49]))
+
+
+def test_av2_has_future_only_fragment(av2_scenes: list[Scene]):
+    """The data README promises such a track; the mask test above is only meaningful with it."""
+    assert any((~s.agents.valid[:, :50].any(1) & s.agents.valid[:, 50:].any(1)).any() for s in av2_scenes)
+
+
+def test_av2_round_trip_exact(av2_scenes: list[Scene]):
+    batch = collate(av2_scenes)
+    back = to_global(batch.target.unsqueeze(2), batch)[:, :, 0]  # [B, A, T_f, 2] float64
+    checked = 0
+    for i, s in enumerate(av2_scenes):
+        n, tf = s.agents.num_agents, s.num_future
+        tv = batch.target_valid[i, :n, :tf]
+        err = (back[i, :n, :tf] - torch.from_numpy(s.agents.position[:, 50:])).norm(dim=-1)[tv]
+        checked += int(tv.sum())
+        assert err.numel() == 0 or err.max() < 1e-5
+    assert checked > 1000
+
+
+def test_av2_padding_changes_nothing(av2_scenes: list[Scene]):
+    big = collate(av2_scenes + [make_scene(np.random.default_rng(8), 70, num_polygons=200)])
+    for i, s in enumerate(av2_scenes):
+        assert_region_equal(collate([s]), big, i)
