@@ -146,7 +146,7 @@ def test_synthetic_world_round_trips(tmp_path):
     from imr.data.av2 import read_scenario
     from imr.data.synth import generate_dataset
 
-    ids = generate_dataset(tmp_path / "raw", 1, seed=3, progress=False)
+    ids = generate_dataset(tmp_path / "raw", 1, seed=0, progress=False)
     summary = prep("synth", tmp_path / "raw", tmp_path / "out", workers=1, progress=False)
     cache = SceneCache(tmp_path / "out")
     assert summary.num_scenes == 1 and cache.scenario_ids == ids
