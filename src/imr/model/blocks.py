@@ -1,0 +1,135 @@
+"""Decoder building blocks: interaction layer / block, trajectory re-encoder, world scorer.
+
+World queries are ``h [B, A, K, D]``. Every key/value that does not depend on the world
+index (history tokens, polygons, all relation embeddings) is projected once per layer
+module by `InteractionLayer.prepare` and broadcast over K (a size-1 axis).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from imr.model.config import ModelConfig
+from imr.model.context import DecoderContext
+from imr.model.layers import MLP, RelationAttention, gather_senders, self_attention
+
+
+def attention(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
+    """A `RelationAttention` with the config's sizes."""
+    return RelationAttention(cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
+                             has_relation=has_relation, ffn_ratio=cfg.ffn_ratio)
+
+
+Prepared = dict[str, torch.Tensor]
+
+
+class InteractionLayer(nn.Module):
+    """History -> query, map -> query, other agents of the same world -> query."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.t2m = attention(cfg)
+        self.pl2m = attention(cfg) if cfg.use_map else None
+        self.a2m = attention(cfg)
+
+    def prepare(self, ctx: DecoderContext) -> Prepared:
+        """K-independent keys/values ``[B, A, 1, E, H*d]`` for this layer's weights."""
+        out: Prepared = {}
+        k, v = self.t2m.kv_senders(ctx.x_t)  # [B, A, T_s, H*d]
+        k_r, v_r = self.t2m.kv_relation(ctx.r_t)
+        out["t_k"], out["t_v"] = (k + k_r).unsqueeze(2), (v + v_r).unsqueeze(2)
+        if self.pl2m is not None and ctx.x_pl is not None:
+            k, v = self.pl2m.kv_senders(ctx.x_pl)  # [B, P, H*d]
+            k_r, v_r = self.pl2m.kv_relation(ctx.r_pl)  # [B, A, E, H*d]
+            out["pl_k"] = (gather_senders(k, ctx.pl_idx) + k_r).unsqueeze(2)
+            out["pl_v"] = (gather_senders(v, ctx.pl_idx) + v_r).unsqueeze(2)
+        k_r, v_r = self.a2m.kv_relation(ctx.r_a)  # [B, A, E, H*d]
+        out["a_kr"], out["a_vr"] = k_r.unsqueeze(2), v_r.unsqueeze(2)
+        return out
+
+    def forward(self, h: torch.Tensor, ctx: DecoderContext, pre: Prepared) -> torch.Tensor:
+        """``h [B, A, K, D] -> [B, A, K, D]``."""
+        b, a, kk, _ = h.shape
+        h = self.t2m(h, pre["t_k"], pre["t_v"], ctx.t_valid.unsqueeze(2))
+        if "pl_k" in pre:
+            h = self.pl2m(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid.unsqueeze(2))
+        k, v = self.a2m.kv_senders(h)  # [B, A, K, H*d]
+        e = ctx.a_idx.shape[-1]
+        k = gather_senders(k.flatten(2), ctx.a_idx).view(b, a, e, kk, -1).transpose(2, 3)
+        v = gather_senders(v.flatten(2), ctx.a_idx).view(b, a, e, kk, -1).transpose(2, 3)
+        return self.a2m(h, k + pre["a_kr"], v + pre["a_vr"], ctx.a_valid.unsqueeze(2))
+
+
+class InteractionBlock(nn.Module):
+    """L interaction layers, then one attention across the K worlds of each agent."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(InteractionLayer(cfg) for _ in range(cfg.num_layers_per_block))
+        self.m2m = attention(cfg, has_relation=False)
+
+    def prepare(self, ctx: DecoderContext) -> list[Prepared]:
+        return [layer.prepare(ctx) for layer in self.layers]
+
+    def forward(self, h: torch.Tensor, ctx: DecoderContext, pre: list[Prepared]) -> torch.Tensor:
+        """``h [B, A, K, D] -> [B, A, K, D]``."""
+        for layer, p in zip(self.layers, pre):
+            h = layer(h, ctx, p)
+        return self_attention(self.m2m, h)
+
+
+class SegmentHead(nn.Module):
+    """Positions and Laplace scales of one segment: ``[B, A, K, D] -> 2 x [B, A, K, T, 2]``."""
+
+    def __init__(self, cfg: ModelConfig, steps: int) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.steps, self.min_scale = steps, cfg.min_scale
+        self.loc = MLP(d, d, steps * 2)
+        self.scale = MLP(d, d, steps * 2)
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.loc(h).unflatten(-1, (self.steps, 2))
+        scale = nn.functional.elu(self.scale(h).unflatten(-1, (self.steps, 2))) + 1.0
+        return loc, scale + self.min_scale
+
+
+class TrajectoryEncoder(nn.Module):
+    """Re-embeds a whole trajectory: per-step MLP + step embedding, temporal self-attention
+    over T_f, then an LSTM over T_f whose final state is the output.
+    ``y [B, A, K, T_f, 2] -> [B, A, K, D]``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.step_mlp = MLP(2, d, d)
+        self.step_emb = nn.Parameter(torch.empty(cfg.num_future, d).normal_(0.0, 0.02))
+        self.attn = attention(cfg, has_relation=False)
+        self.lstm = nn.LSTM(d, d, batch_first=True)
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        lead, (t, _) = y.shape[:-2], y.shape[-2:]
+        x = self.step_mlp(y.reshape(-1, t, 2)) + self.step_emb  # [N, T_f, D]
+        x = self_attention(self.attn, x)
+        _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
+        return h_n[0].view(*lead, -1)
+
+
+class WorldScorer(nn.Module):
+    """One virtual token per world attends over that world's agents: ``[B, A, K, D] -> [B, K]``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.token = nn.Parameter(torch.empty(d).normal_(0.0, 0.02))
+        self.attn = attention(cfg, has_relation=False)
+        self.out = MLP(d, d, 1)
+
+    def forward(self, h: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``h [B, A, K, D]``, ``mask [B, A]`` (agents the score reads) -> ``[B, K]``."""
+        b, _, kk, d = h.shape
+        k, v = self.attn.kv_senders(h.transpose(1, 2))  # [B, K, A, H*d]
+        x = self.token.expand(b, kk, d)  # [B, K, D]
+        x = self.attn(x, k, v, mask.unsqueeze(1))
+        return self.out(x).squeeze(-1)

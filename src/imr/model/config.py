@@ -1,0 +1,125 @@
+"""`ModelConfig`: every size and switch of the IMR model, in one frozen dataclass.
+
+Decision: the defaults ARE the paper / QCNet-AV2 values (D = 128, 8 heads x 16, 64 Fourier
+bands, dropout 0.1, K = 6 worlds, N = 6 iterations, S = 3 segments, L = 3 layers, encoder
+radii 50 / 150 m, temporal span 10, decoder history span 30). They live here once;
+``configs/av2.yaml`` mirrors them and small configs (demo, tests) override fields.
+
+The neighbour-set sizes ``*_neighbors`` (``E`` per relation) keep the E nearest senders inside
+the radius; they were chosen from in-radius counts on the real AV2 samples (see
+`imr.model.neighbors.count_in_radius` and ``imr bench neighbors``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, AV2_NUM_HISTORY
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and switches of `imr.model.IMR`."""
+
+    # --- widths -----------------------------------------------------------------------------
+    hidden_dim: int = 128
+    """D: width of every token."""
+    num_heads: int = 8
+    """Attention heads."""
+    head_dim: int = 16
+    """Width of one head (num_heads * head_dim need not equal hidden_dim)."""
+    num_freq_bands: int = 64
+    """Learned Fourier frequencies per continuous relative feature."""
+    dropout: float = 0.1
+    """Dropout on attention weights, attention outputs and FFN hidden units."""
+    ffn_ratio: int = 4
+    """FFN hidden width = ffn_ratio * hidden_dim."""
+
+    # --- horizon and outputs ----------------------------------------------------------------
+    num_history: int = AV2_NUM_HISTORY
+    """T_h: observed steps the model expects (AV2 50, ETH/UCY 8)."""
+    num_future: int = AV2_NUM_FUTURE
+    """T_f: predicted steps (AV2 60, ETH/UCY 12); must be divisible by num_segments."""
+    num_modes: int = AV2_MAX_WORLDS
+    """K: worlds (joint futures) per scene."""
+
+    # --- encoder ----------------------------------------------------------------------------
+    use_map: bool = True
+    """Build the map encoder and the map attentions (False for ETH/UCY, which has no map)."""
+    num_map_layers: int = 1
+    """Polygon -> polygon layers after the points -> polygon layer."""
+    num_agent_layers: int = 2
+    """Agent encoder layers, each [temporal, map -> agent, social]."""
+    pl2pl_radius: float = 150.0
+    """Metres; polygons a polygon attends to."""
+    pl2a_radius: float = 50.0
+    """Metres; polygons an agent-timestep token attends to."""
+    a2a_radius: float = 50.0
+    """Metres; other agents at the same step an agent-timestep token attends to."""
+    time_span: int = 10
+    """Previous steps of its own track an agent-timestep token attends to."""
+    pl2pl_neighbors: int = 128
+    """E for polygon -> polygon."""
+    pl2a_neighbors: int = 48
+    """E for polygon -> agent-timestep."""
+    a2a_neighbors: int = 32
+    """E for agent -> agent at the same step."""
+
+    # --- decoder ----------------------------------------------------------------------------
+    decoder: Literal["iterative", "propose_refine"] = "iterative"
+    """IMR's iterative segmented decoder, or the QCNet-style propose-and-refine baseline."""
+    num_iterations: int = 6
+    """N: decoder iterations (each outputs a whole trajectory)."""
+    num_segments: int = 3
+    """S: segments per iteration (T_f / S steps each)."""
+    num_layers_per_block: int = 3
+    """L: interaction layers per block (then one attention across worlds)."""
+    share_iterations: bool = False
+    """One set of interaction-block weights for every iteration."""
+    inference_iterations: int | None = None
+    """Early exit: iterations run in eval mode (None = all)."""
+    decoder_history_span: int = 30
+    """Last history tokens of its own track a world query attends to."""
+    pl2m_radius: float = 150.0
+    """Metres; polygons a world query attends to (around the agent at T_h - 1)."""
+    a2m_radius: float = 150.0
+    """Metres; other agents of the same world a query attends to."""
+    pl2m_neighbors: int = 128
+    """E for polygon -> world query."""
+    a2m_neighbors: int = 48
+    """E for agent -> agent within a world."""
+    min_scale: float = 0.1
+    """Floor added to the Laplace scale: b = elu(.) + 1 + min_scale."""
+
+    # --- compute and memory ------------------------------------------------------------
+    compact_relations: bool = True
+    """Embed only the valid (receiver, sender) pairs of each neighbour set (saves most of the
+    relation-embedding compute and memory on padded sets); False keeps every tensor at a
+    static shape (torch.compile with fullgraph, CUDA graphs, ONNX export)."""
+    # --- memory -----------------------------------------------------------------------------
+    activation_checkpointing: bool = False
+    """Recompute encoder layers and decoder blocks in backward (torch.utils.checkpoint)."""
+
+    def __post_init__(self) -> None:
+        if self.num_future % self.num_segments:
+            raise ValueError(
+                f"ModelConfig: num_future={self.num_future} is not divisible by "
+                f"num_segments={self.num_segments}; pick segments that split the horizon"
+            )
+        if self.inference_iterations is not None and not (
+            1 <= self.inference_iterations <= self.num_iterations
+        ):
+            raise ValueError(
+                f"ModelConfig: inference_iterations={self.inference_iterations} must be in "
+                f"[1, num_iterations={self.num_iterations}] or null"
+            )
+        for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",
+                     "num_segments", "num_layers_per_block", "num_history", "num_future"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig: {name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def segment_length(self) -> int:
+        """Future steps per segment (T_f / S)."""
+        return self.num_future // self.num_segments

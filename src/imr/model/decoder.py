@@ -1,0 +1,89 @@
+"""IMR's iterative, segmented decoder (DESIGN.md, "Iterative decoder").
+
+```
+F = F_0 = mode_embedding[K] + role_embedding[scored?]          # [B, A, K, D]
+for i in range(N):
+    if i > 0: F = F_prev + traj_encoder(y.detach())
+    h = F
+    for j in range(S):                 # block_i shared by the S segments of iteration i
+        h = block_i(h); mu_j, b_j = head_ij(h)   # absolute agent-frame positions, scales
+    y = cat(mu_j); F_prev = h           # every iteration's y is an output
+world_logits = scorer(F_prev); mode_logits = mode_head(F_prev)
+```
+`share_iterations` uses one block for every iteration (heads stay per iteration and
+segment). K-independent keys/values are prepared once per block (once per forward when
+shared) and reused by all its segments.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer
+from imr.model.config import ModelConfig
+from imr.model.context import DecoderContext
+from imr.model.encoder import maybe_checkpoint
+from imr.model.layers import MLP
+
+
+class QueryInit(nn.Module):
+    """``F_0 [B, A, K, D]``: learned world embedding (N(0, 0.02)) + scored/context embedding."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.mode_emb = nn.Parameter(torch.empty(cfg.num_modes, d).normal_(0.0, 0.02))
+        self.role_emb = nn.Embedding(2, d)
+
+    def forward(self, ctx: DecoderContext) -> torch.Tensor:
+        return self.mode_emb + self.role_emb(ctx.is_scored).unsqueeze(2)
+
+
+class IterativeDecoder(nn.Module):
+    """``forward(ctx, iterations) -> (loc, scale, world_logits, mode_logits)``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        n_blocks = 1 if cfg.share_iterations else cfg.num_iterations
+        self.query_init = QueryInit(cfg)
+        self.blocks = nn.ModuleList(InteractionBlock(cfg) for _ in range(n_blocks))
+        self.heads = nn.ModuleList(
+            nn.ModuleList(SegmentHead(cfg, cfg.segment_length) for _ in range(cfg.num_segments))
+            for _ in range(cfg.num_iterations)
+        )
+        self.traj_encoder = TrajectoryEncoder(cfg)
+        self.scorer = WorldScorer(cfg)
+        self.mode_head = MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
+
+    def forward(self, ctx: DecoderContext, iterations: int):
+        cfg = self.cfg
+        f = self.query_init(ctx)  # [B, A, K, D]
+        b, a, _ = ctx.x_t.shape[:3]
+        f = f.expand(b, a, cfg.num_modes, cfg.hidden_dim)
+        locs, scales = [], []
+        prepared = [None] * len(self.blocks)
+        f_prev, y = None, None
+        for i in range(iterations):
+            bi = 0 if cfg.share_iterations else i
+            block = self.blocks[bi]
+            if prepared[bi] is None:
+                prepared[bi] = block.prepare(ctx)
+            if i > 0:
+                f = f_prev + self.traj_encoder(y.detach())
+            h = f
+            mus, bs = [], []
+            for head in self.heads[i]:
+                h = maybe_checkpoint(cfg.activation_checkpointing,
+                                     lambda h_, blk=block, p=prepared[bi]: blk(h_, ctx, p), h)
+                mu, sc = head(h)  # [B, A, K, T_f/S, 2]
+                mus.append(mu)
+                bs.append(sc)
+            y = torch.cat(mus, dim=-2)  # [B, A, K, T_f, 2]
+            locs.append(y)
+            scales.append(torch.cat(bs, dim=-2))
+            f_prev = h
+        world_logits = self.scorer(f_prev, ctx.scorer_mask)  # [B, K]
+        mode_logits = self.mode_head(f_prev).squeeze(-1)  # [B, A, K]
+        return torch.stack(locs), torch.stack(scales), world_logits, mode_logits

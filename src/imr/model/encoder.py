@@ -1,0 +1,199 @@
+"""QCNet-style query-centric scene encoder (AV2 settings).
+
+- `MapEncoder`: point vectors -> polygon (each polygon attends to its own points), then
+  polygon -> polygon within ``pl2pl_radius``; output ``x_pl [B, P, D]``.
+- `AgentEncoder`: one token per agent-timestep, ``num_agent_layers`` layers of
+  [temporal attention to its own previous ``time_span`` steps, map -> agent within
+  ``pl2a_radius``, social attention to other agents at the same step within ``a2a_radius``];
+  output ``x_a [B, A, T_h, D]``.
+Every relation is the Fourier embedding of (distance, azimuth, relative heading[, time gap])
+of the sender seen from the receiver's pose, so the encoder is invariant to moving or
+rotating the scene. Relations are computed once per forward and reused by every layer.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn as nn
+from torch.utils.checkpoint import checkpoint
+
+from imr.constants import (
+    NUM_OBJECT_TYPES, NUM_POINT_SIDES, NUM_POINT_TYPES, NUM_POLYGON_RELATIONS,
+    NUM_POLYGON_TYPES, IntersectionFlag,
+)
+from imr.geometry import angle_between
+from imr.model.config import ModelConfig
+from imr.model.layers import (
+    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, relative_features,
+)
+from imr.model.neighbors import radius_neighbors, temporal_neighbors
+
+
+def _attn(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
+    return RelationAttention(cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
+                             has_relation=has_relation, ffn_ratio=cfg.ffn_ratio)
+
+
+def maybe_checkpoint(enabled: bool, fn: Callable[..., torch.Tensor], *args) -> torch.Tensor:
+    """``fn(*args)``, recomputed in backward when ``enabled`` and gradients are on."""
+    if enabled and torch.is_grad_enabled():
+        return checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)
+
+
+def heading_vector(heading: torch.Tensor) -> torch.Tensor:
+    """``[...] -> [..., 2]`` unit vectors."""
+    return torch.stack([heading.cos(), heading.sin()], dim=-1)
+
+
+class MapEncoder(nn.Module):
+    """Points -> polygon, polygon -> polygon. ``forward(batch) -> x_pl [B, P, D]``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d, f = cfg.hidden_dim, cfg.num_freq_bands
+        self.cfg = cfg
+        self.point_type = nn.Embedding(NUM_POINT_TYPES, d)
+        self.point_side = nn.Embedding(NUM_POINT_SIDES, d)
+        self.polygon_type = nn.Embedding(NUM_POLYGON_TYPES, d)
+        self.polygon_intersection = nn.Embedding(len(IntersectionFlag), d)
+        self.relation_type = nn.Embedding(NUM_POLYGON_RELATIONS, d)
+        self.point_emb = FourierEmbedding(1, d, f)  # magnitude
+        self.polygon_emb = FourierEmbedding(0, d, f)  # categorical only
+        self.r_pt2pl_emb = FourierEmbedding(3, d, f)
+        self.r_pl2pl_emb = FourierEmbedding(3, d, f)
+        self.pt2pl = nn.ModuleList(_attn(cfg) for _ in range(cfg.num_map_layers))
+        self.pl2pl = nn.ModuleList(_attn(cfg) for _ in range(cfg.num_map_layers))
+
+    def forward(self, batch) -> torch.Tensor:
+        cfg = self.cfg
+        pl_pos, pl_ori, pl_valid = (batch.polygon_position, batch.polygon_orientation,
+                                    batch.polygon_valid)
+        pt_valid = batch.point_valid & pl_valid.unsqueeze(-1)  # [B, P, V]
+        # tokens
+        x_pt = self.point_emb(batch.point_magnitude.unsqueeze(-1),
+                              self.point_type(batch.point_type) + self.point_side(batch.point_side))
+        x_pl = self.polygon_emb(None, self.polygon_type(batch.polygon_type)
+                                + self.polygon_intersection(batch.polygon_is_intersection))
+        # points -> polygon: relation of each point vector to its polygon's pose
+        r_pt = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1),
+                                 batch.point_position, batch.point_orientation)  # [B, P, V, 3]
+        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=cfg.compact_relations)
+        # polygon -> polygon within the radius, with the lane-graph relation type
+        idx, nb_valid = radius_neighbors(pl_pos, pl_valid, pl_pos, pl_valid, cfg.pl2pl_radius,
+                                         cfg.pl2pl_neighbors, exclude_self=True)  # [B, P, E]
+        nb_pos = gather_senders(pl_pos, idx)  # [B, P, E, 2]
+        nb_ori = gather_senders(pl_ori.unsqueeze(-1), idx).squeeze(-1)  # [B, P, E]
+        r_pl = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1), nb_pos, nb_ori)
+        rel_type = torch.gather(batch.polygon_relation, 2, idx)  # [B, P, E]
+        r_pl = embed_pairs(self.r_pl2pl_emb, r_pl, nb_valid, self.relation_type(rel_type),
+                           compact=cfg.compact_relations)
+        for pt2pl, pl2pl in zip(self.pt2pl, self.pl2pl):
+            k, v = pt2pl.kv_senders(x_pt)  # [B, P, V, H*d]
+            k_r, v_r = pt2pl.kv_relation(r_pt)
+            x_pl = pt2pl(x_pl, k + k_r, v + v_r, pt_valid)
+            k, v = pl2pl.kv_senders(x_pl)  # [B, P, H*d]
+            k_r, v_r = pl2pl.kv_relation(r_pl)
+            x_pl = pl2pl(x_pl, gather_senders(k, idx) + k_r, gather_senders(v, idx) + v_r,
+                         nb_valid)
+        return x_pl
+
+
+class AgentEncoder(nn.Module):
+    """Agent-timestep tokens. ``forward(batch, x_pl | None) -> x_a [B, A, T_h, D]``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d, f = cfg.hidden_dim, cfg.num_freq_bands
+        self.cfg = cfg
+        self.agent_type = nn.Embedding(NUM_OBJECT_TYPES, d)
+        self.x_emb = FourierEmbedding(4, d, f)
+        self.r_t_emb = FourierEmbedding(4, d, f)
+        self.r_a2a_emb = FourierEmbedding(3, d, f)
+        n = cfg.num_agent_layers
+        self.t_attn = nn.ModuleList(_attn(cfg) for _ in range(n))
+        self.a2a_attn = nn.ModuleList(_attn(cfg) for _ in range(n))
+        if cfg.use_map:
+            self.r_pl2a_emb = FourierEmbedding(3, d, f)
+            self.pl2a_attn = nn.ModuleList(_attn(cfg) for _ in range(n))
+
+    @staticmethod
+    def input_features(pos: torch.Tensor, head: torch.Tensor, vel: torch.Tensor,
+                       valid: torch.Tensor) -> torch.Tensor:
+        """QCNet's per-step features ``[B, A, T, 4]``: |motion|, its angle to the heading,
+        |velocity|, its angle to the heading (motion = displacement from the previous step,
+        zero at the first step or when either step is missing)."""
+        motion = torch.zeros_like(pos)
+        motion[:, :, 1:] = pos[:, :, 1:] - pos[:, :, :-1]
+        both = torch.zeros_like(valid)
+        both[:, :, 1:] = valid[:, :, 1:] & valid[:, :, :-1]
+        motion = motion * both.unsqueeze(-1)
+        hv = heading_vector(head)
+        return torch.stack([
+            motion.norm(dim=-1), angle_between(hv, motion),
+            vel.norm(dim=-1), angle_between(hv, vel),
+        ], dim=-1)
+
+    def forward(self, batch, x_pl: torch.Tensor | None) -> torch.Tensor:
+        cfg = self.cfg
+        pos, head, vel = batch.agent_position, batch.agent_heading, batch.agent_velocity
+        valid = batch.agent_valid & batch.agent_mask.unsqueeze(-1)  # [B, A, T]
+        b, a, t = valid.shape
+        compact = cfg.compact_relations
+        x = self.x_emb(self.input_features(pos, head, vel, valid),
+                       self.agent_type(batch.agent_type).unsqueeze(2))  # [B, A, T, D]
+        # temporal: own previous steps, relation includes the (negative) time gap
+        t_idx, t_valid = temporal_neighbors(valid, cfg.time_span)  # [T, s], [B, A, T, s]
+        gap = (t_idx - torch.arange(t, device=pos.device).unsqueeze(-1)).to(pos.dtype)
+        r_t = relative_features(pos.unsqueeze(3), head.unsqueeze(3), pos[:, :, t_idx],
+                                head[:, :, t_idx])  # [B, A, T, s, 3]
+        r_t = torch.cat([r_t, gap.expand(b, a, t, -1).unsqueeze(-1)], dim=-1)
+        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact)
+        # map -> agent: polygons near each agent-timestep token
+        if cfg.use_map:
+            assert x_pl is not None
+            tok_pos, tok_head = pos.reshape(b, a * t, 2), head.reshape(b, a * t)
+            pl_idx, pl_valid = radius_neighbors(
+                tok_pos, valid.reshape(b, a * t), batch.polygon_position, batch.polygon_valid,
+                cfg.pl2a_radius, cfg.pl2a_neighbors)  # [B, A*T, E]
+            r_pl = relative_features(
+                tok_pos.unsqueeze(-2), tok_head.unsqueeze(-1),
+                gather_senders(batch.polygon_position, pl_idx),
+                gather_senders(batch.polygon_orientation.unsqueeze(-1), pl_idx).squeeze(-1))
+            r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact)
+        # social: other agents at the same step, per step as a batch of B*T scenes
+        s_pos = pos.transpose(1, 2).reshape(b * t, a, 2)
+        s_head = head.transpose(1, 2).reshape(b * t, a)
+        s_valid = valid.transpose(1, 2).reshape(b * t, a)
+        a_idx, a_valid = radius_neighbors(s_pos, s_valid, s_pos, s_valid, cfg.a2a_radius,
+                                          cfg.a2a_neighbors, exclude_self=True)  # [B*T, A, E]
+        r_a = relative_features(s_pos.unsqueeze(-2), s_head.unsqueeze(-1),
+                                gather_senders(s_pos, a_idx),
+                                gather_senders(s_head.unsqueeze(-1), a_idx).squeeze(-1))
+        r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact)
+
+        for i in range(cfg.num_agent_layers):
+            def layer(x, i=i):
+                t_attn = self.t_attn[i]
+                k, v = t_attn.kv_senders(x)  # [B, A, T, H*d]
+                k_r, v_r = t_attn.kv_relation(r_t)  # [B, A, T, s, H*d]
+                x = t_attn(x, k[:, :, t_idx] + k_r, v[:, :, t_idx] + v_r, t_valid)
+                x = x.reshape(b, a * t, -1)
+                if cfg.use_map:
+                    pl2a = self.pl2a_attn[i]
+                    k, v = pl2a.kv_senders(x_pl)  # [B, P, H*d]
+                    k_r, v_r = pl2a.kv_relation(r_pl)
+                    x = pl2a(x, gather_senders(k, pl_idx) + k_r,
+                             gather_senders(v, pl_idx) + v_r, pl_valid)
+                x = x.view(b, a, t, -1).transpose(1, 2).reshape(b * t, a, -1)
+                a2a = self.a2a_attn[i]
+                k, v = a2a.kv_senders(x)  # [B*T, A, H*d]
+                k_r, v_r = a2a.kv_relation(r_a)
+                x = a2a(x, gather_senders(k, a_idx) + k_r, gather_senders(v, a_idx) + v_r,
+                        a_valid)
+                return x.view(b, t, a, -1).transpose(1, 2).contiguous()
+
+            x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)
+        return x

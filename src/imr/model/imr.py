@@ -1,0 +1,128 @@
+"""`IMR`: the whole model as a pure ``nn.Module`` mapping a `Batch` to a `Prediction`.
+
+encoder (QCNet-style, `imr.model.encoder`) -> decoder context (relative embeddings, once per
+forward, `imr.model.context`) -> iterative segmented decoder (`imr.model.decoder`) or the
+QCNet-style propose-and-refine baseline (`imr.model.propose_refine`).
+
+Input hygiene: every masked-out entry (padding agents, steps, polygons, points) is set to
+zero before use, so garbage (even NaN) in padding never reaches a real agent's output. A
+batch without a map (``P = 0`` or ``V = 0``) gets one invalid dummy polygon / point, so a
+map-less scene behaves exactly like a scene whose polygons are all masked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+import torch.nn as nn
+
+from imr.batch import Batch, Prediction
+from imr.model.config import ModelConfig
+from imr.model.context import DecoderRelations
+from imr.model.decoder import IterativeDecoder
+from imr.model.encoder import AgentEncoder, MapEncoder
+from imr.model.layers import init_weights, masked_zero
+from imr.model.propose_refine import ProposeRefineDecoder
+
+
+def _pad_axis(x: torch.Tensor, dim: int, size: int) -> torch.Tensor:
+    if x.shape[dim] >= size:
+        return x
+    shape = list(x.shape)
+    shape[dim] = size - x.shape[dim]
+    return torch.cat([x, x.new_zeros(shape)], dim=dim)
+
+
+def sanitize_batch(batch: Batch) -> Batch:
+    """Zero every masked-out input and give map-less batches one invalid polygon / point."""
+    b = batch
+    if b.polygon_valid.shape[1] == 0 or b.point_valid.shape[2] == 0:
+        p = max(b.polygon_valid.shape[1], 1)
+        v = max(b.point_valid.shape[2], 1)
+        pad = {}
+        for name in ("polygon_position", "polygon_orientation", "polygon_type",
+                     "polygon_is_intersection", "polygon_valid"):
+            pad[name] = _pad_axis(getattr(b, name), 1, p)
+        pad["polygon_relation"] = _pad_axis(_pad_axis(b.polygon_relation, 1, p), 2, p)
+        for name in ("point_position", "point_orientation", "point_magnitude", "point_type",
+                     "point_side", "point_valid"):
+            pad[name] = _pad_axis(_pad_axis(getattr(b, name), 1, p), 2, v)
+        b = replace(b, **pad)
+    a_valid = b.agent_valid & b.agent_mask.unsqueeze(-1)
+    pl_valid = b.polygon_valid
+    pt_valid = b.point_valid & pl_valid.unsqueeze(-1)
+    rel_valid = pl_valid.unsqueeze(-1) & pl_valid.unsqueeze(-2)
+    return replace(
+        b,
+        agent_position=masked_zero(b.agent_position, a_valid),
+        agent_heading=masked_zero(b.agent_heading, a_valid),
+        agent_velocity=masked_zero(b.agent_velocity, a_valid),
+        agent_type=masked_zero(b.agent_type, b.agent_mask),
+        agent_category=masked_zero(b.agent_category, b.agent_mask),
+        polygon_position=masked_zero(b.polygon_position, pl_valid),
+        polygon_orientation=masked_zero(b.polygon_orientation, pl_valid),
+        polygon_type=masked_zero(b.polygon_type, pl_valid),
+        polygon_is_intersection=masked_zero(b.polygon_is_intersection, pl_valid),
+        polygon_relation=masked_zero(b.polygon_relation, rel_valid),
+        point_position=masked_zero(b.point_position, pt_valid),
+        point_orientation=masked_zero(b.point_orientation, pt_valid),
+        point_magnitude=masked_zero(b.point_magnitude, pt_valid),
+        point_type=masked_zero(b.point_type, pt_valid),
+        point_side=masked_zero(b.point_side, pt_valid),
+        agent_mask=b.agent_mask,
+    )
+
+
+class IMR(nn.Module):
+    """``IMR(cfg)(batch, iterations=None) -> Prediction`` (shapes in `imr.batch`).
+
+    ``iterations``: how many decoder iterations to run and return (early exit); default
+    ``cfg.inference_iterations`` in eval mode when set, else all ``cfg.num_iterations``.
+    The propose-and-refine decoder always has two (proposal, refinement).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.map_encoder = MapEncoder(cfg) if cfg.use_map else None
+        self.agent_encoder = AgentEncoder(cfg)
+        self.relations = DecoderRelations(cfg)
+        if cfg.decoder == "iterative":
+            self.decoder = IterativeDecoder(cfg)
+        elif cfg.decoder == "propose_refine":
+            self.decoder = ProposeRefineDecoder(cfg)
+        else:
+            raise ValueError(f"ModelConfig.decoder={cfg.decoder!r}: use 'iterative' or "
+                             "'propose_refine'")
+        self.apply(init_weights)
+
+    @property
+    def max_iterations(self) -> int:
+        return 2 if self.cfg.decoder == "propose_refine" else self.cfg.num_iterations
+
+    def resolve_iterations(self, iterations: int | None) -> int:
+        """The number of decoder iterations a forward call runs."""
+        n = iterations
+        if n is None and not self.training and self.cfg.decoder == "iterative":
+            n = self.cfg.inference_iterations
+        n = self.max_iterations if n is None else n
+        if not 1 <= n <= self.max_iterations:
+            raise ValueError(f"IMR: iterations={n} must be in [1, {self.max_iterations}]")
+        return n
+
+    def forward(self, batch: Batch, iterations: int | None = None) -> Prediction:
+        cfg = self.cfg
+        if batch.num_history != cfg.num_history:
+            raise ValueError(
+                f"IMR: the batch has T_h={batch.num_history} history steps but the model "
+                f"config says num_history={cfg.num_history}; use the config for this dataset"
+            )
+        n = self.resolve_iterations(iterations)
+        batch = sanitize_batch(batch)
+        x_pl = self.map_encoder(batch) if self.map_encoder is not None else None
+        x_a = self.agent_encoder(batch, x_pl)  # [B, A, T_h, D]
+        ctx = self.relations(batch, x_a, x_pl)
+        loc, scale, world_logits, mode_logits = self.decoder(ctx, n)
+        return Prediction(loc=loc, scale=scale, world_logits=world_logits,
+                          mode_logits=mode_logits)

@@ -1,0 +1,66 @@
+"""QCNet-style propose-and-refine decoder: the baseline variant under the same encoder.
+
+Proposal: world queries ``F_0`` run through one interaction block ``S`` times (recurrent
+steps, shared weights); each step emits the next ``T_f / S`` displacements, accumulated into
+positions (``cumsum``; scales accumulate too, as in QCNet). Refinement: the detached
+proposal is re-embedded (`TrajectoryEncoder`) as the new query, goes through a second block,
+and a head emits offsets added to the proposal. Returns I = 2 iterations (proposal,
+refinement); ``iterations = 1`` stops after the proposal.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer
+from imr.model.config import ModelConfig
+from imr.model.context import DecoderContext
+from imr.model.decoder import QueryInit
+from imr.model.encoder import maybe_checkpoint
+from imr.model.layers import MLP
+
+
+class ProposeRefineDecoder(nn.Module):
+    """``forward(ctx, iterations in {1, 2}) -> (loc, scale, world_logits, mode_logits)``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.query_init = QueryInit(cfg)
+        self.propose_block = InteractionBlock(cfg)
+        self.propose_head = SegmentHead(cfg, cfg.segment_length)
+        self.traj_encoder = TrajectoryEncoder(cfg)
+        self.refine_block = InteractionBlock(cfg)
+        self.refine_head = SegmentHead(cfg, cfg.num_future)
+        self.scorer = WorldScorer(cfg)
+        self.mode_head = MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
+
+    def _run(self, block: InteractionBlock, h: torch.Tensor, ctx: DecoderContext,
+             pre) -> torch.Tensor:
+        return maybe_checkpoint(self.cfg.activation_checkpointing,
+                                lambda h_: block(h_, ctx, pre), h)
+
+    def forward(self, ctx: DecoderContext, iterations: int):
+        cfg = self.cfg
+        b, a = ctx.x_t.shape[:2]
+        h = self.query_init(ctx).expand(b, a, cfg.num_modes, cfg.hidden_dim)
+        pre = self.propose_block.prepare(ctx)
+        steps, scales = [], []
+        for _ in range(cfg.num_segments):
+            h = self._run(self.propose_block, h, ctx, pre)
+            d, s = self.propose_head(h)  # [B, A, K, T_f/S, 2]
+            steps.append(d)
+            scales.append(s - cfg.min_scale)
+        loc0 = torch.cumsum(torch.cat(steps, dim=-2), dim=-2)  # [B, A, K, T_f, 2]
+        scale0 = torch.cumsum(torch.cat(scales, dim=-2), dim=-2) + cfg.min_scale
+        locs, out_scales = [loc0], [scale0]
+        if iterations > 1:
+            h = self.traj_encoder(loc0.detach())  # [B, A, K, D]
+            h = self._run(self.refine_block, h, ctx, self.refine_block.prepare(ctx))
+            off, scale1 = self.refine_head(h)
+            locs.append(loc0.detach() + off)
+            out_scales.append(scale1)
+        world_logits = self.scorer(h, ctx.scorer_mask)
+        mode_logits = self.mode_head(h).squeeze(-1)
+        return torch.stack(locs), torch.stack(out_scales), world_logits, mode_logits
