@@ -40,8 +40,9 @@ def random_pset(rng: np.random.Generator, num_scenes=4, K=6, T=60) -> Prediction
     return PredictionSet(scenes, num_worlds=K, num_future=T, iteration=3, source="ckpt/epoch=1.ckpt")
 
 
-def test_round_trip_is_exact(tmp_path):
-    pset = random_pset(np.random.default_rng(0))
+def test_round_trip_is_exact(tmp_path, monkeypatch):
+    monkeypatch.setattr("imr.predictions._SCENES_PER_ROW_GROUP", 3)  # several row groups
+    pset = random_pset(np.random.default_rng(0), num_scenes=7)
     path = write_predictions(pset, tmp_path / "p.parquet")
     back = read_predictions(path)
     assert (back.num_worlds, back.num_future, back.iteration, back.source) == (6, 60, 3, "ckpt/epoch=1.ckpt")
@@ -53,6 +54,9 @@ def test_round_trip_is_exact(tmp_path):
         np.testing.assert_array_equal(a.world_probability, b.world_probability)
         np.testing.assert_array_equal(a.mode_probability, b.mode_probability)
     assert not list(tmp_path.glob("*.tmp"))  # atomic write leaves no temp file
+    assert pq.ParquetFile(path).num_row_groups == 3
+    empty = read_predictions(write_predictions(PredictionSet([], 6, 60), tmp_path / "e.parquet"))
+    assert len(empty) == 0 and empty.num_worlds == 6
 
 
 def test_rows_of_a_scene_need_not_be_contiguous(tmp_path):

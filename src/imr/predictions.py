@@ -30,6 +30,7 @@ if TYPE_CHECKING:  # pragma: no cover
 FORMAT_NAME = "imr-predictions"
 FORMAT_VERSION = 1
 PROBABILITY_TOLERANCE = 1e-6  # |sum - 1| allowed in a valid file
+_SCENES_PER_ROW_GROUP = 1000
 _META_PREFIX = "imr."
 COLUMNS = ("scenario_id", "track_id", "category", "trajectory", "mode_probability", "world_probability")
 
@@ -142,12 +143,8 @@ def _stack(parts: list[np.ndarray], row_shape: tuple, dtype) -> np.ndarray:
     return np.concatenate(rows).astype(dtype) if rows else np.zeros((0, *row_shape), dtype)
 
 
-def write_predictions(pset: PredictionSet, path: str | os.PathLike) -> Path:
-    """Validate ``pset`` and write it to the parquet file ``path`` atomically; returns the path."""
-    path = Path(path)
-    pset.validate(where=str(path))
-    K, T = pset.num_worlds, pset.num_future
-    scenes = pset.scenes
+def _table(scenes: list[ScenePrediction], K: int, T: int) -> pa.Table:
+    """The rows of ``scenes`` as one arrow table (columns of docs/prediction_format.md)."""
     scen = np.concatenate([np.full(s.num_agents, s.scenario_id, dtype=object) for s in scenes] or [np.zeros(0, object)])
     track = _stack([np.asarray(s.track_id).astype(str).astype(object) for s in scenes], (), object)
     category = _stack([s.category for s in scenes], (), np.int64)
@@ -158,7 +155,7 @@ def write_predictions(pset: PredictionSet, path: str | os.PathLike) -> Path:
     def fixed(values: np.ndarray, width: int) -> pa.Array:
         return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), pa.float64()), width)
 
-    table = pa.table(
+    return pa.table(
         {
             "scenario_id": pa.array(scen, pa.string()),
             "track_id": pa.array(track, pa.string()),
@@ -168,13 +165,26 @@ def write_predictions(pset: PredictionSet, path: str | os.PathLike) -> Path:
             "world_probability": fixed(world_p, K),
         }
     )
-    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "num_worlds": K, "num_future": T, "iteration": pset.iteration, "source": pset.source}
-    table = table.replace_schema_metadata({f"{_META_PREFIX}{k}": str(v) for k, v in meta.items()})
+
+
+def write_predictions(pset: PredictionSet, path: str | os.PathLike) -> Path:
+    """Validate ``pset`` and write it to the parquet file ``path`` atomically; returns the path.
+
+    Written in row groups of `_SCENES_PER_ROW_GROUP` scenes, so memory stays bounded.
+    """
+    path = Path(path)
+    pset.validate(where=str(path))
+    K, T = pset.num_worlds, pset.num_future
+    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "num_worlds": K, "num_future": T,
+            "iteration": pset.iteration, "source": pset.source}
+    schema = _table([], K, T).schema.with_metadata({f"{_META_PREFIX}{k}": str(v) for k, v in meta.items()})
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        pq.write_table(table, tmp)
+        with pq.ParquetWriter(tmp, schema) as writer:
+            for i in range(0, max(len(pset.scenes), 1), _SCENES_PER_ROW_GROUP):
+                writer.write_table(_table(pset.scenes[i : i + _SCENES_PER_ROW_GROUP], K, T).replace_schema_metadata(schema.metadata))
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -216,7 +226,7 @@ def read_predictions(path: str | os.PathLike) -> PredictionSet:
                 f"{path}: column {name!r} has type {col.type}, expected fixed_size_list<double>[{width}] "
                 f"for K={K}, T_f={T}; the file is inconsistent, re-run `imr predict`"
             )
-        return col.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), width)
+        return col.flatten().to_numpy(zero_copy_only=False).astype(np.float64, copy=False).reshape(len(col), width)
 
     traj = fixed("trajectory", K * T * 2).reshape(-1, K, T, 2)  # [R, K, T_f, 2]
     mode_p = fixed("mode_probability", K)  # [R, K]
@@ -265,7 +275,7 @@ def from_model_output(batch: "Batch", pred: "Prediction", iteration: int = -1, s
         raise IndexError(f"iteration {iteration} out of range: the prediction has {I} decoder iterations")
     with torch.no_grad():
         loc = pred.loc[it].detach().to("cpu", torch.float64)  # [B, A, K, T_f, 2]
-        glob = to_global(loc, batch.to("cpu")).numpy()  # [B, A, K, T_f, 2] float64
+        glob = to_global(loc, batch).cpu().numpy()  # [B, A, K, T_f, 2] float64
         world_p = torch.softmax(pred.world_logits.detach().to("cpu", torch.float64), -1).numpy()  # [B, K]
         mode_p = torch.softmax(pred.mode_logits.detach().to("cpu", torch.float64), -1).numpy()  # [B, A, K]
         predict = batch.predict_mask.detach().cpu().numpy()  # [B, A]
