@@ -116,10 +116,12 @@ def motion(position: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.nda
 def read_file(path: Path, city: str | None = None) -> list[Scene]:
     """Every kept window of one ETH/UCY file as a `Scene` (``T = 20``, ``num_history = 8``).
 
-    ``city`` defaults to the scene folder name (``<scene>/<split>/<file>.txt``).
+    ``city`` defaults to the scene folder name for the layout ``<scene>/<split>/<file>.txt``,
+    else to the file stem.
     """
     path = Path(path)
-    city = city if city is not None else path.parent.parent.name
+    if city is None:
+        city = path.parent.parent.name if path.parent.name in ETH_UCY_SPLITS else path.stem
     rows = load_table(path)
     if rows.shape[0] == 0:
         return []
