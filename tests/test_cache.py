@@ -99,6 +99,16 @@ def test_opening_reads_only_the_index(av2_cache):
         cache[2]
 
 
+def test_shard_that_does_not_match_the_index_is_refused(av2_cache):
+    path, _ = av2_cache
+    a, b = shard_path(path, 0), shard_path(path, 1)
+    data = a.read_bytes()
+    a.write_bytes(b.read_bytes())
+    b.write_bytes(data)
+    with pytest.raises(CacheError, match="rerun `imr prep`"):
+        SceneCache(path)[0]
+
+
 def test_lookup_by_id_and_index_errors(av2_cache):
     path, dirs = av2_cache
     cache = SceneCache(path)

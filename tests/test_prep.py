@@ -67,7 +67,9 @@ def test_damaged_or_changed_chunks_are_rebuilt(tmp_path, raw, reference):
     summary = prep("av2", raw, out, shard_size=1, progress=False)
     assert summary.num_chunks_reused == 2 and files(out) == files(reference)
     summary = prep("av2", raw, out, shard_size=2, progress=False)  # other chunking: nothing matches
-    assert summary.num_chunks_reused == 0 and len(SceneCache(out)) == 3
+    assert summary.num_chunks_reused == 0
+    prep("av2", raw, tmp_path / "fresh", shard_size=2, progress=False)
+    assert files(out) == files(tmp_path / "fresh")  # chunk 2 of the old chunking is gone
 
 
 def test_two_workers_equal_one(tmp_path, raw, reference):

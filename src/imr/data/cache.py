@@ -92,6 +92,9 @@ class SceneCache:
         reader = self._open.get(k)
         if reader is None:
             reader = ShardReader(self.path / self._shards[k]["file"])
+            if reader.scenario_ids != self._ids_per_shard[k]:
+                raise CacheError(f"{reader.path}: holds other scenes than {self.path / INDEX_NAME} says; "
+                                 "the cache changed while open or is half rebuilt: rerun `imr prep`")
             self._open[k] = reader
             if len(self._open) > _MAX_OPEN_SHARDS:
                 self._open.popitem(last=False)

@@ -236,6 +236,14 @@ class _Lock:
         self._f.close()
 
 
+def _remove_stale_chunks(out: Path, num_chunks: int) -> None:
+    """Delete shard and status files of chunks ``>= num_chunks`` (left by a run on more inputs)."""
+    for path in out.glob("shard-*.*"):
+        stem = path.name.split(".", 1)[0]
+        if path.suffix in (".json", ".safetensors") and stem[6:].isdigit() and int(stem[6:]) >= num_chunks:
+            path.unlink(missing_ok=True)
+
+
 def _run_jobs(jobs: list[dict], workers: int) -> Iterator[dict]:
     """Statuses of ``jobs`` as they finish; in-process for one worker, else a spawn pool."""
     if workers <= 1 or len(jobs) <= 1:
@@ -296,6 +304,9 @@ def prep(
             if st is not None:
                 statuses[c] = st
         reused = sum(len(chunks[c]) for c in statuses)
+        if len(statuses) < len(mine):  # the old index would no longer describe the shards
+            (out / INDEX_NAME).unlink(missing_ok=True)
+        _remove_stale_chunks(out, len(chunks))
         jobs = [
             {"reader": _reader or READERS[source], "source": source, "raw": str(raw), "out": str(out),
              "chunk": c, "inputs": chunks[c]}
@@ -305,10 +316,13 @@ def prep(
 
         bar = tqdm(total=sum(len(chunks[c]) for c in mine), initial=reused, unit="input", desc=f"prep {source}",
                    file=sys.stderr, disable=not progress, dynamic_ncols=True)
+        failed = sum(len(st["failures"]) for st in statuses.values())
         try:
             for n_done, st in enumerate(_run_jobs(jobs, workers), start=1):
                 statuses[st["chunk"]] = st
                 bar.update(len(st["inputs"]))
+                failed += len(st["failures"])
+                bar.set_postfix(failed=failed, refresh=False)
                 if _stop_after is not None and n_done >= _stop_after:
                     raise PrepError(f"stopped after {n_done} chunks (test hook)")
         finally:
