@@ -1,0 +1,58 @@
+"""``imr predict --ckpt C | --baseline NAME --data DIR_OR_CACHE --out PRED.parquet``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from imr.commands._errors import USER_ERRORS, fail
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--ckpt", type=Path, help="model: a .ckpt (imr train) or .safetensors (imr export) file")
+    src.add_argument("--baseline", choices=["constant_velocity", "cv_multi"], help="a model-free baseline instead")
+    parser.add_argument("--data", type=Path, required=True, help="an imr prep cache, a scenario folder, or a folder of them")
+    parser.add_argument("--out", type=Path, required=True, help="predictions file to write (parquet)")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="decoder iterations to run (early exit); default: the model's")
+    parser.add_argument("--all-iterations", action="store_true",
+                        help="also write every iteration i to PRED.iter{i}.parquet (for imr viz --iterations)")
+    parser.add_argument("--batch-size", type=int, default=8, help="scenes per batch (default 8)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda[:i] or auto (default)")
+    parser.add_argument("--num-modes", type=int, default=6, help="hypotheses of --baseline cv_multi (1..6, default 6)")
+    parser.add_argument("--num-future", type=int, default=None,
+                        help="baseline horizon; default: the data's (60 on a split without futures)")
+    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    parser.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from imr.checkpoint import UnsafeCheckpointError
+    from imr.constants import AV2_NUM_FUTURE
+    from imr.predict import num_future_of, open_scenes, predict, resolve_device
+
+    try:
+        scenes = open_scenes(args.data)
+        if args.baseline:
+            from imr.baselines import Baseline
+
+            t_f, dt = num_future_of(scenes, AV2_NUM_FUTURE)
+            model = Baseline(args.baseline, args.num_future or t_f, args.num_modes, dt)
+            source = repr(model)
+        else:
+            from imr.checkpoint import load_model
+
+            model = load_model(args.ckpt, map_location=resolve_device(args.device))
+            source = f"imr:{args.ckpt}"
+        pset = predict(model, scenes, args.out, batch_size=args.batch_size, iterations=args.iterations,
+                       device=args.device, progress=not args.no_progress, all_iterations=args.all_iterations,
+                       num_workers=args.num_workers, limit=args.limit, source=source)
+    except (*USER_ERRORS, UnsafeCheckpointError) as e:
+        return fail("predict", e)
+    extra = " (+ one PRED.iter{i}.parquet per iteration)" if args.all_iterations else ""
+    print(f"imr predict: {len(pset)} scenes, K={pset.num_worlds}, T_f={pset.num_future}, "
+          f"iteration {pset.iteration} -> {args.out}{extra}", file=sys.stderr)
+    return 0
