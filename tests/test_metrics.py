@@ -226,3 +226,17 @@ def test_evaluate_real_av2_scenarios(shared_data):
         pset = PredictionSet([ScenePrediction(test_scene.scenario_id, np.array(["x"], object), np.array([3]),
                                               np.zeros((1, 6, T, 2)), np.full(6, 1 / 6), np.full((1, 6), 1 / 6))], 6, T)
         evaluate(pset, [test_scene])
+
+
+def test_cache_and_folders_give_the_same_scores(shared_data, tmp_path):
+    from imr.data.cache import prep
+
+    raw = shared_data / "av2" / "train"
+    prep("av2", raw, tmp_path / "cache", workers=1, progress=False)
+    scenes = [s for s, _ in load_ground_truth(raw)]
+    pset = _perfect(scenes, shift=1.5)
+    a = evaluate(pset, load_ground_truth(raw))
+    b = evaluate(pset, load_ground_truth(tmp_path / "cache"))
+    assert a == b and a["multi"]["avgMinFDE6"] == pytest.approx(1.5)
+    with pytest.raises(EvaluationError, match="no scenario folders"):
+        load_ground_truth(tmp_path)  # holds only the cache folder, not scenario folders
