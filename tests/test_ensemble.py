@@ -86,3 +86,23 @@ def test_members_must_cover_the_same_scenes():
     a, b = _pset(np.random.default_rng(0)), _pset(np.random.default_rng(1), num_scenes=2)
     with pytest.raises(PredictionFormatError, match="other scenes"):
         ensemble([a, b])
+
+
+def test_fewer_distinct_candidates_than_clusters():
+    rng = np.random.default_rng(4)
+    traj = np.repeat(rng.normal(size=(2, 1, T, 2)), 6, axis=1)  # every world the same: one distinct candidate
+    w = np.array([0.5, 0.5, 0, 0, 0, 0])  # zero-probability worlds too
+    m = np.full((2, 6), 1 / 6)
+    p = PredictionSet([ScenePrediction("s", np.array(["a", "b"], object), np.array([3, 2]), traj, w, m)], 6, T)
+    out = ensemble([p, p], mode="multi").scenes[0]
+    np.testing.assert_allclose(out.world_probability, [1, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(out.trajectory, traj, atol=1e-12)
+    # two distinct candidates, one with zero weight: both kept, the weightless one last
+    traj2 = traj.copy()
+    traj2[:, 3:] += 5.0
+    w2 = np.array([0.4, 0.3, 0.3, 0, 0, 0])
+    p2 = PredictionSet([ScenePrediction("s", np.array(["a", "b"], object), np.array([3, 2]), traj2, w2, m)], 6, T)
+    out = ensemble([p2], mode="multi").scenes[0]
+    np.testing.assert_allclose(out.world_probability, [1, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(out.trajectory[:, 1], traj2[:, 3], atol=1e-12)
+    np.testing.assert_allclose(out.mode_probability.sum(-1), 1.0)

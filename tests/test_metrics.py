@@ -240,3 +240,15 @@ def test_cache_and_folders_give_the_same_scores(shared_data, tmp_path):
     assert a == b and a["multi"]["avgMinFDE6"] == pytest.approx(1.5)
     with pytest.raises(EvaluationError, match="no scenario folders"):
         load_ground_truth(tmp_path)  # holds only the cache folder, not scenario folders
+
+
+def test_mode_coverage_single_benchmark_uses_the_focal_track():
+    rng = np.random.default_rng(6)
+    scene = _scene("s0", rng)
+    fut = scene.agents.position[:, H:]
+    routes = {"s0-0": SimpleNamespace(futures=fut[0][None] + [[[0.0, 9.0]]], probabilities=np.array([1.0]), taken=0),
+              "s0-1": SimpleNamespace(futures=fut[1][None], probabilities=np.array([1.0]), taken=0)}
+    r = evaluate(_perfect([scene]), [(scene, routes)], benchmark="single")
+    assert r["synthetic"]["num_alternatives"] == 1 and r["synthetic"]["mode_coverage"] == 0.0
+    r = evaluate(_perfect([scene]), [(scene, routes)], benchmark="multi")
+    assert r["synthetic"]["num_alternatives"] == 2 and r["synthetic"]["mode_coverage"] == 0.5

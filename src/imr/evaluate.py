@@ -11,7 +11,8 @@ On the synthetic world the scenario folders carry a sidecar with every scored ag
 alternative route futures and their probabilities (`imr.data.synth.read_sidecar`); then
 ``synthetic`` also reports mode coverage: the share of alternatives with probability > 0 whose
 end point some world reaches within 2 m (``mode_coverage``; ``mode_coverage_weighted`` weights
-them by their probabilities). ``collision_rate`` (every multi-agent run): the share of
+them by their probabilities), over the scored agents (the focal one only with
+``benchmark="single"``). ``collision_rate`` (every multi-agent run): the share of
 (scored actor, world) pairs, over all K worlds, in which the actor comes within 1 m of another
 scored actor; ``gt_collision_rate`` is the same on the ground truth, for reference.
 """
@@ -209,6 +210,8 @@ def evaluate(
         if do_single and scene.focal_index >= 0 and gt_valid[scene.focal_index].any():
             f = scene.focal_index
             (i,) = _take(pred, scene.agents.track_id[f : f + 1], "focal", where)
+            if routes and not do_multi:
+                cov += _coverage(pred.trajectory[i : i + 1], routes, scene.agents.track_id[f : f + 1], AV2_MISS_THRESHOLD_M)
             singles.append((pred.trajectory[i], gt[f], gt_valid[f], pred.mode_probability[i]))
 
     missing = sorted(predicted - seen)
