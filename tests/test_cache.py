@@ -63,7 +63,8 @@ def test_scene_differences_sees_every_kind_of_change(av2_dirs):
 def test_shard_round_trips_unusual_scenes(av2_dirs, tmp_path):
     """Empty maps, fixed-width strings, numpy scalars, no agents, odd dtypes all come back as-is."""
     a = read_scenario(av2_dirs[0])
-    b = dataclasses.replace(read_scenario(av2_dirs[1]), map=MapFeatures.empty(), freq_hz=np.float32(2.5))
+    b = dataclasses.replace(read_scenario(av2_dirs[1]), map=MapFeatures.empty(), freq_hz=np.float32(0.1))
+    a.freq_hz = float("nan")
     b.agents.track_id = b.agents.track_id.astype(str)  # '<U..' instead of object
     c = read_scenario(av2_dirs[2])
     c.agents = dataclasses.replace(

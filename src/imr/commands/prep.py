@@ -20,6 +20,8 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from imr.data.cache_prep import DEFAULT_SHARD_SIZE
+
     parser.add_argument("--source", choices=["av2", "synth", "eth_ucy"], help="raw data format")
     parser.add_argument("--raw", type=Path, help="folder of scenario folders (av2, synth) or *.txt files (eth_ucy)")
     parser.add_argument("--out", type=Path, required=True, help="cache folder (created; reused to resume)")
@@ -27,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strict", action="store_true", help="exit non-zero if any input fails")
     parser.add_argument("--shard", type=_shard, default=None, metavar="I/N",
                         help="build only part I of N (chunk-level split, for several machines)")
-    parser.add_argument("--shard-size", type=int, default=256, help="inputs per shard file (default 256)")
+    parser.add_argument("--shard-size", type=int, default=DEFAULT_SHARD_SIZE,
+                        help=f"inputs per shard file (default {DEFAULT_SHARD_SIZE}); keep it when resuming or sharding")
     parser.add_argument("--merge", type=Path, nargs="+", metavar="PART",
                         help="instead of reading raw data, merge these --shard part caches into --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

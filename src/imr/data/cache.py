@@ -38,6 +38,9 @@ def read_index(path: Path) -> dict:
     try:
         index = read_json(file)
     except FileNotFoundError:
+        if any(path.glob("shard-*.json")):
+            raise CacheError(f"{path}: no {INDEX_NAME}: an `imr prep` run into it was interrupted or is running; "
+                             "rerun the same command to finish it (finished shards are reused)") from None
         raise CacheError(f"{path}: no {INDEX_NAME}; not a scene cache (build one with `imr prep`)") from None
     if not isinstance(index, dict) or index.get("format") != FORMAT_NAME:
         raise CacheError(f"{file}: not an {FORMAT_NAME} index")

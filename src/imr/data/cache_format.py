@@ -6,8 +6,9 @@ A cache folder holds, for each chunk ``c`` of the sorted inputs (input ``i`` is 
 - ``shard-{c:06d}.safetensors``: the chunk's scenes. Every numeric array field of every
   scene is flattened and appended to one 1-D tensor per ``(field, dtype)``, named
   ``"agents.position/float64"``; the header metadata holds, per scene, a JSON record
-  (sliced out of one string by offset) with each field's dtype, shape and offset, the strings (track ids) and
-  the scalars, so one scene is decoded from a memory map without touching the others.
+  (sliced out of one string by offset) with each field's dtype, shape and offset, the
+  strings (track ids) and the scalars (with their Python / numpy type), so one scene is
+  decoded from the memory-mapped file without touching the others.
 - ``shard-{c:06d}.json``: the chunk's status, written after its shard (the commit marker):
   inputs, scenario ids, failures, shard size. A chunk without scenes has no shard file.
 - ``index.json``: built from the statuses at the end of a run; what `SceneCache` opens.
@@ -89,8 +90,11 @@ def read_json(path: Path) -> Any:
 def _scalar(value: Any, where: str) -> list:
     """A scalar as ``[type, value]`` so that ints, floats, bools and numpy scalars come back as-is."""
     if isinstance(value, np.generic):
-        return [f"np.{value.dtype.str}", value.item()]
-    if isinstance(value, (bool, int, float, str)) or value is None:
+        item = value.item()
+        return [f"np.{value.dtype.str}", repr(item) if isinstance(item, float) else item]
+    if isinstance(value, float):  # repr is exact and keeps nan / inf, which JSON cannot hold
+        return ["float", repr(value)]
+    if isinstance(value, (bool, int, str)) or value is None:
         return [type(value).__name__, value]
     raise CacheError(f"cannot cache {where} of type {type(value).__name__}")
 
@@ -98,7 +102,8 @@ def _scalar(value: Any, where: str) -> list:
 def _unscalar(spec: list) -> Any:
     kind, value = spec
     if kind.startswith("np."):
-        return np.dtype(kind[3:]).type(value)
+        dtype = np.dtype(kind[3:])
+        return dtype.type(float(value) if dtype.kind == "f" else value)
     return {"bool": bool, "int": int, "float": float, "str": str, "NoneType": lambda v: v}[kind](value)
 
 
@@ -138,6 +143,8 @@ def _encode_scene(scene: Scene, packer: _Packer) -> dict:
     for f in dataclasses.fields(scene):
         value = getattr(scene, f.name)
         if f.name in _PARTS:
+            if not isinstance(value, _PARTS[f.name]):
+                raise CacheError(f"cannot cache scene.{f.name}: {type(value).__name__}, not {_PARTS[f.name].__name__}")
             part: dict[str, Any] = {"class": type(value).__name__}
             for g in dataclasses.fields(value):
                 name, v = f"{f.name}.{g.name}", getattr(value, g.name)
