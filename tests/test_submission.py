@@ -117,3 +117,24 @@ def test_required_tracks_and_scenes(tmp_path):
     one = PredictionSet([s0], 6, T)
     sub = check_with_av2(write_submission(one, "multi", tmp_path / "s0.parquet", scenes=[scene]))
     assert sorted(sub.predictions["scene-0"][1]) == sorted(s0.track_id)
+
+
+def test_real_test_split_scene(shared_data, tmp_path):
+    from imr.data.av2 import read_scenario
+
+    (folder,) = sorted((shared_data / "av2" / "test").iterdir())
+    scene = read_scenario(folder)
+    A = scene.agents.num_agents
+    last = scene.agents.position[:, -1]  # [A, 2] constant-position guess
+    traj = np.repeat(np.repeat(last[:, None, None], T, 2), 6, 1) + np.arange(6)[None, :, None, None]
+    w = np.array([0.3, 0.2, 0.2, 0.1, 0.1, 0.1])
+    pset = PredictionSet([ScenePrediction(scene.scenario_id, scene.agents.track_id.copy(), scene.agents.category.copy(),
+                                          traj, w, np.tile(w, (A, 1)))], 6, T)
+    for benchmark in ("multi", "single"):
+        sub = check_with_av2(write_submission(pset, benchmark, tmp_path / f"{benchmark}.parquet", scenes=[scene]))
+        probs, trajs = sub.predictions[scene.scenario_id]
+        assert sorted(trajs) == sorted(required_tracks([scene], benchmark)[scene.scenario_id])
+        for tid, got in trajs.items():  # world order follows the probabilities (ties untied, stable)
+            (a,) = pset.scenes[0].agent_index([tid])
+            np.testing.assert_allclose(got, traj[a], atol=1e-12)
+    assert 1 <= len(required_tracks([scene], "multi")[scene.scenario_id]) < A
