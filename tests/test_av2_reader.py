@@ -211,3 +211,19 @@ def test_reader_accepts_folder_without_matching_names(av2_dirs, tmp_path):
     assert a.scenario_id == b.scenario_id
     np.testing.assert_array_equal(a.agents.position, b.agents.position)
     np.testing.assert_array_equal(a.map.point_position, b.map.point_position)
+
+
+def test_row_order_does_not_matter(av2_dirs, tmp_path):
+    """Shuffling the parquet rows gives the same Scene (tracks are indexed, not assumed contiguous)."""
+    import pyarrow.parquet as pq
+
+    src = next(d for d in av2_dirs if d.parent.name == "train")
+    dst = tmp_path / src.name
+    shutil.copytree(src, dst)
+    parquet, _ = find_scenario_files(dst)
+    table = pq.read_table(parquet)
+    pq.write_table(table.take(np.random.default_rng(0).permutation(table.num_rows)), parquet)
+    a, b = read_scenario(src), read_scenario(dst)
+    assert (a.focal_index, a.av_index) == (b.focal_index, b.av_index)
+    for name in ("track_id", "type", "category", "position", "heading", "velocity", "valid"):
+        np.testing.assert_array_equal(getattr(a.agents, name), getattr(b.agents, name), err_msg=name)

@@ -113,8 +113,9 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
     agent = rank[code]  # [n] agent index of every row
     track_id = np.array(ids, dtype=object)[order]  # [A] sorted
     A = len(ids)
-    first_row = np.empty(A, np.int64)
-    first_row[agent[::-1]] = np.arange(n - 1, -1, -1)  # repeated indices: the last write (first row) wins
+    # codes number the ids in order of first appearance: code k first shows where the running max reaches k
+    grows = np.flatnonzero(np.diff(np.maximum.accumulate(code), prepend=-1) > 0)  # [A] first row of code k
+    first_row = grows[order]  # [A] first row of each (sorted) agent
     # --- types and categories from each track's first row
     type_code, type_names = _codes(table.column("object_type"))
     try:
