@@ -22,7 +22,7 @@ from imr.data.synth.roads import PATH_SPACING_M, RoadMap, Route, build_intersect
 from imr.data.synth.traffic import Actor, Record, make_path, simulate
 
 CITIES = ("austin", "boston", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
-POS_NOISE_M, HEADING_NOISE_RAD, VEL_NOISE_MPS = 0.03, 0.005, 0.03
+POS_NOISE_M, HEADING_NOISE_RAD, VEL_NOISE_MPS = 0.02, 0.005, 0.03
 MAX_SCORED = 5
 FOCAL_LATEST_BRANCH = 95  # the focal enters the intersection by this step (futures diverge)
 ALTERNATIVES_METHOD = (
