@@ -1,0 +1,195 @@
+"""Checkpoints and weights: atomic writes, safe loads, export to safetensors.
+
+Every weight loader in the project goes through here and uses either safetensors or
+``torch.load(weights_only=True)``; a file whose unpickling would construct arbitrary objects
+(and so could run code) is refused with `UnsafeCheckpointError`.
+
+- Lightning checkpoints (``.ckpt``) are written by `AtomicCheckpointIO`: ``torch.save`` to a
+  temp file in the same folder, fsync, ``os.replace``, so a killed run never leaves a torn
+  ``last.ckpt``. They hold only tensors and plain containers (the run config is stored as a
+  plain dict under ``"imr_config"``), so they load with ``weights_only=True``.
+- Exported weights (``.safetensors``) hold the model ``state_dict`` only, with a JSON sidecar
+  ``<name>.json`` carrying the model config (the same JSON is also in the safetensors header
+  metadata under ``"imr_model_config"``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from imr.config import from_dict, to_dict
+from imr.model.config import ModelConfig
+
+CONFIG_KEY = "imr_config"  # plain-dict RunConfig inside a Lightning checkpoint
+MODEL_PREFIX = "model."  # the LightningModule holds the IMR model as `self.model`
+WEIGHTS_FORMAT = "imr-weights"
+WEIGHTS_VERSION = 1
+
+
+class UnsafeCheckpointError(RuntimeError):
+    """A checkpoint that cannot be loaded with ``weights_only=True``."""
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def _replace_atomically(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to a temp file beside ``path``, fsync, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    try:
+        torch.save(obj, tmp)
+        _replace_atomically(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def safe_torch_load(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
+    """``torch.load(path, weights_only=True)``; refuses anything beyond tensors and containers."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise UnsafeCheckpointError(
+            f"{path}: refused to load: it holds objects other than tensors and plain containers "
+            f"(unpickling them could run code). Only load checkpoints you trust, and re-save "
+            f"them as weights with `imr export`. Detail: {str(e).splitlines()[0]}"
+        ) from None
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning CheckpointIO: atomic local writes, ``weights_only=True`` loads."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+        if storage_options is not None:
+            raise TypeError("AtomicCheckpointIO.save_checkpoint: storage_options is not supported")
+        atomic_torch_save(checkpoint, path)
+
+    def load_checkpoint(
+        self,
+        path: Any,
+        map_location: Callable | str | None = "cpu",
+        weights_only: bool | None = None,
+    ) -> dict[str, Any]:
+        return safe_torch_load(path, map_location=map_location)
+
+
+def model_state_from_checkpoint(ckpt: dict[str, Any], path: Path) -> dict[str, torch.Tensor]:
+    """The IMR ``state_dict`` inside a Lightning checkpoint (the ``model.`` prefix removed)."""
+    if "state_dict" not in ckpt:
+        raise ValueError(f"{path}: not a Lightning checkpoint (no 'state_dict'); keys: {sorted(ckpt)[:10]}")
+    state = {k[len(MODEL_PREFIX):]: v for k, v in ckpt["state_dict"].items() if k.startswith(MODEL_PREFIX)}
+    if not state:
+        raise ValueError(f"{path}: its state_dict has no '{MODEL_PREFIX}*' weights")
+    return state
+
+
+def model_config_from_checkpoint(ckpt: dict[str, Any], path: Path) -> ModelConfig:
+    """The `ModelConfig` stored (as a plain dict) in a Lightning checkpoint."""
+    cfg = ckpt.get(CONFIG_KEY)
+    if not isinstance(cfg, dict) or "model" not in cfg:
+        raise ValueError(f"{path}: no '{CONFIG_KEY}.model' in the checkpoint; was it written by imr train?")
+    return from_dict(ModelConfig, cfg["model"], prefix="model.")
+
+
+def sidecar_path(weights: str | Path) -> Path:
+    """``W.safetensors`` -> ``W.json``."""
+    return Path(weights).with_suffix(".json")
+
+
+def export_weights(ckpt_path: str | Path, out: str | Path) -> Path:
+    """Write a checkpoint's model weights to ``out`` (safetensors) plus its JSON sidecar.
+
+    Both files are written atomically. Returns ``out``.
+    """
+    ckpt_path, out = Path(ckpt_path), Path(out)
+    if out.suffix != ".safetensors":
+        raise ValueError(f"{out}: the output must end in .safetensors")
+    ckpt = safe_torch_load(ckpt_path)
+    state = model_state_from_checkpoint(ckpt, ckpt_path)
+    model_cfg = model_config_from_checkpoint(ckpt, ckpt_path)
+    meta = {
+        "format": WEIGHTS_FORMAT,
+        "version": WEIGHTS_VERSION,
+        "model": to_dict(model_cfg),
+        "source_checkpoint": str(ckpt_path),
+        "epoch": ckpt.get("epoch"),
+        "global_step": ckpt.get("global_step"),
+    }
+    text = json.dumps(meta, indent=2, sort_keys=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().clone().contiguous() for k, v in state.items()}  # no shared storage
+    tmp = _tmp_path(out)
+    try:
+        save_file(tensors, str(tmp), metadata={"imr_model_config": json.dumps(to_dict(model_cfg))})
+        _replace_atomically(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    side, side_tmp = sidecar_path(out), _tmp_path(sidecar_path(out))
+    try:
+        side_tmp.write_text(text + "\n")
+        _replace_atomically(side_tmp, side)
+    finally:
+        side_tmp.unlink(missing_ok=True)
+    return out
+
+
+def _load_safetensors(path: Path) -> tuple[ModelConfig, dict[str, torch.Tensor]]:
+    with safe_open(str(path), framework="pt", device="cpu") as f:
+        state = {k: f.get_tensor(k) for k in f.keys()}
+        header = f.metadata() or {}
+    side = sidecar_path(path)
+    if side.is_file():
+        try:
+            model_dict = json.loads(side.read_text())["model"]
+        except (json.JSONDecodeError, KeyError) as e:
+            raise ValueError(f"{side}: not an imr weights sidecar ({e}); re-run imr export") from None
+    elif "imr_model_config" in header:
+        model_dict = json.loads(header["imr_model_config"])
+    else:
+        raise ValueError(f"{path}: no model config (neither {side.name} nor header metadata); re-run imr export")
+    return from_dict(ModelConfig, model_dict, prefix="model."), state
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> torch.nn.Module:
+    """An `imr.model.imr.IMR` in eval mode from a ``.ckpt`` or ``.safetensors`` file."""
+    from imr.model.imr import IMR
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: weights not found")
+    if path.suffix == ".safetensors":
+        model_cfg, state = _load_safetensors(path)
+    elif path.suffix == ".ckpt":
+        ckpt = safe_torch_load(path)
+        model_cfg, state = model_config_from_checkpoint(ckpt, path), model_state_from_checkpoint(ckpt, path)
+    else:
+        raise ValueError(f"{path}: expected a .ckpt (imr train) or .safetensors (imr export) file")
+    model = IMR(model_cfg)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"{path}: weights do not match the model config: missing {missing[:5]}, unexpected "
+            f"{unexpected[:5]}"
+        )
+    return model.to(map_location).eval()

@@ -1,0 +1,24 @@
+"""``imr export --ckpt C --out W.safetensors``: model weights only, plus ``W.json`` (config)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ckpt", type=Path, required=True, help="Lightning checkpoint written by imr train")
+    parser.add_argument("--out", type=Path, required=True, help="output .safetensors file (W.json is written beside it)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from imr.checkpoint import UnsafeCheckpointError, export_weights, sidecar_path
+
+    try:
+        out = export_weights(args.ckpt, args.out)
+    except (FileNotFoundError, ValueError, UnsafeCheckpointError) as e:
+        print(f"imr export: {e}", file=sys.stderr)
+        return 2
+    print(f"imr export: wrote {out} and {sidecar_path(out)}")
+    return 0

@@ -1,0 +1,105 @@
+"""AdamW parameter groups and the learning-rate schedule (the one place they are decided).
+
+Weight decay goes on the weight matrices of linear-like layers only. No decay on:
+
+- every parameter of a normalisation layer (LayerNorm, BatchNorm, GroupNorm, RMSNorm, ...);
+- every parameter of an ``nn.Embedding`` (type / category tables);
+- every bias (any parameter whose own name contains ``bias``, e.g. LSTM ``bias_ih_l0``);
+- learned embeddings held as bare ``nn.Parameter`` on a custom module (mode embeddings,
+  Fourier frequencies, learned query tokens): decided by name (``embed``, ``freq``, ``token``,
+  ``query``, ``pos``), or by being a 0-/1-D parameter (a scale or a gate).
+
+Decay on: weights of ``nn.Linear``, convolutions, ``nn.MultiheadAttention`` (``in_proj_weight``),
+recurrent layers (``weight_ih_l0`` / ``weight_hh_l0``), and any other >= 2-D bare parameter
+whose name does not say it is an embedding.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+_NORM_TYPES: tuple[type[nn.Module], ...] = (
+    nn.LayerNorm,
+    nn.GroupNorm,
+    nn.LocalResponseNorm,
+    nn.modules.batchnorm._NormBase,  # BatchNorm*, InstanceNorm*, SyncBatchNorm
+    *((nn.RMSNorm,) if hasattr(nn, "RMSNorm") else ()),
+)
+_EMBEDDING_TYPES: tuple[type[nn.Module], ...] = (nn.Embedding, nn.EmbeddingBag)
+_WEIGHT_TYPES: tuple[type[nn.Module], ...] = (
+    nn.Linear,
+    nn.Bilinear,
+    nn.modules.conv._ConvNd,
+    nn.MultiheadAttention,
+    nn.RNNBase,  # LSTM, GRU, RNN
+)
+_EMBEDDING_NAME_HINTS = ("embed", "freq", "token", "query", "pos")
+
+
+def decays(module: nn.Module, name: str, param: nn.Parameter) -> bool:
+    """Whether ``param``, registered on ``module`` under its own (undotted) ``name``, decays."""
+    if isinstance(module, _NORM_TYPES + _EMBEDDING_TYPES):
+        return False
+    if "bias" in name:
+        return False
+    if isinstance(module, _WEIGHT_TYPES):
+        return True
+    lowered = name.lower()
+    if any(h in lowered for h in _EMBEDDING_NAME_HINTS):
+        return False
+    return param.ndim >= 2
+
+
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups ``[decay, no_decay]`` covering every trainable parameter exactly once.
+
+    Each group is ``{"params": [...], "weight_decay": float, "names": [dotted names]}``.
+    A parameter shared by several modules is placed by its first owner.
+    """
+    decay: dict[int, tuple[str, nn.Parameter]] = {}
+    no_decay: dict[int, tuple[str, nn.Parameter]] = {}
+    for module_name, module in model.named_modules():
+        for name, p in module.named_parameters(recurse=False):
+            if not p.requires_grad or id(p) in decay or id(p) in no_decay:
+                continue
+            full = f"{module_name}.{name}" if module_name else name
+            (decay if decays(module, name, p) else no_decay)[id(p)] = (full, p)
+    groups = []
+    for members, wd in ((decay, weight_decay), (no_decay, 0.0)):
+        groups.append(
+            {
+                "params": [p for _, p in members.values()],
+                "weight_decay": wd,
+                "names": [n for n, _ in members.values()],
+            }
+        )
+    return groups
+
+
+def warmup_cosine(
+    total_steps: int, warmup_steps: int, base_lr: float, eta_min: float, cosine: bool = True
+) -> Callable[[int], float]:
+    """LambdaLR factor: linear warm-up over ``warmup_steps``, then cosine from ``base_lr`` to
+    ``eta_min`` at ``total_steps`` (or constant if ``cosine`` is False)."""
+    floor = eta_min / base_lr if base_lr > 0 else 0.0
+
+    def factor(step: int) -> float:
+        if warmup_steps > 0 and step < warmup_steps:
+            return (step + 1) / warmup_steps
+        if not cosine:
+            return 1.0
+        span = max(1, total_steps - warmup_steps)
+        progress = min(1.0, (step - warmup_steps) / span)
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor
+
+
+def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float],
+                    eps: float) -> torch.optim.AdamW:
+    """AdamW over `param_groups` (decay only where `decays` says so)."""
+    return torch.optim.AdamW(param_groups(model, weight_decay), lr=lr, betas=betas, eps=eps)

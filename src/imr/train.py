@@ -1,0 +1,197 @@
+"""`train(cfg, run_dir, resume) -> run_dir`: one Lightning run, on CPU, one GPU or DDP.
+
+A run folder holds::
+
+    config.yaml                 the resolved RunConfig (reload with load_run_config)
+    checkpoints/last.ckpt       the latest state (every epoch, and every
+                                trainer.checkpoint_every_n_steps steps if set)
+    checkpoints/epoch=N.ckpt    one per epoch
+    checkpoints/best.ckpt       lowest trainer.monitor so far (e.g. val/avgBrierMinFDE6)
+    tensorboard/                TensorBoard events
+    csv/metrics.csv             the same scalars as CSV
+
+Checkpoints are written atomically (`imr.checkpoint.AtomicCheckpointIO`) and hold only plain
+data, so they load with ``weights_only=True``. ``resume`` continues a run from its
+``last.ckpt`` (mid-epoch too: data order and RNG continue exactly, see `imr.datamodule` and
+`imr.module`).
+
+The same call runs on many devices: ``trainer.devices`` / ``num_nodes`` / ``strategy``
+(e.g. ``ddp``) go to Lightning, whose launcher re-runs the same command once per extra local
+process; those processes find the run folder in ``$IMR_RUN_DIR``. With ``num_nodes > 1`` every
+node runs the same command and must be given the same ``run_dir`` (on a shared filesystem).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import lightning.pytorch as pl
+import torch
+import yaml
+from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.utilities import rank_zero_only
+
+from imr.checkpoint import AtomicCheckpointIO
+from imr.config import to_dict
+from imr.datamodule import SceneDataModule
+from imr.module import IMRModule
+from imr.train_config import RunConfig
+
+RUN_DIR_ENV = "IMR_RUN_DIR"
+CONFIG_NAME = "config.yaml"
+CHECKPOINT_DIR = "checkpoints"
+LAST_CKPT = "last.ckpt"
+
+
+def resolve_precision(precision: str, accelerator: str) -> str:
+    """``"auto"`` -> bf16-mixed on a bf16-capable GPU, 16-mixed on other GPUs, else "32"."""
+    if precision != "auto":
+        return precision
+    if accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available():
+        return "bf16-mixed" if torch.cuda.is_bf16_supported() else "16-mixed"
+    return "32"
+
+
+def _is_launched_child() -> bool:
+    """True in a process started by Lightning's DDP launcher (not the one the user ran)."""
+    return rank_zero_only.rank != 0 and os.environ.get(RUN_DIR_ENV) is not None
+
+
+def new_run_dir(cfg: RunConfig) -> Path:
+    """``run_root/name/<UTC time>`` (a new, unique folder name)."""
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    base = Path(cfg.run_root) / cfg.name / stamp
+    path, n = base, 1
+    while path.exists():
+        path, n = base.with_name(f"{stamp}-{n}"), n + 1
+    return path
+
+
+def write_config(cfg: RunConfig, path: Path) -> None:
+    """The resolved config as YAML, atomically."""
+    text = yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint]:
+    """Per-epoch (epoch=N + last), best-by-monitor, and optional every-n-steps (last)."""
+    common = dict(dirpath=ckpt_dir, enable_version_counter=False, auto_insert_metric_name=False)
+    out = [
+        ModelCheckpoint(filename="epoch={epoch}", save_top_k=-1, every_n_epochs=1, save_last=True, **common),
+        ModelCheckpoint(filename="best", monitor=cfg.trainer.monitor, mode="min", save_top_k=1, **common),
+    ]
+    if cfg.trainer.checkpoint_every_n_steps > 0:
+        out.append(
+            ModelCheckpoint(every_n_train_steps=cfg.trainer.checkpoint_every_n_steps, save_top_k=0,
+                            save_last=True, **common)
+        )
+    return out
+
+
+def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] = ()) -> pl.Trainer:
+    """The Lightning Trainer for ``cfg`` writing into ``run_dir``."""
+    t = cfg.trainer
+    loggers = [
+        TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""),
+        CSVLogger(save_dir=str(run_dir), name="csv", version=""),
+    ]
+    return pl.Trainer(
+        accelerator=t.accelerator,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        strategy=t.strategy,
+        precision=resolve_precision(t.precision, t.accelerator),
+        deterministic=t.deterministic,
+        max_epochs=t.max_epochs,
+        max_steps=t.max_steps,
+        accumulate_grad_batches=t.accumulate_grad_batches,
+        gradient_clip_val=cfg.optim.grad_clip_norm,
+        gradient_clip_algorithm="norm",
+        log_every_n_steps=t.log_every_n_steps,
+        val_check_interval=t.val_check_interval,
+        check_val_every_n_epoch=t.check_val_every_n_epoch,
+        limit_train_batches=t.limit_train_batches,
+        limit_val_batches=t.limit_val_batches,
+        num_sanity_val_steps=t.num_sanity_val_steps,
+        enable_progress_bar=t.enable_progress_bar,
+        use_distributed_sampler=False,  # EpochSampler shards by rank itself
+        default_root_dir=str(run_dir),
+        logger=loggers,
+        callbacks=[*checkpoint_callbacks(cfg, run_dir / CHECKPOINT_DIR),
+                   LearningRateMonitor(logging_interval="step"), *callbacks],
+        plugins=[AtomicCheckpointIO()],
+    )
+
+
+def _resume_checkpoint(resume: str | Path) -> tuple[Path, Path]:
+    """(run_dir, checkpoint) for ``--resume`` given a run folder or a .ckpt file."""
+    resume = Path(resume)
+    ckpt = resume if resume.suffix == ".ckpt" else resume / CHECKPOINT_DIR / LAST_CKPT
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"--resume {resume}: no checkpoint at {ckpt}; nothing to resume")
+    run_dir = ckpt.parent.parent if ckpt.parent.name == CHECKPOINT_DIR else ckpt.parent
+    return run_dir, ckpt
+
+
+def train(
+    cfg: RunConfig,
+    run_dir: str | Path | None = None,
+    resume: str | Path | None = None,
+    callbacks: Sequence[Callback] = (),
+) -> Path:
+    """Train ``cfg``; returns the run folder. ``resume``: a run folder or a checkpoint file.
+
+    ``callbacks`` are extra Lightning callbacks (tests, tooling).
+    """
+    data = SceneDataModule(cfg.data, seed=cfg.seed)
+    data.check()  # missing caches fail here, with how to build them
+    ckpt: Path | None = None
+    if resume is not None:
+        run_dir, ckpt = _resume_checkpoint(resume)
+    elif run_dir is None and os.environ.get(RUN_DIR_ENV):
+        run_dir = Path(os.environ[RUN_DIR_ENV])  # a process started by the DDP launcher
+    elif run_dir is None:
+        if cfg.trainer.num_nodes > 1:
+            raise ValueError("trainer.num_nodes > 1: give every node the same --run-dir on shared storage")
+        run_dir = new_run_dir(cfg)
+    run_dir = Path(run_dir).resolve()
+    child = _is_launched_child()
+    if not child and resume is None and (run_dir / CHECKPOINT_DIR / LAST_CKPT).exists():
+        raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir} or another --run-dir")
+    if not child:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_config(cfg, run_dir / CONFIG_NAME)
+
+    pl.seed_everything(cfg.seed, workers=True, verbose=False)
+    module = IMRModule(cfg)
+    trainer = build_trainer(cfg, run_dir, callbacks)
+    previous = os.environ.get(RUN_DIR_ENV)
+    os.environ[RUN_DIR_ENV] = str(run_dir)  # inherited by DDP-launched processes
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=str(ckpt) if ckpt else None)
+    finally:
+        if previous is None:
+            os.environ.pop(RUN_DIR_ENV, None)
+        else:
+            os.environ[RUN_DIR_ENV] = previous
+    if trainer.is_global_zero:
+        _print_summary(trainer, run_dir, cfg)
+    return run_dir
+
+
+def _print_summary(trainer: pl.Trainer, run_dir: Path, cfg: RunConfig) -> None:
+    k = cfg.model.num_modes
+    names = [f"val/minADE{k}", f"val/minFDE{k}", f"val/MR{k}", f"val/avgMinFDE{k}", f"val/avgBrierMinFDE{k}"]
+    m = trainer.callback_metrics
+    shown = ", ".join(f"{n}={float(m[n]):.3f}" for n in names if n in m)
+    print(f"imr train: {trainer.global_step} steps, {trainer.current_epoch} epochs; {shown or 'no validation'}")
+    best = next((c for c in trainer.checkpoint_callbacks if c.monitor), None)
+    if best is not None and best.best_model_path:
+        print(f"imr train: best {best.monitor}={float(best.best_model_score):.3f} at {best.best_model_path}")
+    print(f"imr train: run folder {run_dir}")
