@@ -56,7 +56,7 @@ class FourierEmbedding(nn.Module):
     def __init__(self, input_dim: int, hidden_dim: int, num_freq_bands: int) -> None:
         super().__init__()
         self.input_dim = input_dim
-        self.freqs = nn.Parameter(torch.randn(max(input_dim, 1), num_freq_bands))
+        self.freqs = nn.Parameter(torch.randn(input_dim, num_freq_bands)) if input_dim else None
         self.mlps = nn.ModuleList(
             MLP(2 * num_freq_bands + 1, hidden_dim, hidden_dim) for _ in range(input_dim)
         )

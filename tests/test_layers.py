@@ -1,0 +1,193 @@
+"""Properties of the model's building blocks: masked softmax, attention, neighbour sets,
+relative features, Fourier / pair embeddings."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from imr.model.layers import (
+    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, masked_softmax,
+    relative_features,
+)
+from imr.model.neighbors import (
+    count_in_radius, neighbor_set_stats, radius_neighbors, temporal_neighbors,
+)
+
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP contention on a shared 2-core box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+def test_masked_softmax_matches_softmax_on_valid_and_zero_rows_are_finite():
+    g = torch.Generator().manual_seed(0)
+    sim = torch.randn(3, 5, generator=g, requires_grad=True)
+    valid = torch.tensor([[1, 1, 0, 1, 0], [0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+    out = masked_softmax(sim, valid)
+    ref0 = torch.softmax(sim[0, [0, 1, 3]], -1)
+    torch.testing.assert_close(out[0, [0, 1, 3]], ref0)
+    assert torch.all(out[0, [2, 4]] == 0)
+    assert torch.all(out[1] == 0)  # a row with no neighbours: zeros, not NaN
+    torch.testing.assert_close(out[2], torch.softmax(sim[2], -1))
+    out.sum().backward()
+    assert torch.isfinite(sim.grad).all()
+
+
+def _attn(dim=8, has_relation=True):
+    torch.manual_seed(0)
+    return RelationAttention(dim, num_heads=2, head_dim=4, dropout=0.0,
+                             has_relation=has_relation).eval()
+
+
+def test_attention_ignores_masked_senders_and_handles_empty_rows():
+    layer = _attn()
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(2, 3, 8, generator=g)
+    k = torch.randn(2, 3, 4, 8, generator=g)
+    v = torch.randn(2, 3, 4, 8, generator=g)
+    valid = torch.rand(2, 3, 4, generator=g) > 0.4
+    valid[0, 1] = False  # no neighbours at all
+    out = layer(x, k, v, valid)
+    k2, v2 = k.clone(), v.clone()
+    k2[~valid] = 1e4 * torch.randn(int((~valid).sum()), 8, generator=g)
+    v2[~valid] = -1e4
+    out2 = layer(x, k2, v2, valid)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, out2)
+    # the empty row equals what a row with only masked senders of any value gives
+    k3 = torch.zeros_like(k)
+    torch.testing.assert_close(layer(x, k3, k3, valid)[0, 1], out[0, 1])
+
+
+def test_attention_broadcasts_keys_over_a_size_one_axis():
+    layer = _attn()
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(2, 5, 3, 8, generator=g)  # [B, A, K, D]
+    k = torch.randn(2, 5, 1, 4, 8, generator=g)  # shared over K
+    v = torch.randn(2, 5, 1, 4, 8, generator=g)
+    valid = torch.rand(2, 5, 1, 4, generator=g) > 0.3
+    out = layer(x, k, v, valid)
+    ref = layer(x, k.expand(2, 5, 3, 4, 8), v.expand(2, 5, 3, 4, 8), valid.expand(2, 5, 3, 4))
+    torch.testing.assert_close(out, ref)
+
+
+def test_attention_is_permutation_invariant_over_senders():
+    layer = _attn()
+    g = torch.Generator().manual_seed(3)
+    x, k, v = torch.randn(4, 8, generator=g), torch.randn(4, 6, 8, generator=g), torch.randn(
+        4, 6, 8, generator=g)
+    valid = torch.rand(4, 6, generator=g) > 0.3
+    perm = torch.randperm(6, generator=g)
+    torch.testing.assert_close(layer(x, k, v, valid),
+                               layer(x, k[:, perm], v[:, perm], valid[:, perm]))
+
+
+def _brute_neighbors(rp, rv, sp, sv, radius, e, exclude_self):
+    out = []
+    for q in range(rp.shape[0]):
+        d = np.linalg.norm(sp - rp[q], axis=-1)
+        ok = sv & rv[q] & (d <= radius)
+        if exclude_self:
+            ok[q] = False
+        cand = np.nonzero(ok)[0]
+        out.append(list(cand[np.argsort(d[cand], kind="stable")][:e]))
+    return out
+
+
+@pytest.mark.parametrize("exclude_self", [False, True])
+@pytest.mark.parametrize("e", [3, 12])
+def test_radius_neighbors_matches_brute_force(exclude_self, e):
+    g = torch.Generator().manual_seed(4)
+    pos = torch.rand(2, 9, 2, generator=g, dtype=torch.float64) * 20
+    valid = torch.rand(2, 9, generator=g) > 0.2
+    idx, ok = radius_neighbors(pos, valid, pos, valid, 8.0, e, exclude_self=exclude_self)
+    assert idx.shape == (2, 9, e) and ok.shape == (2, 9, e)
+    counts = count_in_radius(pos, valid, pos, valid, 8.0, exclude_self=exclude_self)
+    for b in range(2):
+        ref = _brute_neighbors(pos[b].numpy(), valid[b].numpy(), pos[b].numpy(),
+                               valid[b].numpy(), 8.0, e, exclude_self)
+        for q in range(9):
+            got = idx[b, q][ok[b, q]].tolist()
+            assert got == ref[q]
+            assert ok[b, q].sum() == min(int(counts[b, q]), e)
+            assert not ok[b, q, len(got):].any()  # valid slots come first
+
+
+def test_radius_neighbors_with_no_senders_and_fewer_than_e():
+    recv = torch.zeros(1, 3, 2)
+    rv = torch.ones(1, 3, dtype=torch.bool)
+    idx, ok = radius_neighbors(recv, rv, torch.zeros(1, 0, 2), torch.zeros(1, 0, dtype=torch.bool),
+                               10.0, 4)
+    assert idx.shape == (1, 3, 4) and not ok.any()
+    send = torch.tensor([[[1.0, 0.0], [50.0, 0.0]]])
+    idx, ok = radius_neighbors(recv, rv, send, torch.ones(1, 2, dtype=torch.bool), 10.0, 4)
+    assert ok.sum(-1).tolist() == [[1, 1, 1]] and idx[..., 0].tolist() == [[0, 0, 0]]
+
+
+def test_temporal_neighbors_are_own_previous_steps():
+    valid = torch.tensor([[True, True, False, True, True]])
+    idx, ok = temporal_neighbors(valid, 2)
+    assert idx.tolist() == [[0, 0], [0, 0], [1, 0], [2, 1], [3, 2]]
+    assert ok.tolist() == [[[False, False], [True, False], [False, False], [False, True],
+                            [True, False]]]
+
+
+def test_neighbor_set_stats_counts_kept_dropped_padding():
+    counts = torch.tensor([0, 2, 6])
+    s = neighbor_set_stats(counts, torch.tensor([True, True, True]), 4)
+    assert s["kept"] == pytest.approx(6 / 8) and s["dropped"] == pytest.approx(2 / 8)
+    assert s["padding"] == pytest.approx((4 + 2 + 0) / 12) and s["max"] == 6
+
+
+def test_relative_features_by_hand_and_invariance():
+    f = relative_features(torch.tensor([1.0, 1.0]), torch.tensor(math.pi / 2),
+                          torch.tensor([0.0, 1.0]), torch.tensor(0.0))
+    # j is 1 m to the left of i (which faces +y): azimuth +pi/2; j's heading is -pi/2 from i's
+    torch.testing.assert_close(f, torch.tensor([1.0, math.pi / 2, -math.pi / 2]))
+    same = relative_features(torch.tensor([3.0, 4.0]), torch.tensor(0.7),
+                             torch.tensor([3.0, 4.0]), torch.tensor(0.7))
+    assert same.tolist() == [0.0, 0.0, 0.0]  # coincident points: azimuth exactly 0
+    g = torch.Generator().manual_seed(5)
+    pi, pj = torch.randn(10, 2, generator=g, dtype=torch.float64), torch.randn(
+        10, 2, generator=g, dtype=torch.float64)
+    hi, hj = torch.randn(10, generator=g, dtype=torch.float64), torch.randn(
+        10, generator=g, dtype=torch.float64)
+    th, c, s = 0.9, math.cos(0.9), math.sin(0.9)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    shift = torch.tensor([5.0, -3.0], dtype=torch.float64)
+    f1 = relative_features(pi, hi, pj, hj)
+    f2 = relative_features(pi @ rot.T + shift, hi + th, pj @ rot.T + shift, hj + th)
+    d = (f1 - f2).abs()
+    d[:, 1:] = torch.minimum(d[:, 1:], 2 * math.pi - d[:, 1:])  # angles compare mod 2 pi
+    assert d.max() < 1e-9
+
+
+def test_fourier_embedding_and_compact_pair_embedding_agree():
+    torch.manual_seed(0)
+    emb = FourierEmbedding(3, 8, 4).eval()
+    g = torch.Generator().manual_seed(6)
+    feats = torch.randn(2, 5, 4, 3, generator=g)
+    valid = torch.rand(2, 5, 4, generator=g) > 0.5
+    cats = torch.randn(2, 5, 4, 8, generator=g)
+    dense = embed_pairs(emb, feats, valid, cats, compact=False)
+    compact = embed_pairs(emb, feats, valid, cats, compact=True)
+    torch.testing.assert_close(dense, compact)
+    assert torch.all(compact[~valid] == 0) and dense.shape == (2, 5, 4, 8)
+    only_cats = FourierEmbedding(0, 8, 4)
+    assert only_cats(None, cats).shape == cats.shape and only_cats.freqs is None
+
+
+def test_gather_senders():
+    x = torch.arange(12.0).view(1, 4, 3)
+    idx = torch.tensor([[[3, 0], [1, 1]]])
+    out = gather_senders(x, idx)
+    assert out.shape == (1, 2, 2, 3)
+    assert out[0, 0, 0].tolist() == [9.0, 10.0, 11.0] and out[0, 1, 1].tolist() == [3.0, 4.0, 5.0]

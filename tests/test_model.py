@@ -1,0 +1,212 @@
+"""Properties of the IMR model on tiny configs (CPU, seconds): invariance to moving and
+rotating the scene, padding, shapes, early exit, weight sharing, the baseline decoder,
+gradients, symmetry over agents and worlds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from batch_factory import pad_batch, random_batch, transform_batch
+from imr.model import IMR, ModelConfig
+
+T_H, T_F = 8, 6
+
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP contention on a shared 2-core box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+def tiny(**kw) -> ModelConfig:
+    base = dict(hidden_dim=16, num_heads=2, head_dim=8, num_freq_bands=4, num_history=T_H,
+                num_future=T_F, num_modes=3, num_iterations=3, num_segments=2,
+                num_layers_per_block=1, num_agent_layers=1, time_span=3,
+                decoder_history_span=4, pl2pl_neighbors=4, pl2a_neighbors=4, a2a_neighbors=3,
+                pl2m_neighbors=5, a2m_neighbors=3, dropout=0.0)
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+def model(cfg: ModelConfig, dtype=torch.float32, seed: int = 0) -> IMR:
+    torch.manual_seed(seed)
+    return IMR(cfg).to(dtype).eval()
+
+
+def close(p, q, atol, agents=None):
+    a = slice(None) if agents is None else slice(0, agents)
+    for name in ("loc", "scale", "mode_logits"):
+        x, y = getattr(p, name), getattr(q, name)
+        x = x[:, :, a] if name != "mode_logits" else x[:, a]
+        y = y[:, :, a] if name != "mode_logits" else y[:, a]
+        torch.testing.assert_close(x, y, atol=atol, rtol=0, msg=name)
+    torch.testing.assert_close(p.world_logits, q.world_logits, atol=atol, rtol=0)
+
+
+def dummy_loss(p) -> torch.Tensor:
+    return (p.loc.square().mean() + p.scale.mean() + p.world_logits.square().mean()
+            + p.mode_logits.square().mean())
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("decoder", ["iterative", "propose_refine"])
+def test_moving_and_rotating_the_scene_leaves_agent_frame_outputs_unchanged(decoder):
+    cfg = tiny(decoder=decoder)
+    m = model(cfg, torch.float64)
+    batch = random_batch(dtype=torch.float64, t_h=T_H, t_f=T_F)
+    p = m(batch)
+    for theta, shift in [(1.3, (40.0, -25.0)), (-2.9, (-300.0, 120.0))]:
+        close(p, m(transform_batch(batch, theta, shift)), atol=1e-8)
+    # float32, as the model runs for real
+    m32 = model(cfg)
+    b32 = random_batch(t_h=T_H, t_f=T_F)
+    close(m32(b32), m32(transform_batch(b32, 2.1, (35.0, 18.0))), atol=1e-4)
+
+
+@torch.no_grad()
+def test_padding_agents_polygons_and_points_changes_nothing_real():
+    m = model(tiny())
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    padded = pad_batch(batch, extra_agents=3, extra_polygons=4, extra_points=2)
+    a = batch.agent_mask.shape[1]
+    assert padded.agent_mask.shape[1] == a + 3 and padded.polygon_valid.shape[1] == 10
+    padded.agent_position[:, a:] = float("nan")  # even NaN in padding must not leak
+    close(m(batch), m(padded), atol=1e-5, agents=a)
+
+
+@torch.no_grad()
+def test_map_less_batch_equals_fully_masked_map():
+    m = model(tiny())
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    masked = dataclasses.replace(batch, polygon_valid=torch.zeros_like(batch.polygon_valid))
+    empty = dataclasses.replace(
+        batch, **{n: getattr(batch, n)[:, :0] for n in (
+            "polygon_position", "polygon_orientation", "polygon_type", "polygon_is_intersection",
+            "polygon_valid", "point_position", "point_orientation", "point_magnitude",
+            "point_type", "point_side", "point_valid")},
+        polygon_relation=batch.polygon_relation[:, :0, :0])
+    p = m(empty)
+    assert torch.isfinite(p.loc).all()
+    close(p, m(masked), atol=1e-5)
+    no_map = model(tiny(use_map=False))
+    assert torch.isfinite(no_map(empty).loc).all()
+    assert sum(x.numel() for x in no_map.parameters()) < sum(x.numel() for x in m.parameters())
+
+
+@torch.no_grad()
+def test_shapes_and_early_exit_is_a_prefix_of_the_full_run():
+    cfg = tiny(num_iterations=3, num_segments=3, num_modes=4)
+    m = model(cfg)
+    batch = random_batch(b=2, a=5, t_h=T_H, t_f=T_F)
+    full = m(batch)
+    assert full.loc.shape == (3, 2, 5, 4, T_F, 2) and full.scale.shape == full.loc.shape
+    assert full.world_logits.shape == (2, 4) and full.mode_logits.shape == (2, 5, 4)
+    assert (full.scale >= cfg.min_scale).all()
+    for n in (1, 2):
+        part = m(batch, iterations=n)
+        assert part.num_iterations == n
+        torch.testing.assert_close(part.loc, full.loc[:n])
+        torch.testing.assert_close(part.scale, full.scale[:n])
+    # cfg.inference_iterations applies in eval mode only
+    m2 = model(dataclasses.replace(cfg, inference_iterations=2))
+    assert m2(batch).num_iterations == 2
+    assert m2.train()(batch).num_iterations == 3
+    with pytest.raises(ValueError, match="iterations"):
+        m(batch, iterations=4)
+
+
+def test_config_and_input_checks():
+    with pytest.raises(ValueError, match="divisible"):
+        tiny(num_future=7, num_segments=2)
+    with pytest.raises(ValueError, match="inference_iterations"):
+        tiny(inference_iterations=5)
+    m = model(tiny())
+    with pytest.raises(ValueError, match="num_history"):
+        m(random_batch(t_h=T_H + 2, t_f=T_F))
+
+
+def test_share_iterations_reduces_parameters_and_propose_refine_runs():
+    def count(cfg):
+        return sum(p.numel() for p in IMR(cfg).parameters())
+
+    assert count(tiny(share_iterations=True)) < count(tiny())
+    m = model(tiny(decoder="propose_refine"))
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    with torch.no_grad():
+        p = m(batch)
+        assert p.loc.shape == (2, 2, 5, 3, T_F, 2) and torch.isfinite(p.loc).all()
+        torch.testing.assert_close(m(batch, iterations=1).loc, p.loc[:1])
+
+
+@pytest.mark.parametrize("kw", [{}, {"share_iterations": True}, {"decoder": "propose_refine"}])
+def test_gradients_reach_every_parameter(kw):
+    m = model(tiny(dropout=0.1, **kw)).train()
+    p = m(random_batch(t_h=T_H, t_f=T_F))
+    dummy_loss(p).backward()
+    missing = [n for n, q in m.named_parameters() if q.grad is None or not q.grad.abs().sum() > 0]
+    assert not missing, f"no gradient for {missing}"
+    assert all(torch.isfinite(q.grad).all() for q in m.parameters())
+
+
+def test_activation_checkpointing_gives_the_same_gradients():
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    grads = []
+    for ckpt in (False, True):
+        m = model(tiny(activation_checkpointing=ckpt)).train()
+        p = m(batch)
+        dummy_loss(p).backward()
+        grads.append({n: q.grad.clone() for n, q in m.named_parameters()})
+    for n in grads[0]:
+        torch.testing.assert_close(grads[0][n], grads[1][n], atol=1e-6, rtol=1e-4, msg=n)
+
+
+@torch.no_grad()
+def test_permuting_agents_permutes_outputs_and_worlds_are_symmetric():
+    m = model(tiny())
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    p = m(batch)
+    perm = torch.tensor([3, 0, 4, 1, 2])
+    per_agent = {n: getattr(batch, n)[:, perm] for n in (
+        "agent_position", "agent_heading", "agent_velocity", "agent_valid", "agent_type",
+        "agent_category", "agent_mask", "agent_origin", "agent_theta", "target",
+        "target_valid", "predict_mask", "score_mask")}
+    q = m(dataclasses.replace(batch, **per_agent))
+    torch.testing.assert_close(q.loc, p.loc[:, :, perm], atol=1e-5, rtol=0)
+    torch.testing.assert_close(q.world_logits, p.world_logits, atol=1e-5, rtol=0)
+    # swapping two world embeddings swaps those worlds everywhere
+    wperm = torch.tensor([2, 0, 1])
+    m.decoder.query_init.mode_emb.copy_(m.decoder.query_init.mode_emb[wperm])
+    r = m(batch)
+    torch.testing.assert_close(r.loc, p.loc[:, :, :, wperm], atol=1e-5, rtol=0)
+    torch.testing.assert_close(r.world_logits, p.world_logits[:, wperm], atol=1e-5, rtol=0)
+    assert not torch.allclose(p.loc[..., 0, :, :], p.loc[..., 1, :, :])  # worlds differ
+
+
+@torch.no_grad()
+def test_model_runs_on_real_av2_scenes(av2_dirs):
+    av2 = pytest.importorskip("imr.data.av2")
+    dataset = pytest.importorskip("imr.data.dataset")
+    scenes = [av2.read_scenario(d) for d in av2_dirs if "train" in d.parts]
+    if not scenes:
+        pytest.skip("no AV2 train scenarios in the shared data")
+    batch = dataset.collate(scenes)
+    # float64: on real geometry float32 rounding can flip near-ties of the nearest-E choice
+    batch = dataclasses.replace(batch, **{
+        f.name: getattr(batch, f.name).double() for f in dataclasses.fields(batch)
+        if isinstance(getattr(batch, f.name), torch.Tensor)
+        and getattr(batch, f.name).dtype == torch.float32})
+    cfg = tiny(num_history=batch.num_history, num_future=60, num_segments=3,
+               decoder_history_span=30, time_span=10)
+    p = model(cfg, torch.float64)(batch)
+    assert p.loc.shape[1:4] == (len(scenes), batch.agent_mask.shape[1], 3)
+    assert torch.isfinite(p.loc).all() and torch.isfinite(p.world_logits).all()
+    # invariance on real geometry as well (float32 scene frames, real map)
+    q = model(cfg, torch.float64)(transform_batch(batch, 0.8, (20.0, -10.0)))
+    torch.testing.assert_close(q.loc, p.loc, atol=1e-6, rtol=0)
+
