@@ -1,0 +1,90 @@
+"""``imr viz --pred PRED --data DIR --scenario ID --out FIG.png`` (or ``--all N --out DIR``).
+
+``--iterations`` draws one panel per decoder iteration from the files ``PRED.iter{i}.parquet``
+that ``imr predict --all-iterations`` writes beside ``PRED``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from imr.commands._errors import USER_ERRORS, fail
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--pred", type=Path, default=None, help="predictions file (imr predict); omit to draw the data only")
+    parser.add_argument("--data", type=Path, required=True, help="the scenes: an imr prep cache, a scenario folder, or a folder of them")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--scenario", help="scenario id to draw (--out is a .png file)")
+    which.add_argument("--all", type=int, metavar="N", help="draw the first N predicted scenes (--out is a folder)")
+    parser.add_argument("--out", type=Path, required=True, help="PNG file (--scenario) or folder (--all)")
+    parser.add_argument("--iterations", action="store_true",
+                        help="one panel per decoder iteration (needs PRED.iter{i}.parquet from imr predict --all-iterations)")
+    parser.add_argument("--benchmark", choices=["multi", "single"], default="multi",
+                        help="probabilities: joint worlds (multi, default) or per-agent modes (single)")
+    parser.add_argument("--agents", choices=["scored", "all"], default="scored", help="whose predictions to draw")
+    parser.add_argument("--dpi", type=int, default=130, help="PNG resolution (default 130)")
+
+
+def _iteration_sets(pred: Path):
+    """The per-iteration prediction sets beside ``pred``, in iteration order."""
+    from imr.predict import iteration_path
+    from imr.predictions import read_predictions
+
+    sets, i = [], 0
+    while iteration_path(pred, i).is_file():
+        sets.append(read_predictions(iteration_path(pred, i)))
+        i += 1
+    if not sets:
+        raise FileNotFoundError(f"{iteration_path(pred, 0)}: no per-iteration predictions beside {pred}; "
+                                "write them with `imr predict --all-iterations`")
+    return sets
+
+
+def _draw(scene, pset, iter_sets, args):
+    from imr.viz import iterations_figure, scene_figure
+
+    sid = scene.scenario_id
+    if iter_sets:
+        preds = [p.scene(sid) for p in iter_sets]
+        return iterations_figure(scene, preds, [p.iteration for p in iter_sets], args.benchmark, agents=args.agents)
+    return scene_figure(scene, pset.scene(sid) if pset is not None else None, args.benchmark, agents=args.agents)
+
+
+def run(args: argparse.Namespace) -> int:
+    from imr.predict import open_scenes
+    from imr.predictions import read_predictions
+    from imr.viz import save_figure
+
+    try:
+        if args.iterations and args.pred is None:
+            raise ValueError("--iterations needs --pred")
+        pset = read_predictions(args.pred) if args.pred is not None else None
+        iter_sets = _iteration_sets(args.pred) if args.iterations else None
+        scenes = open_scenes(args.data)
+        if args.scenario is not None:
+            if pset is not None and args.scenario not in set(pset.scenario_ids):
+                raise KeyError(f"scenario {args.scenario!r} is not in {args.pred} ({len(pset)} scenes, "
+                               f"first: {pset.scenario_ids[:3]}); pick one of its scenarios")
+            scene = scenes[scenes.index_of(args.scenario)]
+            save_figure(_draw(scene, pset, iter_sets, args), args.out, args.dpi)
+            print(f"imr viz: wrote {args.out}", file=sys.stderr)
+            return 0
+        if args.all < 1:
+            raise ValueError(f"--all {args.all}: draw at least one scene")
+        if args.out.suffix.lower() == ".png":
+            raise ValueError(f"--all writes one PNG per scene into a folder; {args.out} looks like a file")
+        known = set(scenes.scenario_ids)
+        ids = pset.scenario_ids if pset is not None else scenes.scenario_ids
+        ids = [s for s in ids if s in known]
+        if not ids:
+            raise KeyError(f"none of the {len(pset)} scenarios of {args.pred} is in {args.data}; "
+                           "draw the predictions with the data they were made for")
+        for sid in ids[: args.all]:
+            save_figure(_draw(scenes[scenes.index_of(sid)], pset, iter_sets, args), args.out / f"{sid}.png", args.dpi)
+        print(f"imr viz: wrote {min(args.all, len(ids))} figures to {args.out}", file=sys.stderr)
+    except USER_ERRORS as e:
+        return fail("viz", e)
+    return 0
