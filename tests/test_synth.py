@@ -155,7 +155,8 @@ def test_sidecar_taken_route_is_ground_truth(synth_dir):
             assert np.isclose(alt.probabilities.sum(), 1.0) and (alt.probabilities > 0).all()
             assert 0 <= alt.taken < len(alt.probabilities)
             gt = df[df.track_id == tid].sort_values("timestep")[["position_x", "position_y"]].to_numpy()
-            assert np.abs(alt.futures[alt.taken] - gt[AV2_NUM_HISTORY:]).max() < 0.2
+            err = np.abs(alt.futures[alt.taken] - gt[AV2_NUM_HISTORY:])
+            assert err.max() < 0.2 and err.mean() < 0.03  # only the 2 cm measurement noise
             # every alternative continues from the same state: close at the first future step
             assert np.linalg.norm(alt.futures[:, 0] - gt[AV2_NUM_HISTORY - 1], axis=1).max() < 2.0
 

@@ -19,12 +19,12 @@ import numpy as np
 
 from imr.constants import AV2_NUM_FUTURE, AV2_NUM_HISTORY, AV2_NUM_STEPS, AV_TRACK_ID, TrackCategory
 from imr.data.synth.roads import PATH_SPACING_M, RoadMap, Route, build_intersection, place
-from imr.data.synth.traffic import Actor, Record, make_path, simulate
+from imr.data.synth.traffic import Actor, Record, make_path, simulate, with_ghosts
 
 CITIES = ("austin", "boston", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
 POS_NOISE_M, HEADING_NOISE_RAD, VEL_NOISE_MPS = 0.02, 0.005, 0.03
 MAX_SCORED = 5
-FOCAL_LATEST_BRANCH = 95  # the focal enters the intersection by this step (futures diverge)
+FOCAL_LATEST_BRANCH = 100  # the focal enters the intersection by this step (futures diverge)
 ALTERNATIVES_METHOD = (
     "each route allowed from the agent's inbound lane re-simulated from step 49 with all other "
     "actors replayed as recorded; probability = P(route | inbound lane)"
@@ -110,7 +110,7 @@ def _attempt(rng: np.random.Generator, sid: str) -> SynthScenario | None:
     route = pick(key)
     v_des = float(rng.uniform(8.0, 13.0))
     v0 = v_des * float(rng.uniform(0.9, 1.0))
-    s0 = max(0.0, route.branch_s - float(rng.uniform(22.0, 45.0)) - v0 * (AV2_NUM_HISTORY - 1) / 10)
+    s0 = max(0.0, route.branch_s - float(rng.uniform(15.0, 35.0)) - v0 * (AV2_NUM_HISTORY - 1) / 10)
     actors.append(_vehicle(route, s0, v_des, v0, 0, float(rng.uniform(4.2, 5.0))))
     # ego (AV): enters from another lane near the start of its arm
     others = [k for k in lanes if k != key]
@@ -173,9 +173,8 @@ def _finish(rng, sid, road, actors, rec: Record, conflict, conn_index, by_lane) 
     base = int(rng.integers(10_000, 200_000))
     ids = [str(base + int(k)) for k in rng.permutation(m)]
     ids[1] = AV_TRACK_ID
-    alternatives = {}
-    for i in [0] + [int(c) for c in cand[:MAX_SCORED]]:
-        alternatives[ids[i]] = _alternatives(actors, i, rec, conflict, conn_index, by_lane, road)
+    alternatives = _alternatives(actors, [0] + [int(c) for c in cand[:MAX_SCORED]], ids, rec,
+                                 conflict, conn_index, by_lane, road)
     # rows: every present (track, step), sorted by track id then step, with measurement noise
     rows_t, rows_a = np.nonzero(rec.present.T)[1], np.nonzero(rec.present.T)[0]
     order = np.lexsort((rows_t, np.array(ids)[rows_a]))
@@ -207,25 +206,41 @@ def _finish(rng, sid, road, actors, rec: Record, conflict, conn_index, by_lane) 
     return SynthScenario(sid, city, columns, road, alternatives)
 
 
-def _alternatives(actors, i, rec: Record, conflict, conn_index, by_lane, road) -> dict:
-    """Alternative futures ``[R, 60, 2]`` of actor ``i`` with their probabilities."""
-    h, a = AV2_NUM_HISTORY - 1, actors[i]
-    actual = rec.pos[AV2_NUM_HISTORY:, i]
-    r = a.route
-    branch = -1
-    if r is not None and (rec.s[:, i] >= r.branch_s).any():
-        branch = int(np.argmax(rec.s[:, i] >= r.branch_s))
-    if r is None or rec.s[h, i] >= r.branch_s:
-        return {"routes": [r.maneuver if r else "walk"], "probabilities": [1.0], "taken": 0,
-                "futures": [actual.tolist()], "branch_step": branch}
-    post = lane_posterior(road, r.approach, r.lane)
-    alts = sorted(by_lane[(r.approach, r.lane)], key=lambda x: x.maneuver)
-    futures = []
-    for alt in alts:
-        sim = simulate(actors, conflict, conn_index, AV2_NUM_STEPS, t0=h, replay=rec, active=[i],
-                       swap={i: _reroute(a, alt)})
-        futures.append(sim.pos[AV2_NUM_HISTORY:, i].tolist())
-    assert len(futures[0]) == AV2_NUM_FUTURE
-    return {"routes": [x.maneuver for x in alts], "probabilities": [post[x.maneuver] for x in alts],
-            "taken": [x.maneuver for x in alts].index(r.maneuver), "futures": futures,
-            "branch_step": branch}
+def _alternatives(actors, agents, ids, rec: Record, conflict, conn_index, by_lane, road) -> dict:
+    """{track id: routes, probabilities, taken, futures [R, 60, 2], branch_step} of ``agents``.
+
+    All alternatives are re-simulated together as ghosts: each sees the replayed actors only.
+    """
+    h, m = AV2_NUM_HISTORY - 1, len(actors)
+    ghosts, origins, plan = [], [], {}
+    for i in agents:
+        r = actors[i].route
+        if r is None or rec.s[h, i] >= r.branch_s:
+            continue
+        plan[i] = sorted(by_lane[(r.approach, r.lane)], key=lambda x: x.maneuver)
+        for alt in plan[i]:
+            ghosts.append(_reroute(actors[i], alt))
+            origins.append(i)
+    if ghosts:
+        gmap = {m + k: o for k, o in enumerate(origins)}
+        sim = simulate(actors + ghosts, conflict, conn_index, AV2_NUM_STEPS, t0=h,
+                       replay=with_ghosts(rec, origins), active=list(gmap), ghosts=gmap)
+    out, col = {}, m
+    for i in agents:
+        r = actors[i].route
+        branch = -1
+        if r is not None and (rec.s[:, i] >= r.branch_s).any():
+            branch = int(np.argmax(rec.s[:, i] >= r.branch_s))
+        if i not in plan:
+            out[ids[i]] = {"routes": [r.maneuver if r else "walk"], "probabilities": [1.0], "taken": 0,
+                           "futures": [rec.pos[AV2_NUM_HISTORY:, i].tolist()], "branch_step": branch}
+            continue
+        post = lane_posterior(road, r.approach, r.lane)
+        alts = plan[i]
+        futures = [sim.pos[AV2_NUM_HISTORY:, col + k].tolist() for k in range(len(alts))]
+        col += len(alts)
+        out[ids[i]] = {"routes": [x.maneuver for x in alts],
+                       "probabilities": [post[x.maneuver] for x in alts],
+                       "taken": [x.maneuver for x in alts].index(r.maneuver), "futures": futures,
+                       "branch_step": branch}
+    return out

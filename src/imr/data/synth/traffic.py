@@ -70,10 +70,11 @@ def make_path(poly: np.ndarray, spacing: float, v_des: float, curves: bool):
         kappa = np.abs(np.gradient(heading)) / spacing
         kappa = np.convolve(np.pad(kappa, 2, mode="edge"), np.ones(5) / 5, mode="valid")
         v_curve = np.minimum(np.sqrt(LAT_ACCEL / np.maximum(kappa, 1e-6)), v_des)
-        ds = np.clip(s[None, :] - s[:, None], 0.0, None)  # [n, n] distance ahead
-        ahead = s[None, :] >= s[:, None]
-        lim = np.where(ahead, np.sqrt(v_curve[None, :] ** 2 + 2 * CURVE_DECEL * ds), np.inf)
-        v_allow = lim.min(axis=1)
+        out, nxt = [0.0] * len(pts), math.inf  # backward pass, same as the min over j
+        for k in range(len(pts) - 1, -1, -1):
+            nxt = min(float(v_curve[k]), math.sqrt(nxt * nxt + 2 * CURVE_DECEL * spacing))
+            out[k] = nxt
+        v_allow = np.array(out)
     return pts, heading, v_allow, length
 
 
@@ -92,16 +93,41 @@ class Record:
     zone_t: np.ndarray  # step at which the actor entered the priority zone (inf: not in it)
 
 
+class _Static:
+    """Per-run constant arrays of the actors (padded paths, sizes, kinds, routes)."""
+
+    def __init__(self, acts: list[Actor], conn_index: dict[int, int]):
+        n = max(len(a.points) for a in acts)
+        self.points = np.zeros((len(acts), n, 2))  # [M, L, 2] paths, padded with their last point
+        self.v_allow = np.zeros((len(acts), n))  # [M, L]
+        self.heading = np.zeros((len(acts), n))  # [M, L]
+        for k, a in enumerate(acts):
+            self.points[k, : len(a.points)], self.points[k, len(a.points):] = a.points, a.points[-1]
+            self.heading[k, : len(a.heading)], self.heading[k, len(a.heading):] = a.heading, a.heading[-1]
+            self.v_allow[k, : len(a.v_allow)], self.v_allow[k, len(a.v_allow):] = a.v_allow, a.v_allow[-1]
+        self.num_points = np.array([len(a.points) for a in acts])
+        self.spacing = np.array([a.spacing for a in acts])
+        self.size = np.array([a.size for a in acts])
+        self.is_ped = np.array([a.kind == "pedestrian" for a in acts])
+        self.branch_s = np.array([a.route.branch_s if a.route else np.inf for a in acts])
+        self.exit_s = np.array([a.route.exit_s if a.route else np.inf for a in acts])
+        self.conn = np.array([conn_index[a.route.connector] if a.route else -1 for a in acts])
+
+
 def simulate(actors: list[Actor], conflict: np.ndarray, conn_index: dict[int, int], steps: int,
              t0: int = 0, replay: Record | None = None, active: list[int] | None = None,
-             swap: dict[int, Actor] | None = None) -> Record:
+             ghosts: dict[int, int] | None = None) -> Record:
     """Run steps ``t0..steps-1``. With ``replay``, only ``active`` actors move (the rest are
-    read from it) and ``swap`` may replace an active actor (same state, another route)."""
+    read from it). ``ghosts`` maps actor -> the actor it stands in for: a ghost sees everybody
+    but its original and the other ghosts, and nobody sees it (one re-simulated alternative)."""
     m = len(actors)
     acts = list(actors)
-    for i, a in (swap or {}).items():
-        acts[i] = a
-    active = list(range(m)) if active is None else active
+    st = _Static(acts, conn_index)
+    st.origin = np.arange(m)
+    st.ghost = np.zeros(m, bool)
+    for g, o in (ghosts or {}).items():
+        st.origin[g], st.ghost[g] = o, True
+    active = np.arange(m) if active is None else np.asarray(active)
     rec = Record(
         s=np.zeros((steps, m)), v=np.zeros((steps, m)), pos=np.zeros((steps, m, 2)),
         heading=np.zeros((steps, m)), present=np.zeros((steps, m), bool),
@@ -118,99 +144,101 @@ def simulate(actors: list[Actor], conflict: np.ndarray, conn_index: dict[int, in
         v = np.array([a.v0 for a in acts])
         spawned = np.zeros(m, bool)
     t_spawn = np.array([a.t_spawn for a in acts])
-    moving = [i for i in active if acts[i].kind == "vehicle"]
-    peds = [i for i in active if acts[i].kind == "pedestrian"]
+    length = np.array([a.length for a in acts])
+    moving = active[[acts[i].kind == "vehicle" for i in active]]
+    peds = active[[acts[i].kind == "pedestrian" for i in active]]
+    has_route = active[st.conn[active] >= 0]
     for t in range(t0, steps):
-        for i in active:  # state -> record
-            a = acts[i]
-            if not spawned[i] and t >= t_spawn[i]:
-                p0, _ = a.pose(a.s0)
-                others = rec.present[t] & (np.arange(m) != i)
-                if t > t_spawn[i] and others.any():
-                    near = np.hypot(*(rec.pos[t, others] - p0).T).min() < 8.0
-                else:
-                    near = False
-                spawned[i] = not near
-            alive = spawned[i] and s[i] <= a.length
-            rec.present[t, i] = alive
-            rec.s[t, i], rec.v[t, i] = s[i], v[i]
-            rec.pos[t, i], rec.heading[t, i] = a.pose(s[i])
-            if a.route is not None:
-                r = a.route
-                rec.d_stop[t, i] = r.branch_s - s[i] if s[i] < r.branch_s else np.nan
-                rec.on_conn[t, i] = r.branch_s <= s[i] < r.exit_s
-                rec.conn[t, i] = conn_index[r.connector]
-                if rec.d_stop[t, i] < PRIORITY_ZONE_M:  # first come, first served
-                    rec.zone_t[t, i] = min(t, rec.zone_t[t - 1, i]) if t > 0 else t
-                else:
-                    rec.zone_t[t, i] = np.inf
+        for i in active[~spawned[active] & (t >= t_spawn[active])]:
+            # late entries wait while their entry point is occupied
+            near = False
+            if t_spawn[i] > 0 and t > 0 and rec.present[t - 1].any():
+                p0, _ = acts[i].pose(acts[i].s0)
+                d = rec.pos[t - 1, rec.present[t - 1]] - p0
+                near = bool((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).min() < 64.0)
+            spawned[i] = not near
+        rec.present[t, active] = spawned[active] & (s[active] <= length[active])
+        rec.s[t, active], rec.v[t, active] = s[active], v[active]
+        rec.pos[t, active], rec.heading[t, active] = _poses(st, active, s[active])
+        r = has_route
+        rec.d_stop[t, r] = np.where(s[r] < st.branch_s[r], st.branch_s[r] - s[r], np.nan)
+        rec.on_conn[t, r] = (st.branch_s[r] <= s[r]) & (s[r] < st.exit_s[r])
+        rec.conn[t, r] = st.conn[r]
+        prev = rec.zone_t[t - 1, r] if t > 0 else np.full(len(r), np.inf)
+        rec.zone_t[t, r] = np.where(rec.d_stop[t, r] < PRIORITY_ZONE_M, np.minimum(prev, t), np.inf)
         if t == steps - 1:
             break
-        acc = _vehicle_accel(acts, moving, t, rec, conflict)
-        for i, a_i in zip(moving, acc):
-            if rec.present[t, i]:
-                v_new = max(0.0, v[i] + a_i * DT)
-                s[i] += 0.5 * (v[i] + v_new) * DT
-                v[i] = v_new
-        for i in peds:
-            if rec.present[t, i]:
-                target = 0.0 if _ped_blocked(i, t, rec, acts) else acts[i].v_des
-                v_new = v[i] + float(np.clip((target - v[i]) / DT, -3.0, 1.5)) * DT
-                s[i] += 0.5 * (v[i] + v_new) * DT
-                v[i] = v_new
+        go = moving[rec.present[t, moving]]
+        if len(go):
+            acc = _vehicle_accel(st, go, t, rec, conflict)
+            v_new = np.maximum(0.0, v[go] + acc * DT)
+            s[go] += 0.5 * (v[go] + v_new) * DT
+            v[go] = v_new
+        walk = peds[rec.present[t, peds]]
+        if len(walk):
+            target = np.where(_peds_blocked(st, walk, t, rec), 0.0, [acts[i].v_des for i in walk])
+            v_new = v[walk] + np.clip((target - v[walk]) / DT, -3.0, 1.5) * DT
+            s[walk] += 0.5 * (v[walk] + v_new) * DT
+            v[walk] = v_new
     return rec
 
 
-def _ped_blocked(i: int, t: int, rec: Record, acts: list[Actor]) -> bool:
-    """A vehicle within 2 m of the point 1.2 m ahead of walker ``i``."""
-    h = rec.heading[t, i]
-    ahead = rec.pos[t, i] + 1.2 * np.array([math.cos(h), math.sin(h)])
-    veh = np.array([a.kind != "pedestrian" for a in acts]) & rec.present[t]
+def _poses(st: _Static, idx: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``[K, 2]`` and headings ``[K]`` of actors ``idx`` at arc lengths ``s [K]``."""
+    k = np.clip(s / st.spacing[idx], 0.0, st.num_points[idx] - 1.0)
+    k0 = np.minimum(k.astype(np.int64), st.num_points[idx] - 2)
+    f = k - k0
+    p = st.points[idx, k0] * (1 - f)[:, None] + st.points[idx, k0 + 1] * f[:, None]
+    h = st.heading[idx, k0] * (1 - f) + st.heading[idx, k0 + 1] * f
+    return p, (h + math.pi) % (2 * math.pi) - math.pi
+
+
+def _peds_blocked(st: _Static, walk: np.ndarray, t: int, rec: Record) -> np.ndarray:
+    """``[P]`` bool: a vehicle within 2 m of the point 1.2 m ahead of each walker."""
+    veh = ~st.is_ped & rec.present[t] & ~st.ghost
     if not veh.any():
-        return False
-    d = rec.pos[t, veh] - ahead
-    return bool((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).min() < 4.0)
+        return np.zeros(len(walk), bool)
+    h = rec.heading[t, walk]
+    ahead = rec.pos[t, walk] + 1.2 * np.stack([np.cos(h), np.sin(h)], -1)  # [P, 2]
+    d = rec.pos[t, veh][None] - ahead[:, None]  # [P, V, 2]
+    return (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]).min(axis=1) < 4.0
 
 
-def _vehicle_accel(acts: list[Actor], moving: list[int], t: int, rec: Record,
-                   conflict: np.ndarray) -> np.ndarray:
-    """IDM accelerations ``[len(moving)]`` at step ``t`` given every actor's recorded state.
+def _vehicle_accel(st: _Static, ii: np.ndarray, t: int, rec: Record, conflict: np.ndarray) -> np.ndarray:
+    """IDM accelerations ``[I]`` of the present vehicles ``ii`` at step ``t``.
 
-    Only present vehicles get a value (the rest 0); obstacles are the present actors ``J``.
+    Obstacles are all present actors ``J``, read from the record at step ``t``.
     """
-    acc = np.zeros(len(moving))
-    present = rec.present[t]
-    q_idx = [q for q, i in enumerate(moving) if present[i]]
-    if not q_idx:
-        return acc
-    ii = np.array([moving[q] for q in q_idx])  # [I]
-    jj = np.nonzero(present)[0]  # [J]
+    jj = np.nonzero(rec.present[t] & ~st.ghost)[0]  # [J]
     pos, head, speed = rec.pos[t, jj], rec.heading[t, jj], rec.v[t, jj]  # [J, 2], [J], [J]
-    size = np.array([acts[j].size for j in jj])
-    is_ped = np.array([acts[j].kind == "pedestrian" for j in jj])
-    s_i, v_i = rec.s[t, ii], rec.v[t, ii]
-    k0 = np.floor(s_i / PATH_SPACING_M).astype(np.int64)  # [I]
-    k0 = np.minimum(k0, np.array([len(acts[i].points) - LOOKAHEAD_M - 1 for i in ii]))
+    size, is_ped = st.size[jj], st.is_ped[jj]
+    s_i, v_i = rec.s[t, ii], rec.v[t, ii]  # [I]
+    k0 = np.minimum(np.floor(s_i / PATH_SPACING_M).astype(np.int64), st.num_points[ii] - LOOKAHEAD_M - 1)
     # every second point of the path ahead: 2 m chords are exact enough for these curves
-    win = np.stack([acts[i].points[k: k + LOOKAHEAD_M + 1: 2] for i, k in zip(ii, k0)])  # [I, W+1, 2]
+    win = st.points[ii[:, None], k0[:, None] + np.arange(0, LOOKAHEAD_M + 1, 2)]  # [I, W+1, 2]
     a_pts, ab = win[:, :-1], win[:, 1:] - win[:, :-1]  # [I, W, 2]
-    rel = pos[None, :, None, :] - a_pts[:, None]  # [I, J, W, 2]
-    ab2 = ab[..., 0] * ab[..., 0] + ab[..., 1] * ab[..., 1]  # [I, W]
-    tt = (rel[..., 0] * ab[:, None, :, 0] + rel[..., 1] * ab[:, None, :, 1]) / ab2[:, None]
-    tt = np.clip(tt, 0.0, 1.0)  # [I, J, W]
-    dx = rel[..., 0] - tt * ab[:, None, :, 0]
-    dy = rel[..., 1] - tt * ab[:, None, :, 1]
-    d2 = dx * dx + dy * dy
-    kbest = d2.argmin(axis=2)  # [I, J]
-    lat = np.sqrt(np.take_along_axis(d2, kbest[..., None], 2)[..., 0])
-    tbest = np.take_along_axis(tt, kbest[..., None], 2)[..., 0]
-    ahead = (k0[:, None] + 2 * (kbest + tbest)) * PATH_SPACING_M - s_i[:, None]  # [I, J]
-    seg_head = np.arctan2(ab[..., 1], ab[..., 0])  # [I, W]
-    dh = wrap_angle(head[None, :] - np.take_along_axis(seg_head, kbest, 1))  # [I, J]
-    valid = jj[None, :] != ii[:, None]
+    # only pairs (i, j) with j near the window are projected onto i's path
+    near = np.abs(pos[None, :, :] - win[:, LOOKAHEAD_M // 4][:, None, :]).max(-1) < LOOKAHEAD_M / 2 + 3  # [I, J]
+    pi, pj = np.nonzero(near)  # [P]
+    rel = pos[pj][:, None, :] - a_pts[pi]  # [P, W, 2]
+    abp = ab[pi]  # [P, W, 2]
+    ab2 = abp[..., 0] * abp[..., 0] + abp[..., 1] * abp[..., 1]  # [P, W]
+    tt = np.clip((rel[..., 0] * abp[..., 0] + rel[..., 1] * abp[..., 1]) / ab2, 0.0, 1.0)
+    dx = rel[..., 0] - tt * abp[..., 0]
+    dy = rel[..., 1] - tt * abp[..., 1]
+    d2 = dx * dx + dy * dy  # [P, W]
+    kb = d2.argmin(axis=1)  # [P]
+    rows = np.arange(len(pi))
+    lat = np.full(near.shape, np.inf)  # [I, J]
+    lat[pi, pj] = np.sqrt(d2[rows, kb])
+    ahead = np.full(near.shape, -np.inf)
+    ahead[pi, pj] = (k0[pi] + 2 * (kb + tt[rows, kb])) * PATH_SPACING_M - s_i[pi]
+    dh = np.zeros(near.shape)
+    dh[pi, pj] = wrap_angle(head[pj] - np.arctan2(abp[rows, kb, 1], abp[rows, kb, 0]))
+    valid = (jj[None, :] != ii[:, None]) & (jj[None, :] != st.origin[ii][:, None])
     aligned = (np.abs(dh) < math.pi / 4) & ~is_ped[None, :]
-    half = (np.array([acts[i].size for i in ii]) / 2)[:, None]  # [I, 1]
-    before = np.array([acts[i].route is None or rec.s[t, i] < acts[i].route.branch_s for i in ii])
+    half = st.size[ii][:, None] / 2  # [I, 1]
+    before = s_i < st.branch_s[ii]  # [I] not yet inside the intersection
     lead = valid & aligned & (lat < 1.6) & (ahead > 0)
     cross = valid & ~aligned & (lat < np.where(is_ped, 2.5, 2.0)[None, :]) & (ahead > half)
     cross &= (ahead <= 30.0) & (is_ped[None, :] | before[:, None])
@@ -218,26 +246,30 @@ def _vehicle_accel(acts: list[Actor], moving: list[int], t: int, rec: Record,
     v_lead = np.where(lead, speed[None, :] * np.cos(dh), 0.0)  # [I, J]
     # entrance rule: wait at the line while a conflicting vehicle is inside or came first
     d_stop, conn, zone = rec.d_stop[t, jj], rec.conn[t, jj], rec.zone_t[t, jj]  # [J]
-    eta = d_stop / np.maximum(speed, 0.5)
-    stop_gap = np.full(len(ii), np.inf)
-    for q, i in enumerate(ii):
-        d, ci = rec.d_stop[t, i], rec.conn[t, i]
-        if not (d <= YIELD_ZONE_M) or ci < 0 or v_i[q] ** 2 / (2 * 5.0) >= d - 0.5:
-            continue
-        conf = valid[q] & (conn >= 0) & conflict[ci, np.maximum(conn, 0)]
-        if not conf.any():
-            continue
-        eta_i, zone_i = d / max(v_i[q], 0.5), rec.zone_t[t, i]
-        first = (zone < zone_i) | ((zone == zone_i) & ((eta < eta_i) | ((eta == eta_i) & (jj < i))))
-        if (conf & rec.on_conn[t, jj]).any() or (conf & (d_stop < PRIORITY_ZONE_M) & first).any():
-            stop_gap[q] = d - half[q, 0] - 0.5
+    d_i, c_i, zone_i = rec.d_stop[t, ii], rec.conn[t, ii], rec.zone_t[t, ii]  # [I]
+    obey = (d_i <= YIELD_ZONE_M) & (c_i >= 0) & (v_i * v_i / (2 * 5.0) < d_i - 0.5)  # [I]
+    conf = valid & (conn >= 0)[None, :] & conflict[np.maximum(c_i, 0)[:, None], np.maximum(conn, 0)[None, :]]
+    eta = (d_stop / np.maximum(speed, 0.5))[None, :]
+    eta_i = (d_i / np.maximum(v_i, 0.5))[:, None]
+    first = (zone[None, :] < zone_i[:, None]) | (
+        (zone[None, :] == zone_i[:, None]) & ((eta < eta_i) | ((eta == eta_i) & (jj[None, :] < ii[:, None]))))
+    wait = conf & (rec.on_conn[t, jj][None, :] | ((d_stop < PRIORITY_ZONE_M)[None, :] & first))
+    stop_gap = np.where(obey & wait.any(axis=1), d_i - half[:, 0] - 0.5, np.inf)  # [I]
     gaps = np.concatenate([gap, stop_gap[:, None]], 1)  # [I, J + 1]
     v_leads = np.concatenate([v_lead, np.zeros((len(ii), 1))], 1)
-    v_t = np.array([np.interp(s / PATH_SPACING_M, np.arange(len(acts[i].v_allow)), acts[i].v_allow)
-                    for i, s in zip(ii, s_i)])
+    kf = s_i / PATH_SPACING_M
+    kk = np.minimum(kf.astype(np.int64), st.v_allow.shape[1] - 2)
+    frac = kf - kk
+    v_t = st.v_allow[ii, kk] * (1 - frac) + st.v_allow[ii, kk + 1] * frac  # [I]
     dv = v_i[:, None] - v_leads
     s_star = IDM_S0 + v_i[:, None] * IDM_T + v_i[:, None] * dv / (2 * math.sqrt(IDM_A * IDM_B))
     inter = np.where(np.isfinite(gaps), (np.maximum(s_star, 0.0) / np.maximum(gaps, 0.1)) ** 2, 0.0)
-    a = IDM_A * (1 - (v_i / np.maximum(v_t, 0.1)) ** 4 - inter.max(axis=1))
-    acc[q_idx] = np.clip(a, -MAX_DECEL, IDM_A)
-    return acc
+    acc = IDM_A * (1 - (v_i / np.maximum(v_t, 0.1)) ** 4 - inter.max(axis=1))
+    return np.clip(acc, -MAX_DECEL, IDM_A)
+
+
+def with_ghosts(rec: Record, origins: list[int]) -> Record:
+    """``rec`` with one more column per entry of ``origins``, a copy of that actor's column."""
+    idx = np.concatenate([np.arange(rec.s.shape[1]), np.asarray(origins, np.int64)])
+    return Record(**{k: getattr(rec, k)[:, idx] for k in
+                     ("s", "v", "pos", "heading", "present", "d_stop", "on_conn", "conn", "zone_t")})
