@@ -30,10 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.checkpoint import UnsafeCheckpointError
     from imr.constants import AV2_NUM_FUTURE
     from imr.predict import num_future_of, open_scenes, predict, resolve_device
 
+    errors: tuple[type[BaseException], ...] = USER_ERRORS
     try:
         scenes = open_scenes(args.data)
         if args.baseline:
@@ -43,14 +43,17 @@ def run(args: argparse.Namespace) -> int:
             model = Baseline(args.baseline, args.num_future or t_f, args.num_modes, dt)
             source = repr(model)
         else:
-            from imr.checkpoint import load_model
+            from imr.checkpoint import UnsafeCheckpointError, load_model  # imports lightning: only when needed
 
+            errors = (*USER_ERRORS, UnsafeCheckpointError)
             model = load_model(args.ckpt, map_location=resolve_device(args.device))
             source = f"imr:{args.ckpt}"
         pset = predict(model, scenes, args.out, batch_size=args.batch_size, iterations=args.iterations,
                        device=args.device, progress=not args.no_progress, all_iterations=args.all_iterations,
                        num_workers=args.num_workers, limit=args.limit, source=source)
-    except (*USER_ERRORS, UnsafeCheckpointError) as e:
+    except Exception as e:
+        if not isinstance(e, errors):
+            raise
         return fail("predict", e)
     extra = " (+ one PRED.iter{i}.parquet per iteration)" if args.all_iterations else ""
     print(f"imr predict: {len(pset)} scenes, K={pset.num_worlds}, T_f={pset.num_future}, "
