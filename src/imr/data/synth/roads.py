@@ -144,19 +144,16 @@ def build_intersection(rng: np.random.Generator, next_id) -> RoadMap:
             for i in range(num_lanes):
                 ids = []
                 for k in range(3):  # k = 0 near the stop line
-                    r0, r1 = breaks[k], breaks[k + 1]
-                    off = side * n[a]
                     # travel direction: inbound towards the centre (-u), outbound away (+u)
-                    ra, rb = (r1, r0) if side > 0 else (r0, r1)
-                    line = lambda o, ra=ra, rb=rb, off=off: np.stack(  # noqa: E731
-                        [u[a] * ra + off * o, u[a] * rb + off * o]
-                    )
-                    cl = np.linspace(line((i + 0.5) * w)[0], line((i + 0.5) * w)[1], 6)
+                    ra, rb = (breaks[k + 1], breaks[k]) if side > 0 else (breaks[k], breaks[k + 1])
+                    off = side * n[a]
+                    cl = np.linspace(*_arm_line(u[a], off, ra, rb, (i + 0.5) * w), 6)
                     inner = "DOUBLE_SOLID_YELLOW" if k == 0 else centre_far
                     between = "SOLID_WHITE" if k == 0 else "DASHED_WHITE"
                     lanes_id = next_id()
                     lanes[lanes_id] = Lane(
-                        id=lanes_id, centerline=cl, left=line(i * w), right=line((i + 1) * w),
+                        id=lanes_id, centerline=cl, left=_arm_line(u[a], off, ra, rb, i * w),
+                        right=_arm_line(u[a], off, ra, rb, (i + 1) * w),
                         left_mark=inner if i == 0 else between,
                         right_mark=curb if i == num_lanes - 1 else between,
                         is_intersection=False,
@@ -239,6 +236,11 @@ def build_intersection(rng: np.random.Generator, next_id) -> RoadMap:
     drivable[next_id()] = (box + 2.0) * np.stack([np.cos(ring), np.sin(ring)], -1)
     return RoadMap(lanes, crosswalks, drivable, routes, walks, parking, conflicts, route_probs,
                    num_lanes, float(rng.uniform(5.0, 300.0)))
+
+
+def _arm_line(u: np.ndarray, off: np.ndarray, ra: float, rb: float, o: float) -> np.ndarray:
+    """``[2, 2]`` segment from radius ``ra`` to ``rb`` along ``u``, shifted ``o`` along ``off``."""
+    return np.stack([u * ra + off * o, u * rb + off * o])
 
 
 def _length(poly: np.ndarray) -> float:

@@ -37,7 +37,8 @@ def dataset_stats(root: str | Path) -> dict:
         late.append(f["branch_step"] < 0 or f["branch_step"] >= AV2_NUM_HISTORY)
         n_alt += [len(a["probabilities"]) for a in side.values()]
         seen = {}
-        for tid, ty, c in zip(*(t.column(k).to_pylist() for k in ("track_id", "object_type", "object_category"))):
+        cols = (t.column(k).to_pylist() for k in ("track_id", "object_type", "object_category"))
+        for tid, ty, c in zip(*cols):
             seen[tid] = (ty, c)
         tracks.append(len(seen))
         for ty, c in seen.values():

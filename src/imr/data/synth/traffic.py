@@ -218,7 +218,8 @@ def _vehicle_accel(st: _Static, ii: np.ndarray, t: int, rec: Record, conflict: n
     win = st.points[ii[:, None], k0[:, None] + np.arange(0, LOOKAHEAD_M + 1, 2)]  # [I, W+1, 2]
     a_pts, ab = win[:, :-1], win[:, 1:] - win[:, :-1]  # [I, W, 2]
     # only pairs (i, j) with j near the window are projected onto i's path
-    near = np.abs(pos[None, :, :] - win[:, LOOKAHEAD_M // 4][:, None, :]).max(-1) < LOOKAHEAD_M / 2 + 3  # [I, J]
+    mid = win[:, LOOKAHEAD_M // 4][:, None, :]  # [I, 1, 2] middle of the window
+    near = np.abs(pos[None, :, :] - mid).max(-1) < LOOKAHEAD_M / 2 + 3  # [I, J]
     pi, pj = np.nonzero(near)  # [P]
     rel = pos[pj][:, None, :] - a_pts[pi]  # [P, W, 2]
     abp = ab[pi]  # [P, W, 2]
