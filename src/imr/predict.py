@@ -69,7 +69,8 @@ class ScenarioFolders(Sequence):
             return self._positions[scenario_id]
         except KeyError:
             where = self.folders[0].parent if self.folders else "?"
-            raise KeyError(f"scenario {scenario_id!r} is not among the {len(self)} scenario folders in {where}") from None
+            raise KeyError(f"scenario {scenario_id!r} is not among the {len(self)} scenario folders in {where}; "
+                           "give the data the predictions were made for") from None
 
 
 def open_scenes(path: str | os.PathLike):

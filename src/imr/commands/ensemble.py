@@ -20,13 +20,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from imr.ensemble import ensemble
-    from imr.predictions import read_predictions, write_predictions
+    from imr.predictions import PredictionFormatError, read_predictions, write_predictions
 
     try:
         if args.num_worlds < 1:
             raise ValueError(f"--num-worlds {args.num_worlds} must be >= 1")
         members = [read_predictions(p) for p in args.pred]
-        merged = ensemble(members, mode=args.mode, num_clusters=args.num_worlds, seed=args.seed, n_init=args.n_init)
+        try:
+            merged = ensemble(members, mode=args.mode, num_clusters=args.num_worlds, seed=args.seed, n_init=args.n_init)
+        except PredictionFormatError as e:  # members that do not fit together
+            raise PredictionFormatError(f"{e}; members {[str(p) for p in args.pred]} must predict the same scenes "
+                                        "and horizon (run imr predict on the same data)") from None
         write_predictions(merged, args.out)
     except USER_ERRORS as e:
         return fail("ensemble", e)
