@@ -143,6 +143,33 @@ def test_physical_plausibility(synth_dir):
                 assert err.max() < 0.1, f"{d.name}/{tid} heading disagrees with velocity"
 
 
+def test_map_geometry_is_connected_and_vehicles_stay_on_it(synth_dir):
+    import orjson
+    from matplotlib.path import Path as Polygon
+
+    close, rows = 0, 0
+    for d in _dirs(synth_dir)[:8]:
+        m = orjson.loads((d / f"log_map_archive_{d.name}.json").read_bytes())
+        lanes = m["lane_segments"]
+        xy = lambda pts: np.array([[p["x"], p["y"]] for p in pts])  # noqa: E731
+        for lane in lanes.values():  # consecutive lanes meet end to start
+            for s in lane["successors"]:
+                gap = np.linalg.norm(xy(lane["centerline"])[-1] - xy(lanes[str(s)]["centerline"])[0])
+                assert gap < 0.05, f"{d.name}: lane {lane['id']} -> {s} jumps {gap:.2f} m"
+        areas = [Polygon(xy(a["area_boundary"])) for a in m["drivable_areas"].values()]
+        df = _tracks(d)
+        veh = df[df.object_type == "vehicle"]
+        pts = veh[["position_x", "position_y"]].to_numpy()
+        inside = np.any([a.contains_points(pts) for a in areas], axis=0)
+        assert inside.mean() > 0.999, f"{d.name}: vehicles off the drivable area"
+        for _, g in veh.groupby("timestep"):  # vehicles (almost) never overlap
+            p = g[["position_x", "position_y"]].to_numpy()
+            dist = np.linalg.norm(p[:, None] - p[None], axis=-1)[np.triu_indices(len(p), 1)]
+            close += int((dist < 2.0).sum())
+            rows += len(p)
+    assert close / rows < 0.005
+
+
 def test_sidecar_taken_route_is_ground_truth(synth_dir):
     for d in _dirs(synth_dir):
         df = _tracks(d)

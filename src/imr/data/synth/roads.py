@@ -226,7 +226,7 @@ def build_intersection(rng: np.random.Generator, next_id) -> RoadMap:
         walks += [walk, walk[::-1].copy()]
         dw = num_lanes * w + 2.5
         drivable[next_id()] = np.stack(
-            [-n[a] * dw, u[a] * r_far - n[a] * dw, u[a] * r_far + n[a] * dw, n[a] * dw]
+            [-n[a] * dw, u[a] * (r_far + 1) - n[a] * dw, u[a] * (r_far + 1) + n[a] * dw, n[a] * dw]
         )
         for side_sign in (1.0, -1.0):
             for r in np.arange(r_stop + 20.0, r_far - 5.0, 7.0):
