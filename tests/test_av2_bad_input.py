@@ -161,3 +161,15 @@ def test_map_missing_lane_key(scenario):
     with pytest.raises(SceneError, match=r"malformed AV2 map.*left_lane_boundary") as e:
         read_scenario(scenario)
     assert str(json) in str(e.value)
+
+
+def test_null_track_id(scenario):
+    def null_first(t: pa.Table) -> pa.Table:
+        ids = t.column("track_id").to_pylist()
+        ids[3] = None
+        return t.set_column(t.schema.get_field_index("track_id"), "track_id", pa.array(ids, pa.string()))
+
+    path = _rewrite(scenario, null_first)
+    with pytest.raises(SceneError, match=r"null values in column\(s\) \['track_id'\]") as e:
+        read_scenario(scenario)
+    assert str(path) in str(e.value)

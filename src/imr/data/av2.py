@@ -89,7 +89,8 @@ def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
 
 
 def _first(column: pa.ChunkedArray):
-    return column.chunk(0)[0].as_py() if column.num_chunks and len(column.chunk(0)) else column[0].as_py()
+    """The value of a column's first row (the per-scenario columns repeat it on every row)."""
+    return column[0].as_py()
 
 
 def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) -> tuple[dict, Agents]:
@@ -103,10 +104,11 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
     n = table.num_rows
     if n == 0:
         raise SceneError(f"{path}: parquet has no rows; an AV2 scenario has one row per track and timestep")
+    nulls = [c for c in REQUIRED_COLUMNS if table.column(c).null_count]
+    if nulls:
+        raise SceneError(f"{path}: null values in column(s) {nulls}; every row needs all of {list(REQUIRED_COLUMNS)}")
     # --- tracks: first-appearance codes -> rank of the id in sorted order
     code, ids = _codes(table.column("track_id"))  # [n], [A]
-    if any(i is None for i in ids):
-        raise SceneError(f"{path}: track_id has null values")
     order = np.argsort(np.array(ids, dtype=object), kind="stable")
     rank = np.empty(len(ids), np.int64)
     rank[order] = np.arange(len(ids))
