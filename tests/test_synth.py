@@ -137,7 +137,7 @@ def test_physical_plausibility(synth_dir):
             # reported speed agrees with displacement (2 cm noise -> sigma 0.3 m/s at 10 Hz)
             assert np.abs(speed_fd - (speed[1:] + speed[:-1])[contiguous] / 2).max() < 2.0
             moving = speed > 2.0
-            if g.object_type.iloc[0] == "vehicle" and moving.any():
+            if g.object_type.iloc[0] not in ("pedestrian",) and moving.any():
                 dirn = np.arctan2(vel[moving, 1], vel[moving, 0])
                 err = np.abs((dirn - g.heading.to_numpy()[moving] + np.pi) % (2 * np.pi) - np.pi)
                 assert err.max() < 0.1, f"{d.name}/{tid} heading disagrees with velocity"

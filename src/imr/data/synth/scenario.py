@@ -24,6 +24,10 @@ from imr.data.synth.traffic import Actor, Record, make_path, simulate, with_ghos
 CITIES = ("austin", "boston", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
 POS_NOISE_M, HEADING_NOISE_RAD, VEL_NOISE_MPS = 0.02, 0.005, 0.03
 MAX_SCORED = 5
+# (AV2 object type, share of non-focal road users, desired speed range, length range)
+ROAD_USERS = (("bus", 0.05, (7.0, 10.0), (10.0, 12.0)), ("cyclist", 0.06, (4.0, 6.5), (1.7, 1.9)),
+              ("motorcyclist", 0.03, (8.0, 13.0), (2.0, 2.3)))
+STATIC_TYPES = ("static", "background", "construction", "riderless_bicycle", "unknown")
 FOCAL_LATEST_BRANCH = 100  # the focal enters the intersection by this step (futures diverge)
 ALTERNATIVES_METHOD = (
     "each route allowed from the agent's inbound lane re-simulated from step 49 with all other "
@@ -56,16 +60,28 @@ def lane_posterior(road: RoadMap, approach: int, lane: int) -> dict[str, float]:
     return {m: x / z for m, x in w.items()}
 
 
-def _vehicle(route: Route, s0: float, v_des: float, v0: float, t_spawn: int, size: float) -> Actor:
+def _vehicle(route: Route, s0: float, v_des: float, v0: float, t_spawn: int, size: float,
+             object_type: str = "vehicle") -> Actor:
     if route.profile is None:
         route.profile = make_path(route.points, PATH_SPACING_M, math.inf, curves=True)
     pts, head, v_curve, length = route.profile
     v_allow = np.minimum(v_curve, v_des)
-    return Actor("vehicle", pts, head, v_allow, length, s0, v0, v_des, t_spawn, size, route)
+    return Actor("vehicle", pts, head, v_allow, length, s0, v0, v_des, t_spawn, size, route,
+                 object_type=object_type)
 
 
 def _reroute(a: Actor, route: Route) -> Actor:
-    return _vehicle(route, a.s0, a.v_des, a.v0, a.t_spawn, a.size)
+    return _vehicle(route, a.s0, a.v_des, a.v0, a.t_spawn, a.size, a.object_type)
+
+
+def _road_user(rng: np.random.Generator) -> tuple[str, float, float]:
+    """(AV2 object type, desired speed m/s, length m) of a random road user other than the focal."""
+    u = rng.random()
+    for name, share, v_range, size_range in ROAD_USERS:
+        if u < share:
+            return name, float(rng.uniform(*v_range)), float(rng.uniform(*size_range))
+        u -= share
+    return "vehicle", float(rng.uniform(7.0, 13.0)), float(rng.uniform(4.0, 5.5))
 
 
 def generate_scenario(seed: int, index: int) -> SynthScenario:
@@ -127,14 +143,13 @@ def _attempt(rng: np.random.Generator, sid: str) -> SynthScenario | None:
             route = pick(k)
             s0 = float(rng.uniform(0.0, route.s[-1] - 10.0))
             if free(route, s0):
-                v_des = float(rng.uniform(7.0, 13.0))
-                actors.append(_vehicle(route, s0, v_des, v_des * float(rng.uniform(0.5, 1.0)), 0,
-                                       float(rng.uniform(4.0, 5.5))))
+                kind, v_des, size = _road_user(rng)
+                v0 = v_des * float(rng.uniform(0.5, 1.0))
+                actors.append(_vehicle(route, s0, v_des, v0, 0, size, kind))
     for k in lanes:
         for _ in range(int(rng.poisson(0.8))):
-            v_des = float(rng.uniform(7.0, 13.0))
-            actors.append(_vehicle(pick(k), 0.0, v_des, v_des * 0.8, int(rng.integers(1, 100)),
-                                   float(rng.uniform(4.0, 5.5))))
+            kind, v_des, size = _road_user(rng)
+            actors.append(_vehicle(pick(k), 0.0, v_des, v_des * 0.8, int(rng.integers(1, 100)), size, kind))
     # pedestrians on the crosswalks, parked vehicles at the kerb
     for walk in road.walks:
         for _ in range(int(rng.poisson(0.45))):
@@ -144,13 +159,22 @@ def _attempt(rng: np.random.Generator, sid: str) -> SynthScenario | None:
             s0 = max(0.0, -t * v_des / 10)
             if s0 < length - 1.0:
                 actors.append(Actor("pedestrian", pts, head, v_allow, length, s0, v_des, v_des,
-                                    max(t, 0), 0.6, spacing=0.5))
+                                    max(t, 0), 0.6, spacing=0.5, object_type="pedestrian"))
     slots = rng.permutation(len(road.parking))[: int(rng.integers(0, 4))]
     for k in slots:
         p, h = road.parking[int(k)]
         line = np.stack([p, p + np.array([math.cos(h), math.sin(h)])])
         pts, head, v_allow, _ = make_path(line, 0.5, 0.0, curves=False)
         actors.append(Actor("parked", pts, head, v_allow, 1e9, 0.0, 0.0, 0.0, 0, 4.6, spacing=0.5))
+    for _ in range(int(rng.integers(0, 3))):  # clutter beyond the sidewalk, seen for a while
+        walk = road.walks[int(rng.integers(len(road.walks)))]
+        out = walk[0] + (walk[0] - walk[1]) / np.linalg.norm(walk[0] - walk[1]) * 3.0
+        line = np.stack([out, out + (walk[1] - walk[0]) / np.linalg.norm(walk[1] - walk[0])])
+        pts, head, v_allow, _ = make_path(line, 0.5, 0.0, curves=False)
+        t_on = int(rng.integers(0, 90))
+        actors.append(Actor("static", pts, head, v_allow, 1e9, 0.0, 0.0, 0.0, t_on, 1.0, spacing=0.5,
+                            object_type=STATIC_TYPES[int(rng.integers(len(STATIC_TYPES)))],
+                            t_end=t_on + int(rng.integers(10, 60))))
     rec = simulate(actors, conflict, conn_index, AV2_NUM_STEPS)
     focal = actors[0]
     h = AV2_NUM_HISTORY - 1
@@ -182,7 +206,7 @@ def _finish(rng, sid, road, actors, rec: Record, conflict, conn_index, by_lane) 
     n = len(rows_a)
     heading = rec.heading[rows_t, rows_a]
     speed = rec.v[rows_t, rows_a]
-    kinds = np.array(["pedestrian" if a.kind == "pedestrian" else "vehicle" for a in actors])
+    kinds = np.array([a.object_type for a in actors])
     start = float(rng.integers(315_966_000, 316_000_000)) * 1e9
     city = CITIES[int(rng.integers(len(CITIES)))]
     columns = {

@@ -31,7 +31,7 @@ PRIORITY_ZONE_M = 20.0  # approaching vehicles this close compete by arrival tim
 
 @dataclass
 class Actor:
-    """One track. ``kind``: 'vehicle' (moving), 'parked' or 'pedestrian'."""
+    """One track. ``kind``: 'vehicle' (follows a route), 'parked', 'static' or 'pedestrian'."""
 
     kind: str
     points: np.ndarray  # [n, 2] path every PATH_SPACING_M (vehicles) or 0.5 m, extrapolated
@@ -45,6 +45,8 @@ class Actor:
     size: float  # vehicle length (m)
     route: Route | None = None
     spacing: float = PATH_SPACING_M
+    object_type: str = "vehicle"  # the AV2 ``object_type`` string
+    t_end: int = 10**6  # the track disappears at this step (static clutter)
 
     def pose(self, s: float) -> tuple[np.ndarray, float]:
         """Position [2] and heading at arc length ``s``."""
@@ -109,6 +111,7 @@ class _Static:
         self.spacing = np.array([a.spacing for a in acts])
         self.size = np.array([a.size for a in acts])
         self.is_ped = np.array([a.kind == "pedestrian" for a in acts])
+        self.mobile = np.array([a.kind in ("vehicle", "pedestrian") for a in acts])
         self.branch_s = np.array([a.route.branch_s if a.route else np.inf for a in acts])
         self.exit_s = np.array([a.route.exit_s if a.route else np.inf for a in acts])
         self.conn = np.array([conn_index[a.route.connector] if a.route else -1 for a in acts])
@@ -145,6 +148,7 @@ def simulate(actors: list[Actor], conflict: np.ndarray, conn_index: dict[int, in
         spawned = np.zeros(m, bool)
     t_spawn = np.array([a.t_spawn for a in acts])
     length = np.array([a.length for a in acts])
+    t_end = np.array([a.t_end for a in acts])
     moving = active[[acts[i].kind == "vehicle" for i in active]]
     peds = active[[acts[i].kind == "pedestrian" for i in active]]
     has_route = active[st.conn[active] >= 0]
@@ -152,12 +156,13 @@ def simulate(actors: list[Actor], conflict: np.ndarray, conn_index: dict[int, in
         for i in active[~spawned[active] & (t >= t_spawn[active])]:
             # late entries wait while their entry point is occupied
             near = False
-            if t_spawn[i] > 0 and t > 0 and rec.present[t - 1].any():
+            others = rec.present[t - 1] & st.mobile & ~st.ghost if t > 0 else None
+            if t_spawn[i] > 0 and t > 0 and acts[i].kind != "static" and others.any():
                 p0, _ = acts[i].pose(acts[i].s0)
-                d = rec.pos[t - 1, rec.present[t - 1]] - p0
+                d = rec.pos[t - 1, others] - p0
                 near = bool((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).min() < 64.0)
             spawned[i] = not near
-        rec.present[t, active] = spawned[active] & (s[active] <= length[active])
+        rec.present[t, active] = spawned[active] & (s[active] <= length[active]) & (t < t_end[active])
         rec.s[t, active], rec.v[t, active] = s[active], v[active]
         rec.pos[t, active], rec.heading[t, active] = _poses(st, active, s[active])
         r = has_route
