@@ -1,8 +1,20 @@
 """Synthetic AV2 world: procedural intersections and rule-based traffic in the exact AV2 layout,
 plus a route sidecar with every scored agent's alternative futures and their probabilities.
 
+Per scenario folder ``<id>/``: ``scenario_<id>.parquet`` (official 16 columns),
+``log_map_archive_<id>.json`` (official map keys) and ``routes_<id>.json``::
+
+    {"scenario_id": str, "method": str, "agents": {track_id: {
+        "routes": [maneuver, ...], "probabilities": [R], "taken": int,
+        "futures": [R][60][2] (global x, y, steps 50..109, noise-free), "branch_step": int}}}
+
+for the focal and every scored track (see `imr.data.synth.scenario` for how alternatives are
+re-simulated). Content: 3-/4-way intersections with 1-2 lanes a direction (`roads`), IDM
+traffic with first-come yielding at the stop line, walkers on crosswalks, parked cars and
+static clutter (`traffic`). Scenario ``k`` of seed ``s`` depends only on ``(s, k)``.
+
 Public API: `generate_dataset`, `generate_scenario`, `read_sidecar`, `RouteAlternatives`,
-`dataset_stats`.
+`dataset_stats`, `scenario_id`.
 """
 
 from __future__ import annotations
