@@ -117,3 +117,34 @@ def test_viz_cli_single_scene_and_gallery(av2_dirs, tmp_path):
                  "--dpi", "40"]) == 0
     n_train = len([d for d in av2_dirs if d.parent == train])
     assert len(list((tmp_path / "gal").glob("*.png"))) == n_train
+
+
+def test_synthetic_scene_draws_its_route_alternatives(tmp_path):
+    from imr.data.synth import generate_dataset, read_sidecar
+    from imr.predict import open_scenes
+    from imr.viz import ROUTE
+
+    (sid,) = generate_dataset(tmp_path / "syn", 1, seed=3, progress=False)
+    scene = open_scenes(tmp_path / "syn")[0]
+    routes = read_sidecar(tmp_path / "syn" / sid)
+    ax = Figure().add_subplot()
+    box = draw_scene(ax, scene, baseline_predictions(scene), routes=routes)
+    drawn = [l for l in ax.get_lines() if l.get_color() == ROUTE]
+    assert len(drawn) == sum(int((r.probabilities > 0).sum()) for r in routes.values())
+    assert "possible routes" in [t.get_text() for t in ax.get_legend().get_texts()]
+    for r in routes.values():  # the crop keeps every alternative in view
+        ends = r.futures[:, -1]
+        assert (ends[:, 0] > box[0]).all() and (ends[:, 0] < box[1]).all()
+        assert (ends[:, 1] > box[2]).all() and (ends[:, 1] < box[3]).all()
+
+
+def test_viz_cli_iteration_panels(av2_dirs, tmp_path):
+    train = av2_dirs[0].parent
+    pred = tmp_path / "cv.parquet"
+    assert main(["predict", "--baseline", "constant_velocity", "--data", str(train), "--out", str(pred), "--all-iterations",
+                 "--no-progress"]) == 0
+    assert (tmp_path / "cv.iter0.parquet").is_file()
+    out = tmp_path / "it.png"
+    assert main(["viz", "--pred", str(pred), "--data", str(train), "--scenario", av2_dirs[0].name, "--iterations",
+                 "--out", str(out), "--dpi", "40"]) == 0
+    assert out.read_bytes()[:8] == PNG_MAGIC

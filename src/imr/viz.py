@@ -34,6 +34,7 @@ from imr.predictions import ScenePrediction
 from imr.viz_map import draw_map
 
 HISTORY, FUTURE, PREDICTED, FOCAL, EGO, OTHER = "#2ca02c", "#ff7f0e", "#1f5fbf", "#d62728", "#444444", "#8fbf8f"
+ROUTE = "#8e44ad"  # synthetic route alternatives (purple: amber dashes are lane marks)
 SCORED = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
 BOX_SIZE = {  # (length, width) in metres of the drawn agent boxes
     int(ObjectType.VEHICLE): (4.6, 1.9), int(ObjectType.BUS): (11.0, 2.6),
@@ -76,8 +77,9 @@ def check_prediction(scene: Scene, pred: ScenePrediction | None, num_future: int
 
 
 def crop_box(scene: Scene, pred: ScenePrediction | None = None, margin: float = MARGIN_M,
-             min_size: float = MIN_SIZE_M, aspect: float = 1.0) -> tuple[float, float, float, float]:
-    """``(x0, x1, y0, y1)`` around the scored agents' history, ground-truth future and predictions.
+             min_size: float = MIN_SIZE_M, aspect: float = 1.0, routes: dict | None = None) -> tuple[float, float, float, float]:
+    """``(x0, x1, y0, y1)`` around the scored agents' history, ground-truth future and predictions
+    (and their synthetic route alternatives ``routes``, track id -> `RouteAlternatives`, if given).
 
     Padded by ``margin`` metres, at least ``min_size`` on its shorter side, widened to
     ``aspect`` = width / height.
@@ -88,6 +90,9 @@ def crop_box(scene: Scene, pred: ScenePrediction | None = None, margin: float = 
     if pred is not None:
         mine = np.isin(pred.track_id.astype(str), ag.track_id[idx].astype(str))
         pts.append(pred.trajectory[mine].reshape(-1, 2))
+    for tid in ag.track_id[idx] if routes else []:
+        if str(tid) in routes:
+            pts.append(np.asarray(routes[str(tid)].futures).reshape(-1, 2))
     pts = np.concatenate(pts) if sum(len(p) for p in pts) else ag.position[ag.valid]
     if len(pts) == 0:
         pts = np.zeros((1, 2))
@@ -114,13 +119,16 @@ def _nice_length(width: float) -> float:
 
 def draw_scene(ax: Axes, scene: Scene, pred: ScenePrediction | None = None, benchmark: Benchmark = "multi",
                box: tuple[float, float, float, float] | None = None, agents: Literal["scored", "all"] = "scored",
-               title: str | None = None, legend: bool = True, label_probabilities: bool = True) -> tuple[float, float, float, float]:
+               title: str | None = None, legend: bool = True, label_probabilities: bool = True,
+               routes: dict | None = None) -> tuple[float, float, float, float]:
     """Draw ``scene`` with ``pred`` (its global-frame prediction, or None) on ``ax``; returns the box used.
 
     ``agents``: draw predictions of the scored/focal agents only (default) or of every predicted agent.
+    ``routes``: synthetic route alternatives (``read_sidecar``), drawn dashed in purple: the
+    futures the agent would have driven on each open route (probability > 0).
     """
     check_prediction(scene, pred)
-    box = crop_box(scene, pred) if box is None else box
+    box = crop_box(scene, pred, routes=routes) if box is None else box
     ag, H = scene.agents, scene.num_history
     draw_map(ax, scene.map, box)
     scored = set(_scored(scene).tolist())
@@ -151,6 +159,16 @@ def draw_scene(ax: Axes, scene: Scene, pred: ScenePrediction | None = None, benc
                 ax.plot(xy[:, 0], xy[:, 1], color=PREDICTED, alpha=0.25 + 0.75 * p[k], lw=0.8 + 1.6 * p[k],
                         zorder=4, solid_capstyle="round")
                 ax.plot(*xy[-1], "o", color=PREDICTED, ms=2.5 + 2.5 * p[k], alpha=0.35 + 0.65 * p[k], zorder=4)
+    # route alternatives (synthetic ground-truth multimodality)
+    for tid, alt in (routes or {}).items():
+        rows_ = np.flatnonzero(ag.track_id.astype(str) == str(tid))
+        if not len(rows_) or not now[rows_[0]]:
+            continue
+        start = ag.position[rows_[0], H - 1]
+        for fut, p_r in zip(alt.futures, alt.probabilities):
+            if p_r > 0:
+                xy = np.vstack([start, fut])
+                ax.plot(xy[:, 0], xy[:, 1], color=ROUTE, lw=1.5, ls=(0, (3, 2)), alpha=0.95, zorder=4.6)
     # ground truth future and history
     for i in range(ag.num_agents):
         hist = ag.valid[i, :H]
@@ -195,6 +213,8 @@ def draw_scene(ax: Axes, scene: Scene, pred: ScenePrediction | None = None, benc
         ]
         if scene.num_future > 0:
             handles.append(Line2D([], [], color=FUTURE, lw=2.0, marker="*", ms=8, mec="black", mew=0.5, label="ground truth"))
+        if routes:
+            handles.append(Line2D([], [], color=ROUTE, lw=1.4, ls=(0, (3, 2)), label="possible routes"))
         if pred is not None:
             handles.append(Line2D([], [], color=PREDICTED, lw=2.0, marker="o", ms=4,
                                   label="predicted worlds" if benchmark == "multi" else "predicted modes"))
@@ -219,7 +239,7 @@ def _title(scene: Scene, pred: ScenePrediction | None, extra: str = "") -> str:
 
 def scene_figure(scene: Scene, pred: ScenePrediction | None = None, benchmark: Benchmark = "multi",
                  size_in: float = 8.0, **kwargs) -> Figure:
-    """One panel: `draw_scene` on a square figure with a title."""
+    """One panel: `draw_scene` (``kwargs`` go to it) on a square figure with a title."""
     fig = Figure(figsize=(size_in, size_in), layout="constrained")
     ax = fig.add_subplot()
     draw_scene(ax, scene, pred, benchmark, title=_title(scene, pred), **kwargs)
@@ -235,7 +255,7 @@ def iterations_figure(scene: Scene, preds: Sequence[ScenePrediction], iterations
     cols = min(n, 3)
     rows = math.ceil(n / cols)
     fig = Figure(figsize=(panel_in * cols, panel_in * rows + 0.4), layout="constrained")
-    box = crop_box(scene, preds[-1])
+    box = crop_box(scene, preds[-1], routes=kwargs.get("routes"))
     for j, (pred, it) in enumerate(zip(preds, iterations)):
         ax = fig.add_subplot(rows, cols, j + 1)
         draw_scene(ax, scene, pred, benchmark, box=box, title=f"iteration {it + 1} of {n}", legend=j == 0, **kwargs)

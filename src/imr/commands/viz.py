@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--benchmark", choices=["multi", "single"], default="multi",
                         help="probabilities: joint worlds (multi, default) or per-agent modes (single)")
     parser.add_argument("--agents", choices=["scored", "all"], default="scored", help="whose predictions to draw")
+    parser.add_argument("--no-routes", action="store_true",
+                        help="do not draw the route alternatives of synthetic scenes (imr synth sidecars)")
     parser.add_argument("--dpi", type=int, default=130, help="PNG resolution (default 130)")
 
 
@@ -43,14 +45,31 @@ def _iteration_sets(pred: Path):
     return sets
 
 
-def _draw(scene, pset, iter_sets, args):
+def _routes(scenes, sid: str):
+    """The synthetic route sidecar of scenario ``sid`` when the data are scenario folders that have one."""
+    from imr.predict import ScenarioFolders
+
+    if not isinstance(scenes, ScenarioFolders):
+        return None
+    try:
+        from imr.data.synth import read_sidecar
+
+        return read_sidecar(scenes.folders[scenes.index_of(sid)])
+    except (ImportError, FileNotFoundError):
+        return None
+
+
+def _draw(scenes, sid, pset, iter_sets, args):
     from imr.viz import iterations_figure, scene_figure
 
-    sid = scene.scenario_id
+    scene = scenes[scenes.index_of(sid)]
+    routes = None if args.no_routes else _routes(scenes, sid)
     if iter_sets:
         preds = [p.scene(sid) for p in iter_sets]
-        return iterations_figure(scene, preds, [p.iteration for p in iter_sets], args.benchmark, agents=args.agents)
-    return scene_figure(scene, pset.scene(sid) if pset is not None else None, args.benchmark, agents=args.agents)
+        return iterations_figure(scene, preds, [p.iteration for p in iter_sets], args.benchmark, agents=args.agents,
+                                 routes=routes)
+    return scene_figure(scene, pset.scene(sid) if pset is not None else None, args.benchmark, agents=args.agents,
+                        routes=routes)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,8 +87,7 @@ def run(args: argparse.Namespace) -> int:
             if pset is not None and args.scenario not in set(pset.scenario_ids):
                 raise KeyError(f"scenario {args.scenario!r} is not in {args.pred} ({len(pset)} scenes, "
                                f"first: {pset.scenario_ids[:3]}); pick one of its scenarios")
-            scene = scenes[scenes.index_of(args.scenario)]
-            save_figure(_draw(scene, pset, iter_sets, args), args.out, args.dpi)
+            save_figure(_draw(scenes, args.scenario, pset, iter_sets, args), args.out, args.dpi)
             print(f"imr viz: wrote {args.out}", file=sys.stderr)
             return 0
         if args.all < 1:
@@ -83,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
             raise KeyError(f"none of the {len(pset)} scenarios of {args.pred} is in {args.data}; "
                            "draw the predictions with the data they were made for")
         for sid in ids[: args.all]:
-            save_figure(_draw(scenes[scenes.index_of(sid)], pset, iter_sets, args), args.out / f"{sid}.png", args.dpi)
+            save_figure(_draw(scenes, sid, pset, iter_sets, args), args.out / f"{sid}.png", args.dpi)
         print(f"imr viz: wrote {min(args.all, len(ids))} figures to {args.out}", file=sys.stderr)
     except USER_ERRORS as e:
         return fail("viz", e)
