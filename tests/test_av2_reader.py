@@ -227,3 +227,19 @@ def test_row_order_does_not_matter(av2_dirs, tmp_path):
     assert (a.focal_index, a.av_index) == (b.focal_index, b.av_index)
     for name in ("track_id", "type", "category", "position", "heading", "velocity", "valid"):
         np.testing.assert_array_equal(getattr(a.agents, name), getattr(b.agents, name), err_msg=name)
+
+
+def test_with_and_without_parquet_statistics(av2_dirs, tmp_path):
+    """Per-scenario values come from footer statistics when present, else from the rows: same Scene."""
+    import pyarrow.parquet as pq
+
+    for d in av2_dirs:
+        dst = tmp_path / d.name
+        shutil.copytree(d, dst)
+        parquet, _ = find_scenario_files(dst)
+        pq.write_table(pq.read_table(parquet), parquet, write_statistics=False)
+        assert pq.ParquetFile(parquet).metadata.row_group(0).column(0).statistics is None
+        a, b = read_scenario(d), read_scenario(dst)
+        assert (a.scenario_id, a.city, a.focal_index, a.av_index) == (b.scenario_id, b.city, b.focal_index, b.av_index)
+        assert a.agents.num_steps == b.agents.num_steps
+        np.testing.assert_array_equal(a.agents.position, b.agents.position)

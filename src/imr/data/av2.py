@@ -37,6 +37,7 @@ REQUIRED_COLUMNS = (
     "position_x", "position_y", "heading", "velocity_x", "velocity_y",
     "scenario_id", "num_timestamps", "focal_track_id", "city",
 )  # fmt: skip
+_CONSTANT_COLUMNS = ("scenario_id", "num_timestamps", "focal_track_id", "city")  # one value per file
 _KINEMATICS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
 
@@ -62,21 +63,54 @@ def find_scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
     return parquet, json
 
 
-def _read_table(path: Path) -> pa.Table:
-    """The used columns of a scenario parquet; a corrupt file or missing column is a SceneError."""
+def _constants_from_stats(pf: pq.ParquetFile) -> dict | None:
+    """The per-scenario columns (`_CONSTANT_COLUMNS`) from the footer statistics, or None.
+
+    They repeat one value on every row, so where every row group's statistics say
+    ``min == max`` with no nulls the value is known without decoding the column (saves ~40 %
+    of the parquet read). Values of 64 bytes or more are not trusted (some writers truncate
+    long statistics); files without statistics (fastparquet) fall back to reading the columns.
+    """
+    md = pf.metadata
+    if md.num_rows == 0 or md.num_row_groups == 0:
+        return None
+    leaves = md.schema.names
+    out = {}
+    for name in _CONSTANT_COLUMNS:
+        if name not in leaves:
+            return None
+        i, value = leaves.index(name), None
+        for rg in range(md.num_row_groups):
+            st = md.row_group(rg).column(i).statistics
+            if st is None or not (st.has_min_max and st.has_null_count) or st.null_count or st.min != st.max:
+                return None
+            if (value is not None and st.min != value) or (isinstance(st.min, str) and len(st.min) >= 64):
+                return None
+            value = st.min
+        out[name] = value
+    return out
+
+
+def _read_table(path: Path) -> tuple[pa.Table, dict]:
+    """The used columns of a scenario parquet and its per-scenario values; errors are SceneErrors."""
     try:
         pf = pq.ParquetFile(path)
         names = set(pf.schema_arrow.names)
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
             raise SceneError(f"{path}: parquet lacks required column(s) {missing}; an AV2 scenario has {list(REQUIRED_COLUMNS)}")
-        return pf.read(columns=list(REQUIRED_COLUMNS), use_threads=False, use_pandas_metadata=False)
+        constants = _constants_from_stats(pf)
+        columns = [c for c in REQUIRED_COLUMNS if constants is None or c not in constants]
+        table = pf.read(columns=columns, use_threads=False, use_pandas_metadata=False)
     except SceneError:
         raise
     except (OSError, pa.ArrowException, ValueError) as e:
         msg = " ".join(str(e).split())
         raise SceneError(f"{path}: cannot read parquet ({type(e).__name__}: {msg}); the file is truncated or corrupt, "
                          "re-download it") from None
+    if constants is None and table.num_rows:
+        constants = {c: table.column(c)[0].as_py() for c in _CONSTANT_COLUMNS}
+    return table, constants or {}
 
 
 def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
@@ -88,11 +122,6 @@ def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
     return enc.indices.to_numpy(zero_copy_only=False).astype(np.int64), enc.dictionary.to_pylist()
 
 
-def _first(column: pa.ChunkedArray):
-    """The value of a column's first row (the per-scenario columns repeat it on every row)."""
-    return column[0].as_py()
-
-
 def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) -> tuple[dict, Agents]:
     """Read a scenario parquet → (meta ``{scenario_id, city, focal_track_id}``, `Agents`).
 
@@ -100,11 +129,11 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
     ``position [A, T, 2]``, ``heading [A, T]``, ``velocity [A, T, 2]``, ``valid [A, T]``.
     """
     path = Path(parquet_path)
-    table = _read_table(path)
+    table, constants = _read_table(path)
     n = table.num_rows
     if n == 0:
         raise SceneError(f"{path}: parquet has no rows; an AV2 scenario has one row per track and timestep")
-    nulls = [c for c in REQUIRED_COLUMNS if table.column(c).null_count]
+    nulls = [c for c in table.column_names if table.column(c).null_count]
     if nulls:
         raise SceneError(f"{path}: null values in column(s) {nulls}; every row needs all of {list(REQUIRED_COLUMNS)}")
     # --- tracks: first-appearance codes -> rank of the id in sorted order
@@ -129,7 +158,7 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
         raise SceneError(f"{path}: object_category outside 0..{int(max(TrackCategory))}")
     # --- steps
     ts = table.column("timestep").to_numpy().astype(np.int64)  # [n]
-    num_timestamps = int(_first(table.column("num_timestamps")))
+    num_timestamps = int(constants["num_timestamps"])
     T = num_timestamps if int(ts.max()) >= num_history else num_history
     if ts.min() < 0 or ts.max() >= T:
         raise SceneError(f"{path}: timestep outside 0..{T - 1} (num_timestamps = {num_timestamps})")
@@ -150,11 +179,8 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
     grid[flat] = kin
     grid = grid.reshape(A, T, 5)
     valid = (counts > 0).reshape(A, T)
-    meta = {
-        "scenario_id": str(_first(table.column("scenario_id"))),
-        "city": str(_first(table.column("city"))),
-        "focal_track_id": _first(table.column("focal_track_id")),
-    }
+    meta = {"scenario_id": str(constants["scenario_id"]), "city": str(constants["city"]),
+            "focal_track_id": constants["focal_track_id"]}
     agents = Agents(
         track_id=track_id,
         type=type_lut[type_code[first_row]],
