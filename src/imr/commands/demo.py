@@ -1,0 +1,44 @@
+"""``imr demo [--out DIR] [--quick]``: synth -> prep -> train -> predict -> evaluate -> gallery -> report.
+
+A second run into the same ``--out`` reuses every finished stage (see `imr.demo`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a tiny version (a few scenes, a tiny model, a few training steps) to check the pipeline")
+    parser.add_argument("--config", default=None, help="training RunConfig YAML (default configs/demo.yaml)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one training config value, e.g. --set trainer.max_epochs=2 (repeatable)")
+    parser.add_argument("--num-train", type=int, default=None, help="synthetic training scenarios")
+    parser.add_argument("--num-val", type=int, default=None, help="synthetic validation scenarios")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes for synth and prep")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: torch's own; --quick uses 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage headers stay)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from imr.demo import DemoError, demo_config, run_demo
+
+    try:
+        cfg = demo_config(args.quick, config=args.config, overrides=tuple(args.overrides),
+                          num_train=args.num_train, num_val=args.num_val, workers=args.workers, threads=args.threads,
+                          progress=False if args.no_progress else None)
+    except ValueError as e:
+        print(f"imr demo: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        report = run_demo(cfg, args.out)
+    except DemoError as e:
+        print(f"\nimr demo: error: {e}", file=sys.stderr)
+        return 1
+    print(report)
+    return 0

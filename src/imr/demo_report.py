@@ -1,0 +1,294 @@
+"""The demo's gallery and ``report.md``: metrics side by side, training time, figures, commands, machine.
+
+Metrics table (decision): rows are the AV2 metrics at K=6 and K=1; a predictor with fewer
+worlds (constant velocity has one) fills the K=6 rows with its values at its own K, which is
+what the metric gives when every one of its worlds is a candidate. Lower is better except for
+mode coverage. The best value of each row is bold.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# (group, metric name without K, K of the row or None, higher is better, meaning)
+ROWS: tuple[tuple[str, str, int | None, bool, str], ...] = (
+    ("multi", "avgBrierMinFDE", 6, False, "joint worlds: best-world mean FDE + (1 - p)^2 [m]"),
+    ("multi", "avgMinFDE", 6, False, "joint worlds: best-world mean FDE [m]"),
+    ("multi", "avgMinADE", 6, False, "joint worlds: best-world mean ADE [m]"),
+    ("multi", "actorMR", 6, False, "scored actors with FDE > 2 m in the best world"),
+    ("multi", "actorCR", 6, False, "scored actors colliding in the best world"),
+    ("multi", "avgMinFDE", 1, False, "most likely world: mean FDE [m]"),
+    ("multi", "avgMinADE", 1, False, "most likely world: mean ADE [m]"),
+    ("multi", "collision_rate", None, False, "(actor, world) pairs within 1 m of another scored actor"),
+    ("single", "brier-minFDE", 6, False, "focal agent: minFDE + (1 - p)^2 [m]"),
+    ("single", "minFDE", 6, False, "focal agent: best-mode FDE [m]"),
+    ("single", "minADE", 6, False, "focal agent: ADE of the best-FDE mode [m]"),
+    ("single", "MR", 6, False, "focal agent: best-mode FDE > 2 m"),
+    ("single", "minFDE", 1, False, "focal agent: most likely mode FDE [m]"),
+    ("single", "minADE", 1, False, "focal agent: most likely mode ADE [m]"),
+    ("synthetic", "mode_coverage", None, True, "true route alternatives some world ends within 2 m of"),
+    ("synthetic", "mode_coverage_weighted", None, True, "the same, weighted by route probability"),
+)
+HEADLINE = (("multi", "avgBrierMinFDE", 6), ("multi", "avgMinFDE", 6), ("single", "minFDE", 6),
+            ("multi", "avgMinFDE", 1), ("single", "minFDE", 1))
+
+
+def metric_value(results: dict, group: str, name: str, k: int | None) -> float | None:
+    """The value of one table row in ``evaluate`` results (K capped at the predictor's K)."""
+    values = results.get(group, {})
+    if k is None:
+        return values.get(name)
+    return values.get(f"{name}{min(k, int(results.get('num_worlds', k)))}")
+
+
+def row_label(name: str, k: int | None) -> str:
+    return name if k is None else f"{name}{k}"
+
+
+def metrics_table(metrics: dict[str, dict]) -> str:
+    """Markdown table: one row per metric, one column per predictor (in ``metrics`` order)."""
+    names = list(metrics)
+    head = "| metric | " + " | ".join(f"{n} (K={metrics[n]['num_worlds']})" for n in names) + " | meaning |"
+    lines = [head, "|" + "---|" * (len(names) + 2)]
+    for group, name, k, higher, meaning in ROWS:
+        vals = [metric_value(metrics[n], group, name, k) for n in names]
+        finite = [v for v in vals if v is not None and np.isfinite(v)]
+        best = (max(finite) if higher else min(finite)) if finite else None
+        cells = ["—" if v is None else (f"**{v:.3f}**" if v == best and len(finite) > 1 else f"{v:.3f}") for v in vals]
+        arrow = "↑" if higher else "↓"
+        lines.append(f"| {group} {row_label(name, k)} {arrow} | " + " | ".join(cells) + f" | {meaning} |")
+    return "\n".join(lines)
+
+
+def verdict(metrics: dict[str, dict], model: str = "IMR", baseline: str = "constant velocity") -> str:
+    """One sentence: does ``model`` beat ``baseline`` on the headline metrics, with the numbers."""
+    parts, wins = [], 0
+    for group, name, k in HEADLINE:
+        a, b = metric_value(metrics[model], group, name, k), metric_value(metrics[baseline], group, name, k)
+        if a is None or b is None:
+            continue
+        wins += a < b
+        parts.append(f"{group} {row_label(name, k)} {a:.3f} vs {b:.3f}")
+    if not parts:
+        return f"no common metrics between {model} and {baseline}"
+    word = "beats" if wins == len(parts) else ("does not beat" if wins == 0 else "partly beats")
+    return f"{model} {word} {baseline} ({wins} of {len(parts)} headline metrics lower): " + "; ".join(parts) + "."
+
+
+# --- gallery ------------------------------------------------------------------------------
+
+
+def pick_gallery(truth: list, n: int) -> list[int]:
+    """Indices of ``n`` val scenes, multimodal ones first: the focal agent has >= 2 possible routes."""
+    def n_routes(scene, routes) -> int:
+        if not routes or scene.focal_index < 0:
+            return 0
+        alt = routes.get(str(scene.agents.track_id[scene.focal_index]))
+        return 0 if alt is None else int((np.asarray(alt.probabilities) > 0).sum())
+
+    counts = [n_routes(s, r) for s, r in truth]
+    order = sorted(range(len(truth)), key=lambda i: (counts[i] < 2, i))
+    return order[:n]
+
+
+def draw_gallery(fig_dir: Path, truth: list, preds: dict, model, n: int, key: str) -> tuple[list[Path], bool]:
+    """``n`` PNGs, panels IMR | constant velocity on the same crop, plus one decoder-refinement
+    figure; reused when their marker matches ``key``. Returns (paths, reused)."""
+    from matplotlib.figure import Figure
+
+    from imr.demo import _done, _write_marker
+    from imr.predict import iteration_path, predict
+    from imr.predictions import read_predictions
+    from imr.viz import crop_box, draw_scene, iterations_figure, save_figure
+
+    m = _done(fig_dir, key)
+    if m is not None and all(Path(fig_dir / f).is_file() for f in m["figures"]):
+        return [fig_dir / f for f in m["figures"]], True
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    chosen = pick_gallery(truth, n)
+    names = [p for p in ("IMR", "constant velocity") if p in preds]
+    paths = []
+    for i in chosen:
+        scene = truth[i][0]
+        sp = {p: preds[p].scene(scene.scenario_id) for p in names}
+        box = crop_box(scene, sp[names[0]])
+        fig = Figure(figsize=(6.0 * len(names), 6.3), layout="constrained")
+        for j, p in enumerate(names):
+            ax = fig.add_subplot(1, len(names), j + 1)
+            draw_scene(ax, scene, sp[p], "multi", box=box, title=f"{p} (K={preds[p].num_worlds})", legend=j == 0)
+        fig.suptitle(f"scenario {scene.scenario_id}", fontsize=10)
+        path = fig_dir / f"{scene.scenario_id}.png"
+        save_figure(fig, path)
+        paths.append(path)
+    if chosen and model is not None and getattr(model, "cfg", None) is not None:
+        scene = truth[chosen[0]][0]
+        tmp = fig_dir / ".refine" / "pred.parquet"
+        predict(model, [scene], tmp, batch_size=1, progress=False, all_iterations=True)
+        sets, it = [], 0
+        while iteration_path(tmp, it).is_file():
+            sets.append(read_predictions(iteration_path(tmp, it)))
+            it += 1
+        if len(sets) > 1:
+            fig = iterations_figure(scene, [s.scene(scene.scenario_id) for s in sets], [s.iteration for s in sets])
+            path = fig_dir / f"refinement_{scene.scenario_id}.png"
+            save_figure(fig, path)
+            paths.append(path)
+    _write_marker(fig_dir, {"key": key, "done": True, "figures": [p.name for p in paths]})
+    return paths, False
+
+
+# --- machine and report -------------------------------------------------------------------
+
+
+def machine_info() -> dict[str, Any]:
+    """nproc, CPU model, OS, Python / torch versions, torch threads, GPU (if any)."""
+    import torch
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    return {"nproc": usable, "cpu_count": os.cpu_count(), "cpu": cpu, "os": platform.platform(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "gpu": gpu}
+
+
+@dataclass
+class DemoResult:
+    """Everything the report shows."""
+
+    cfg: Any  # DemoConfig
+    out: Path
+    run_dir: Path
+    run_cfg: Any  # RunConfig
+    train: dict  # the training stage marker
+    metrics: dict[str, dict]
+    figures: list[Path]
+    stage_times: dict[str, tuple[float, bool]]
+    total_seconds: float
+    config_path: Path
+
+
+def _rel(path: Path) -> str:
+    """``path`` relative to the working directory when it lies inside it, else absolute."""
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def commands(r: DemoResult) -> str:
+    """The stage-by-stage commands that reproduce the demo."""
+    c, out = r.cfg, Path(_rel(r.out))
+    q = shlex.quote
+    sets = ["data.source=synth", f"data.train_cache={out / 'cache/train'}", f"data.val_cache={out / 'cache/val'}",
+            *c.overrides]
+    run = Path(_rel(r.run_dir))
+    lines = [
+        f"imr synth --out {out / 'synth/train'} --num {c.num_train} --seed {c.seed} --split-offset 0 --workers {c.workers}",
+        f"imr synth --out {out / 'synth/val'} --num {c.num_val} --seed {c.seed} --split-offset {c.val_offset} --workers {c.workers}",
+        f"imr prep --source synth --raw {out / 'synth/train'} --out {out / 'cache/train'} --workers {c.workers}",
+        f"imr prep --source synth --raw {out / 'synth/val'} --out {out / 'cache/val'} --workers {c.workers}",
+        f"imr train --config {q(c.config)} " + " ".join(f"--set {q(s)}" for s in sets) + f" --run-dir {run}",
+        f"imr predict --ckpt {run / 'checkpoints/last.ckpt'} --data {out / 'cache/val'} --out {out / 'predictions/imr.parquet'}",
+        f"imr predict --baseline constant_velocity --data {out / 'cache/val'} --out {out / 'predictions/constant_velocity.parquet'}",
+        f"imr predict --baseline cv_multi --data {out / 'cache/val'} --out {out / 'predictions/cv_multi.parquet'}",
+        f"imr eval --pred {out / 'predictions/imr.parquet'} --data {out / 'synth/val'}",
+        f"imr viz --pred {out / 'predictions/imr.parquet'} --data {out / 'synth/val'} --all {c.num_gallery} --out {out / 'figures/imr'}",
+    ]
+    return "\n".join(lines)
+
+
+def write_report(r: DemoResult) -> Path:
+    """Write ``out/report.md`` atomically; returns its path."""
+    from imr.demo import describe
+
+    m, t = machine_info(), r.train
+    first = next(iter(r.metrics.values()))
+    quick = " (`--quick`: a tiny model trained for a few steps; the numbers only show that the pipeline runs)" \
+        if r.cfg.num_train < 50 else ""
+    tm = r.run_cfg.trainer
+    stage_rows = "\n".join(f"| {name} | {sec:.1f} | {'reused' if reused else 'ran'} |"
+                           for name, (sec, reused) in r.stage_times.items())
+    figs = "\n\n".join(f"![{p.stem}]({os.path.relpath(p, r.out)})" for p in r.figures) or "(no figures)"
+    text = f"""# IMR demo on the synthetic AV2 world
+
+{verdict(r.metrics) if "IMR" in r.metrics and "constant velocity" in r.metrics else ""}{quick}
+
+Validation: {r.cfg.num_val} synthetic scenarios (seed {r.cfg.seed}, indices from {r.cfg.val_offset}),
+{first.get('multi', {}).get('num_actors', '?')} scored actors, {first.get('single', {}).get('num_agents', '?')} focal agents,
+{first.get('synthetic', {}).get('num_alternatives', '?')} ground-truth route alternatives; training: {r.cfg.num_train} scenarios.
+Every predictor goes through the same `imr predict` → predictions file → `imr.evaluate` path.
+
+## Metrics
+
+{metrics_table(r.metrics)}
+
+Constant velocity has a single world, so its K=6 rows are its single-world values. Constant
+turn rate (`cv_multi`) is the hand-set 6-hypothesis baseline of `imr.baselines`. Ground-truth
+collision rate (reference): {first.get('multi', {}).get('gt_collision_rate', float('nan')):.3f}.
+All numbers: `metrics.json`.
+
+## Training
+
+- config: `{_rel(r.config_path)}`{' + overrides ' + ', '.join(f'`{o}`' for o in r.cfg.overrides) if r.cfg.overrides else ''}
+- run folder: `{_rel(r.run_dir)}` (evaluated: `checkpoints/last.ckpt`; TensorBoard / CSV logs inside)
+- {t['global_step']} optimiser steps, {t['epoch'] + 1} epochs (max_epochs={tm.max_epochs}, max_steps={tm.max_steps}),
+  batch {r.run_cfg.data.batch_size}, model width {r.run_cfg.model.hidden_dim}, {r.run_cfg.model.num_iterations} decoder iterations
+- **training time: {t['train_seconds']:.1f} s**{' (resumed from a killed run; this is the resumed part only)' if t.get('resumed') else ''}
+
+## Gallery
+
+Blue: predicted worlds (opacity = probability; the focal agent's endpoints carry it), orange:
+ground-truth future, green: history, red box: focal agent.
+
+{figs}
+
+## Reproduce
+
+```bash
+make demo          # = imr demo --out runs/demo; a second run reuses every finished stage
+```
+
+Stage by stage (what the demo does):
+
+```bash
+{commands(r)}
+```
+
+## Run
+
+| stage | seconds | |
+|---|---|---|
+{stage_rows}
+
+Total this run: {r.total_seconds:.1f} s.
+
+Machine: {m['nproc']} usable CPU cores (nproc; {m['cpu_count']} in the machine), {m['cpu']}; GPU: {m['gpu']};
+{m['os']}; Python {m['python']}, torch {m['torch']} ({m['torch_threads']} threads).
+
+Demo parameters: `{describe(r.cfg)}`
+"""
+    path = r.out / "report.md"
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+__all__ = ["DemoResult", "ROWS", "draw_gallery", "machine_info", "metric_value", "metrics_table",
+           "pick_gallery", "verdict", "write_report"]
