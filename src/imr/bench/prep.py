@@ -6,8 +6,10 @@ For the same AV2 scenario folders, in one run:
 (c) end-to-end ``imr prep`` (`imr.data.cache.prep`) throughput in scenarios/s with 1 worker
     and with ``--workers`` (default: all cores), on ``--copies`` copies of each scenario
     (folders of symlinks in a temporary directory; nothing is copied), caches in a temp dir.
-(a) and (b) alternate within every repetition so that both see the same machine load; the
-figures are medians over ``--repeat`` repetitions of the whole scenario set.
+(a) is also timed single-threaded (the reader itself reads single-threaded, and pyarrow's
+thread pool suffers most on a loaded machine). (a) and (b) alternate within every repetition
+so that both see the same machine load; the figures are medians over ``--repeat``
+repetitions of the whole scenario set.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import pyarrow.parquet as pq
 from imr.data.av2 import find_scenario_files, read_scenario
 from imr.paths import shared_data_dir
 
-DEFAULT_REPEAT = 300  # ~5 s for (a) + (b) on the three shared samples
+DEFAULT_REPEAT = 300  # ~6 s for (a) + (b) on the three shared samples
 DEFAULT_COPIES = 128  # inputs per scenario for (c)
 
 
@@ -43,30 +45,35 @@ def scenario_dirs(raw: Path) -> list[Path]:
     return sorted({p.parent for p in raw.rglob("scenario_*.parquet")})
 
 
-def read_floor(parquet: Path, json: Path) -> None:
-    """What any reader must pay: the parquet table and the parsed JSON."""
-    pq.read_table(parquet)
+def read_floor(parquet: Path, json: Path, use_threads: bool = True) -> None:
+    """What any reader must pay: the parquet table (all columns) and the parsed JSON."""
+    pq.read_table(parquet, use_threads=use_threads)
     orjson.loads(json.read_bytes())
 
 
-def time_read(dirs: list[Path], repeat: int) -> tuple[list[float], list[float]]:
-    """Per repetition, seconds for (a) the floor and (b) full Scenes of all ``dirs`` → two [repeat] lists."""
+def time_read(dirs: list[Path], repeat: int) -> dict[str, list[float]]:
+    """Per repetition, seconds for all ``dirs``: floor (pyarrow's default threaded read),
+    floor single-threaded, and full Scenes → ``{"floor", "floor_1t", "full"}``, [repeat] each."""
     files = [find_scenario_files(d) for d in dirs]
     for d, (p, j) in zip(dirs, files):  # warm-up: imports, page cache
         read_floor(p, j)
         read_scenario(d)
-    floor, full = [], []
+    out = {"floor": [], "floor_1t": [], "full": []}
     for _ in range(repeat):
         t0 = time.perf_counter()
         for p, j in files:
             read_floor(p, j)
         t1 = time.perf_counter()
+        for p, j in files:
+            read_floor(p, j, use_threads=False)
+        t2 = time.perf_counter()
         for d in dirs:
             read_scenario(d)
-        t2 = time.perf_counter()
-        floor.append(t1 - t0)
-        full.append(t2 - t1)
-    return floor, full
+        t3 = time.perf_counter()
+        out["floor"].append(t1 - t0)
+        out["floor_1t"].append(t2 - t1)
+        out["full"].append(t3 - t2)
+    return out
 
 
 def _replicate(dirs: list[Path], copies: int, root: Path) -> Path:
@@ -113,13 +120,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     n = len(dirs)
     print(f"imr bench prep: {n} AV2 scenarios under {raw}, {args.repeat} repetitions, medians")
-    floor, full = time_read(dirs, args.repeat)
-    a = statistics.median(floor) / n * 1e3
-    b = statistics.median(full) / n * 1e3
-    ratio = statistics.median(f / r for f, r in zip(full, floor))
-    print(f"(a) read parquet + JSON (floor): {a:7.3f} ms/scenario")
-    print(f"(b) full Scene (read_scenario):   {b:7.3f} ms/scenario")
-    print(f"    ratio b/a: {b / a:.2f} (median of per-repetition ratios {ratio:.2f}; target <= 2.0)")
+    t = time_read(dirs, args.repeat)
+    ms = {k: statistics.median(v) / n * 1e3 for k, v in t.items()}
+    print(f"(a) read parquet + JSON (floor):   {ms['floor']:7.3f} ms/scenario  (pq.read_table default threads)")
+    print(f"    same, single-threaded:         {ms['floor_1t']:7.3f} ms/scenario  (pq.read_table(use_threads=False))")
+    print(f"(b) full Scene (read_scenario):    {ms['full']:7.3f} ms/scenario")
+    for k, label in (("floor", "ratio b/a"), ("floor_1t", "ratio b/a, single-threaded floor")):
+        per_rep = statistics.median(f / r for f, r in zip(t["full"], t[k]))
+        print(f"    {label}: {ms['full'] / ms[k]:.2f} (median of per-repetition ratios {per_rep:.2f}; target <= 2.0)")
     res = time_prep(dirs, args.copies, args.workers)
     if isinstance(res, str):
         print(f"(c) imr prep end to end: {res}")
