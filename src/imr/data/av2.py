@@ -148,9 +148,9 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
     grows = np.flatnonzero(np.diff(np.maximum.accumulate(code), prepend=-1) > 0)  # [A] first row of code k
     first_row = grows[order]  # [A] first row of each (sorted) agent
     # --- types and categories from each track's first row
-    type_code, type_names = _codes(table.column("object_type"))
     try:
-        type_lut = np.array([OBJECT_TYPE_BY_NAME[t] for t in type_names], np.int64)
+        type_names = table.column("object_type").take(first_row).to_pylist()  # [A]
+        obj_type = np.array([OBJECT_TYPE_BY_NAME[t] for t in type_names], np.int64).reshape(A)
     except KeyError as e:
         raise SceneError(f"{path}: unknown object_type {e.args[0]!r}; expected one of {sorted(OBJECT_TYPE_BY_NAME)}") from None
     category = table.column("object_category").to_numpy()[first_row].astype(np.int64)  # [A]
@@ -175,19 +175,20 @@ def read_tracks(parquet_path: str | Path, num_history: int = AV2_NUM_HISTORY) ->
         where = "observed" if ts[r] < num_history else "future"
         raise SceneError(f"{path}: non-finite {_KINEMATICS[c]} ({kin[r, c]}) in {where} row of track "
                          f"{track_id[agent[r]]!r} at timestep {int(ts[r])}")
-    grid = np.zeros((A * T, 5), np.float64)
-    grid[flat] = kin
-    grid = grid.reshape(A, T, 5)
+    position = np.zeros((A * T, 2), np.float64)
+    velocity = np.zeros((A * T, 2), np.float64)
+    heading = np.zeros(A * T, np.float64)
+    position[flat, 0], position[flat, 1], heading[flat], velocity[flat, 0], velocity[flat, 1] = kin.T
     valid = (counts > 0).reshape(A, T)
     meta = {"scenario_id": str(constants["scenario_id"]), "city": str(constants["city"]),
             "focal_track_id": constants["focal_track_id"]}
     agents = Agents(
         track_id=track_id,
-        type=type_lut[type_code[first_row]],
+        type=obj_type,
         category=category,
-        position=grid[..., 0:2].copy(),
-        heading=grid[..., 2].copy(),
-        velocity=grid[..., 3:5].copy(),
+        position=position.reshape(A, T, 2),
+        heading=heading.reshape(A, T),
+        velocity=velocity.reshape(A, T, 2),
         valid=valid,
     )
     return meta, agents
