@@ -43,7 +43,8 @@ BOX_SIZE = {  # (length, width) in metres of the drawn agent boxes
 }
 DEFAULT_BOX = (1.0, 1.0)
 MARGIN_M = 12.0  # space kept around the scored agents
-MIN_SIZE_M = 40.0  # smallest side of the drawn box
+MIN_SIZE_M = 40.0  # smallest side of the drawn box (scenes with a map)
+MIN_SIZE_NO_MAP_M = 8.0  # the same for map-less (pedestrian) scenes
 LABEL_SPACING = 0.03  # probability labels closer than this fraction of the box width are merged away
 Benchmark = Literal["multi", "single"]
 
@@ -77,13 +78,18 @@ def check_prediction(scene: Scene, pred: ScenePrediction | None, num_future: int
 
 
 def crop_box(scene: Scene, pred: ScenePrediction | None = None, margin: float = MARGIN_M,
-             min_size: float = MIN_SIZE_M, aspect: float = 1.0, routes: dict | None = None) -> tuple[float, float, float, float]:
+             min_size: float | None = None, aspect: float = 1.0, routes: dict | None = None) -> tuple[float, float, float, float]:
     """``(x0, x1, y0, y1)`` around the scored agents' history, ground-truth future and predictions
     (and their synthetic route alternatives ``routes``, track id -> `RouteAlternatives`, if given).
 
-    Padded by ``margin`` metres, at least ``min_size`` on its shorter side, widened to
-    ``aspect`` = width / height.
+    Padded by ``margin`` metres (a third of it without a map), at least ``min_size`` on its
+    shorter side (default `MIN_SIZE_M`, or `MIN_SIZE_NO_MAP_M` for a scene without a map),
+    widened to ``aspect`` = width / height.
     """
+    if scene.map.num_polygons == 0:
+        margin = margin / 3 if margin == MARGIN_M else margin
+        min_size = MIN_SIZE_NO_MAP_M if min_size is None else min_size
+    min_size = MIN_SIZE_M if min_size is None else min_size
     ag, H = scene.agents, scene.num_history
     idx = _scored(scene)
     pts = [ag.position[idx][ag.valid[idx]]]  # observed and future rows of the scored agents
@@ -218,9 +224,8 @@ def draw_scene(ax: Axes, scene: Scene, pred: ScenePrediction | None = None, benc
         if pred is not None:
             handles.append(Line2D([], [], color=PREDICTED, lw=2.0, marker="o", ms=4,
                                   label="predicted worlds" if benchmark == "multi" else "predicted modes"))
-        handles += [
-            Line2D([], [], color=FOCAL, lw=2.2, marker="s", mec="black", mew=0.5, ms=6, label="focal agent"),
-        ]
+        if scene.focal_index >= 0:
+            handles.append(Line2D([], [], color=FOCAL, lw=2.2, marker="s", mec="black", mew=0.5, ms=6, label="focal agent"))
         if scene.av_index >= 0 and now[scene.av_index]:
             handles.append(Patch(facecolor=EGO, edgecolor="black", label="ego (AV)"))
         ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
