@@ -231,7 +231,17 @@ def train_config(cfg: DemoConfig, out: Path):
 
     fixed = ["data.source=synth", f"data.train_cache={(out / 'cache' / 'train').resolve()}",
              f"data.val_cache={(out / 'cache' / 'val').resolve()}", f"run_root={(out / 'train').resolve()}"]
-    return load_run_config(resolve_config_path(cfg.config), fixed + list(cfg.overrides))
+    quiet = [] if cfg.progress else ["trainer.enable_progress_bar=false"]
+    return load_run_config(resolve_config_path(cfg.config), fixed + list(cfg.overrides) + quiet)
+
+
+def _check_cache(path: Path, marker: dict) -> None:
+    """The cache at ``path`` opens and holds the number of scenes its marker says."""
+    from imr.data.cache import SceneCache
+
+    n = len(SceneCache(path))
+    if n != marker["num_scenes"]:
+        raise RuntimeError(f"{path}: {n} scenes, {marker['num_scenes']} expected; delete it and rerun the demo")
 
 
 def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tuple[Path, dict, bool]:
@@ -240,7 +250,11 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     from imr.config import to_dict
     from imr.train import CHECKPOINT_DIR, LAST_CKPT, train
 
-    key = _key("train", to_dict(run_cfg), train_marker, val_marker)
+    for split, marker in (("train", train_marker), ("val", val_marker)):
+        _check_cache(Path(getattr(run_cfg.data, f"{split}_cache")), marker)
+    settings = to_dict(run_cfg)
+    settings["trainer"].pop("enable_progress_bar", None)  # how it looks does not change what it learns
+    key = _key("train", settings, train_marker, val_marker)
     run_dir = (out / "train" / key).resolve()
     last = run_dir / CHECKPOINT_DIR / LAST_CKPT
     if (m := _done(run_dir, key)) is not None and last.is_file():

@@ -144,6 +144,45 @@ def draw_gallery(fig_dir: Path, truth: list, preds: dict, model, n: int, key: st
     return paths, False
 
 
+def training_curves(run_dir: Path, path: Path) -> Path | None:
+    """``train/loss`` and the validation FDEs against the step, from ``run_dir/csv/metrics.csv``.
+
+    Returns ``path`` (a PNG), or None when the run logged nothing.
+    """
+    import csv
+
+    from matplotlib.figure import Figure
+
+    from imr.viz import save_figure
+
+    file = run_dir / "csv" / "metrics.csv"
+    if not file.is_file():
+        return None
+    series: dict[str, list[tuple[int, float]]] = {}
+    with open(file, newline="") as f:
+        for row in csv.DictReader(f):
+            for name in ("train/loss", "val/minFDE6", "val/avgMinFDE6", "val/minFDE1"):
+                if row.get(name) and row.get("step"):
+                    series.setdefault(name, []).append((int(float(row["step"])), float(row[name])))
+    if "train/loss" not in series:
+        return None
+    fig = Figure(figsize=(10.0, 3.6), layout="constrained")
+    ax = fig.add_subplot(1, 2, 1)
+    step, loss = np.array(series["train/loss"]).T
+    ax.plot(step, loss, lw=0.8, color="#1f5fbf")
+    ax.set(xlabel="optimiser step", ylabel="train/loss", title="training loss")
+    ax = fig.add_subplot(1, 2, 2)
+    for name in ("val/minFDE6", "val/avgMinFDE6", "val/minFDE1"):
+        if name in series:
+            st, v = np.array(series[name]).T
+            ax.plot(st, v, "o-", ms=3, lw=1, label=name)
+    ax.set(xlabel="optimiser step", ylabel="m", title="validation")
+    if ax.lines:
+        ax.legend(fontsize=8)
+    save_figure(fig, path)
+    return path
+
+
 # --- machine and report -------------------------------------------------------------------
 
 
@@ -224,6 +263,8 @@ def write_report(r: DemoResult) -> Path:
     tm = r.run_cfg.trainer
     stage_rows = "\n".join(f"| {name} | {sec:.1f} | {'reused' if reused else 'ran'} |"
                            for name, (sec, reused) in r.stage_times.items())
+    curves = training_curves(r.run_dir, r.out / "figures" / "training.png")
+    curves_md = f"\n![training curves]({os.path.relpath(curves, r.out)})\n" if curves else ""
     figs = "\n\n".join(f"![{p.stem}]({os.path.relpath(p, r.out)})" for p in r.figures) or "(no figures)"
     text = f"""# IMR demo on the synthetic AV2 world
 
@@ -250,7 +291,7 @@ All numbers: `metrics.json`.
 - {t['global_step']} optimiser steps, {t['epoch'] + 1} epochs (max_epochs={tm.max_epochs}, max_steps={tm.max_steps}),
   batch {r.run_cfg.data.batch_size}, model width {r.run_cfg.model.hidden_dim}, {r.run_cfg.model.num_iterations} decoder iterations
 - **training time: {t['train_seconds']:.1f} s**{' (resumed from a killed run; this is the resumed part only)' if t.get('resumed') else ''}
-
+{curves_md}
 ## Gallery
 
 Blue: predicted worlds (opacity = probability; the focal agent's endpoints carry it), orange:
