@@ -79,6 +79,18 @@ def test_attention_broadcasts_keys_over_a_size_one_axis():
     torch.testing.assert_close(out, ref)
 
 
+def test_shared_attention_equals_per_receiver_attention():
+    layer = _attn()
+    g = torch.Generator().manual_seed(7)
+    x = torch.randn(4, 3, 8, generator=g)  # [M, G, D]: G receivers share the senders
+    k, v = torch.randn(4, 6, 8, generator=g), torch.randn(4, 6, 8, generator=g)
+    valid = torch.rand(4, 6, generator=g) > 0.3
+    valid[2] = False
+    ref = layer(x, k.unsqueeze(1).expand(4, 3, 6, 8), v.unsqueeze(1).expand(4, 3, 6, 8),
+                valid.unsqueeze(1).expand(4, 3, 6))
+    torch.testing.assert_close(layer.forward_shared(x, k, v, valid), ref)
+
+
 def test_attention_is_permutation_invariant_over_senders():
     layer = _attn()
     g = torch.Generator().manual_seed(3)
@@ -179,8 +191,12 @@ def test_fourier_embedding_and_compact_pair_embedding_agree():
     cats = torch.randn(2, 5, 4, 8, generator=g)
     dense = embed_pairs(emb, feats, valid, cats, compact=False)
     compact = embed_pairs(emb, feats, valid, cats, compact=True)
-    torch.testing.assert_close(dense, compact)
-    assert torch.all(compact[~valid] == 0) and dense.shape == (2, 5, 4, 8)
+    assert compact.values.shape == (int(valid.sum()), 8)
+    torch.testing.assert_close(dense.dense(), compact.dense())
+    assert torch.all(compact.dense()[~valid] == 0) and dense.values.shape == (2, 5, 4, 8)
+    layer = _attn()
+    for a, b in zip(layer.kv_relation(dense), layer.kv_relation(compact)):
+        torch.testing.assert_close(a[valid], b[valid])
     only_cats = FourierEmbedding(0, 8, 4)
     assert only_cats(None, cats).shape == cats.shape and only_cats.freqs is None
 

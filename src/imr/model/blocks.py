@@ -1,8 +1,9 @@
 """Decoder building blocks: interaction layer / block, trajectory re-encoder, world scorer.
 
-World queries are ``h [B, A, K, D]``. Every key/value that does not depend on the world
-index (history tokens, polygons, all relation embeddings) is projected once per layer
-module by `InteractionLayer.prepare` and broadcast over K (a size-1 axis).
+World queries are ``h [M, K, D]`` (M query rows, see `DecoderContext`). Every key/value
+that does not depend on the world index (history tokens, polygons, all relation embeddings)
+is projected once per layer module by `InteractionLayer.prepare` and shared by the K
+worlds (`RelationAttention.forward_shared`, or a size-1 broadcast axis).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import torch.nn as nn
 
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.layers import MLP, RelationAttention, gather_senders, self_attention
+from imr.model.layers import MLP, RelationAttention, self_attention
 
 
 def attention(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
@@ -34,31 +35,28 @@ class InteractionLayer(nn.Module):
         self.a2m = attention(cfg)
 
     def prepare(self, ctx: DecoderContext) -> Prepared:
-        """K-independent keys/values ``[B, A, 1, E, H*d]`` for this layer's weights."""
+        """K-independent keys/values ``[M, E, H*d]`` for this layer's weights."""
         out: Prepared = {}
-        k, v = self.t2m.kv_senders(ctx.x_t)  # [B, A, T_s, H*d]
+        k, v = self.t2m.kv_senders(ctx.x_t)  # [M, T_s, H*d]
         k_r, v_r = self.t2m.kv_relation(ctx.r_t)
-        out["t_k"], out["t_v"] = (k + k_r).unsqueeze(2), (v + v_r).unsqueeze(2)
+        out["t_k"], out["t_v"] = k + k_r, v + v_r
         if self.pl2m is not None and ctx.x_pl is not None:
-            k, v = self.pl2m.kv_senders(ctx.x_pl)  # [B, P, H*d]
-            k_r, v_r = self.pl2m.kv_relation(ctx.r_pl)  # [B, A, E, H*d]
-            out["pl_k"] = (gather_senders(k, ctx.pl_idx) + k_r).unsqueeze(2)
-            out["pl_v"] = (gather_senders(v, ctx.pl_idx) + v_r).unsqueeze(2)
-        k_r, v_r = self.a2m.kv_relation(ctx.r_a)  # [B, A, E, H*d]
-        out["a_kr"], out["a_vr"] = k_r.unsqueeze(2), v_r.unsqueeze(2)
+            k, v = self.pl2m.kv_senders(ctx.x_pl)  # [B*P, H*d]
+            k_r, v_r = self.pl2m.kv_relation(ctx.r_pl)  # [M, E, H*d]
+            out["pl_k"], out["pl_v"] = k[ctx.pl_idx] + k_r, v[ctx.pl_idx] + v_r
+        k_r, v_r = self.a2m.kv_relation(ctx.r_a)  # [M, E, H*d]
+        out["a_kr"], out["a_vr"] = k_r.unsqueeze(1), v_r.unsqueeze(1)  # broadcast over K
         return out
 
     def forward(self, h: torch.Tensor, ctx: DecoderContext, pre: Prepared) -> torch.Tensor:
-        """``h [B, A, K, D] -> [B, A, K, D]``."""
-        b, a, kk, _ = h.shape
-        h = self.t2m(h, pre["t_k"], pre["t_v"], ctx.t_valid.unsqueeze(2))
+        """``h [M, K, D] -> [M, K, D]``."""
+        h = self.t2m.forward_shared(h, pre["t_k"], pre["t_v"], ctx.t_valid)
         if "pl_k" in pre:
-            h = self.pl2m(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid.unsqueeze(2))
-        k, v = self.a2m.kv_senders(h)  # [B, A, K, H*d]
-        e = ctx.a_idx.shape[-1]
-        k = gather_senders(k.flatten(2), ctx.a_idx).view(b, a, e, kk, -1).transpose(2, 3)
-        v = gather_senders(v.flatten(2), ctx.a_idx).view(b, a, e, kk, -1).transpose(2, 3)
-        return self.a2m(h, k + pre["a_kr"], v + pre["a_vr"], ctx.a_valid.unsqueeze(2))
+            h = self.pl2m.forward_shared(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid)
+        k, v = self.a2m.kv_senders(h)  # [M, K, H*d]
+        k = k[ctx.a_idx].transpose(1, 2) + pre["a_kr"]  # [M, K, E, H*d]
+        v = v[ctx.a_idx].transpose(1, 2) + pre["a_vr"]
+        return self.a2m(h, k, v, ctx.a_valid.unsqueeze(1))
 
 
 class InteractionBlock(nn.Module):
@@ -73,7 +71,7 @@ class InteractionBlock(nn.Module):
         return [layer.prepare(ctx) for layer in self.layers]
 
     def forward(self, h: torch.Tensor, ctx: DecoderContext, pre: list[Prepared]) -> torch.Tensor:
-        """``h [B, A, K, D] -> [B, A, K, D]``."""
+        """``h [M, K, D] -> [M, K, D]``."""
         for layer, p in zip(self.layers, pre):
             h = layer(h, ctx, p)
         return self_attention(self.m2m, h)
@@ -98,7 +96,7 @@ class SegmentHead(nn.Module):
 class TrajectoryEncoder(nn.Module):
     """Re-embeds a whole trajectory: per-step MLP + step embedding, temporal self-attention
     over T_f, then an LSTM over T_f whose final state is the output.
-    ``y [B, A, K, T_f, 2] -> [B, A, K, D]``."""
+    ``y [..., T_f, 2] -> [..., D]``."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -131,5 +129,5 @@ class WorldScorer(nn.Module):
         b, _, kk, d = h.shape
         k, v = self.attn.kv_senders(h.transpose(1, 2))  # [B, K, A, H*d]
         x = self.token.expand(b, kk, d)  # [B, K, D]
-        x = self.attn(x, k, v, mask.unsqueeze(1))
+        x = self.attn(x, k, v, mask.unsqueeze(1))  # each world reads its own agents
         return self.out(x).squeeze(-1)

@@ -13,28 +13,39 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
+from imr.constants import TrackCategory
 from imr.model.config import ModelConfig
-from imr.model.layers import FourierEmbedding, embed_pairs, gather_senders, relative_features
-from imr.model.neighbors import radius_neighbors
+from imr.model.layers import FourierEmbedding, Pairs, embed_pairs, relative_features
+from imr.model.neighbors import active_rows, neighbors_in_table
 
 
 @dataclass
 class DecoderContext:
-    """K-independent inputs of the decoder. ``T_s`` = decoder history span."""
+    """K-independent inputs of the decoder, for the ``M`` query rows (agents present at
+    ``T_h - 1``; every agent with ``compact_relations=False``). ``T_s`` = history span."""
 
-    x_t: torch.Tensor  # [B, A, T_s, D] encoder tokens of each agent's last T_s steps
-    t_valid: torch.Tensor  # [B, A, T_s] bool (and the agent is a query)
-    r_t: torch.Tensor  # [B, A, T_s, D] history token relative to the anchor
-    x_pl: torch.Tensor | None  # [B, P, D] polygon tokens (None without a map)
-    pl_idx: torch.Tensor | None  # [B, A, E_pl]
-    pl_valid: torch.Tensor | None  # [B, A, E_pl]
-    r_pl: torch.Tensor | None  # [B, A, E_pl, D]
-    a_idx: torch.Tensor  # [B, A, E_a] other agents (same world) near the anchor
-    a_valid: torch.Tensor  # [B, A, E_a]
-    r_a: torch.Tensor  # [B, A, E_a, D]
-    query_valid: torch.Tensor  # [B, A] bool, agent present at T_h - 1
-    is_scored: torch.Tensor  # [B, A] int64, 1 for SCORED / FOCAL category tracks, else 0
+    rows: torch.Tensor  # [M] flat (b * A + a) index of each query row
+    num_scenes: int  # B
+    num_agents: int  # A
+    x_t: torch.Tensor  # [M, T_s, D] encoder tokens of the agent's last T_s steps
+    t_valid: torch.Tensor  # [M, T_s] bool
+    r_t: Pairs  # [M, T_s] history token relative to the anchor (+ time gap)
+    x_pl: torch.Tensor | None  # [B * P, D] polygon tokens (None without a map)
+    pl_idx: torch.Tensor | None  # [M, E_pl] rows of the polygon table
+    pl_valid: torch.Tensor | None  # [M, E_pl]
+    r_pl: Pairs | None  # [M, E_pl]
+    a_idx: torch.Tensor  # [M, E_a] query rows of other agents (same scene) near the anchor
+    a_valid: torch.Tensor  # [M, E_a]
+    r_a: Pairs  # [M, E_a]
+    is_scored: torch.Tensor  # [M] int64, 1 for SCORED / FOCAL category tracks, else 0
     scorer_mask: torch.Tensor  # [B, A] bool, agents the world scorer reads
+
+    def to_dense(self, x: torch.Tensor, fill: float = 0.0, dim: int = 0) -> torch.Tensor:
+        """Scatter ``x`` with M query rows on ``dim`` into ``B, A`` there (``fill`` elsewhere)."""
+        shape = list(x.shape)
+        shape[dim] = self.num_scenes * self.num_agents
+        out = x.new_full(shape, fill).index_copy(dim, self.rows, x)
+        return out.unflatten(dim, (self.num_scenes, self.num_agents))
 
 
 class DecoderRelations(nn.Module):
@@ -55,41 +66,57 @@ class DecoderRelations(nn.Module):
         compact = cfg.compact_relations
         pos, head = batch.agent_position, batch.agent_heading  # [B, A, T_h, 2], [B, A, T_h]
         valid = batch.agent_valid & batch.agent_mask.unsqueeze(-1)
-        t_h = pos.shape[2]
+        b, a, t_h = valid.shape
+        dev = pos.device
         span = min(cfg.decoder_history_span, t_h)
-        query_valid = valid[:, :, -1]  # [B, A]
-        p0, h0 = pos[:, :, -1], head[:, :, -1]  # anchors [B, A, 2], [B, A]
+        now = valid[:, :, -1].reshape(b * a)  # present at T_h - 1
+        rows, inv = active_rows(now, compact)  # [M]
+        b_r = rows // a
+        ok = now[rows]
+        p0 = pos[:, :, -1].reshape(b * a, 2)
+        h0 = head[:, :, -1].reshape(b * a)
+        p_r, h_r = p0[rows], h0[rows]  # anchors [M, 2], [M]
         # own history (last `span` steps) relative to the anchor, with the time gap
-        t_valid = valid[:, :, -span:] & query_valid.unsqueeze(-1)
-        r_t = relative_features(p0.unsqueeze(2), h0.unsqueeze(2), pos[:, :, -span:],
-                                head[:, :, -span:])  # [B, A, T_s, 3]
-        gap = torch.arange(-span + 1, 1, device=pos.device, dtype=pos.dtype)
+        hist_pos = pos.reshape(b * a, t_h, 2)[rows, -span:]
+        hist_head = head.reshape(b * a, t_h)[rows, -span:]
+        t_valid = valid.reshape(b * a, t_h)[rows, -span:] & ok.unsqueeze(-1)  # [M, T_s]
+        r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), hist_pos, hist_head)
+        gap = torch.arange(-span + 1, 1, device=dev, dtype=pos.dtype)
         r_t = torch.cat([r_t, gap.expand(r_t.shape[:-1]).unsqueeze(-1)], dim=-1)
         r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact)
-        # polygons near the anchor
-        pl_idx = pl_valid = r_pl = None
+        x_t = x_a.reshape(b * a, t_h, -1)[rows, -span:]
+        # polygons of the scene near the anchor
+        x_pl_flat = pl_idx = pl_valid = r_pl = None
         if cfg.use_map:
             assert x_pl is not None
-            pl_idx, pl_valid = radius_neighbors(p0, query_valid, batch.polygon_position,
-                                                batch.polygon_valid, cfg.pl2m_radius,
-                                                cfg.pl2m_neighbors)
-            r_pl = relative_features(
-                p0.unsqueeze(2), h0.unsqueeze(2), gather_senders(batch.polygon_position, pl_idx),
-                gather_senders(batch.polygon_orientation.unsqueeze(-1), pl_idx).squeeze(-1))
+            p = x_pl.shape[1]
+            idx, pl_valid = neighbors_in_table(p_r, ok, batch.polygon_position[b_r],
+                                               batch.polygon_valid[b_r], cfg.pl2m_radius,
+                                               cfg.pl2m_neighbors)  # [M, E]
+            pl_idx = b_r.unsqueeze(-1) * p + idx
+            r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1),
+                                     batch.polygon_position.reshape(b * p, 2)[pl_idx],
+                                     batch.polygon_orientation.reshape(b * p)[pl_idx])
             r_pl = embed_pairs(self.r_pl_emb, r_pl, pl_valid, compact=compact)
-        # other agents near the anchor (their features come from the same world)
-        a_idx, a_valid = radius_neighbors(p0, query_valid, p0, query_valid, cfg.a2m_radius,
-                                          cfg.a2m_neighbors, exclude_self=True)
-        r_a = relative_features(p0.unsqueeze(2), h0.unsqueeze(2), gather_senders(p0, a_idx),
-                                gather_senders(h0.unsqueeze(-1), a_idx).squeeze(-1))
+            x_pl_flat = x_pl.reshape(b * p, -1)
+        # other agents of the scene near the anchor (their features come from the same world)
+        agents = torch.arange(a, device=dev)
+        cand = b_r.unsqueeze(-1) * a + agents  # [M, A] flat agent index
+        cand_valid = now[cand] & (cand != rows.unsqueeze(-1))
+        idx, a_valid = neighbors_in_table(p_r, ok, p0[cand], cand_valid, cfg.a2m_radius,
+                                          cfg.a2m_neighbors)
+        a_src = torch.gather(cand, 1, idx)
+        r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), p0[a_src], h0[a_src])
         r_a = embed_pairs(self.r_a_emb, r_a, a_valid, compact=compact)
         # who the world scorer reads: scored agents, else predicted, else anyone present
-        scorer_mask = batch.score_mask & query_valid
-        for fallback in (batch.predict_mask & query_valid, query_valid):
+        now_ba = now.view(b, a)
+        scorer_mask = batch.score_mask & now_ba
+        for fallback in (batch.predict_mask & now_ba, now_ba):
             scorer_mask = torch.where(scorer_mask.any(-1, keepdim=True), scorer_mask, fallback)
-        is_scored = (batch.agent_category >= 2).long() * batch.agent_mask
+        scored = (batch.agent_category >= int(TrackCategory.SCORED_TRACK)) & batch.agent_mask
         return DecoderContext(
-            x_t=x_a[:, :, -span:], t_valid=t_valid, r_t=r_t, x_pl=x_pl, pl_idx=pl_idx,
-            pl_valid=pl_valid, r_pl=r_pl, a_idx=a_idx, a_valid=a_valid, r_a=r_a,
-            query_valid=query_valid, is_scored=is_scored, scorer_mask=scorer_mask,
+            rows=rows, num_scenes=b, num_agents=a, x_t=x_t, t_valid=t_valid, r_t=r_t,
+            x_pl=x_pl_flat, pl_idx=pl_idx, pl_valid=pl_valid, r_pl=r_pl, a_idx=inv[a_src],
+            a_valid=a_valid, r_a=r_a, is_scored=scored.reshape(b * a)[rows].long(),
+            scorer_mask=scorer_mask,
         )

@@ -1,7 +1,7 @@
 """IMR's iterative, segmented decoder (DESIGN.md, "Iterative decoder").
 
 ```
-F = F_0 = mode_embedding[K] + role_embedding[scored?]          # [B, A, K, D]
+F = F_0 = mode_embedding[K] + role_embedding[scored?]          # [M, K, D] query rows
 for i in range(N):
     if i > 0: F = F_prev + traj_encoder(y.detach())
     h = F
@@ -37,7 +37,8 @@ class QueryInit(nn.Module):
         self.role_emb = nn.Embedding(2, d)
 
     def forward(self, ctx: DecoderContext) -> torch.Tensor:
-        return self.mode_emb + self.role_emb(ctx.is_scored).unsqueeze(2)
+        """``[M, K, D]`` for the query rows of ``ctx``."""
+        return self.mode_emb + self.role_emb(ctx.is_scored).unsqueeze(1)
 
 
 class IterativeDecoder(nn.Module):
@@ -59,9 +60,7 @@ class IterativeDecoder(nn.Module):
 
     def forward(self, ctx: DecoderContext, iterations: int):
         cfg = self.cfg
-        f = self.query_init(ctx)  # [B, A, K, D]
-        b, a, _ = ctx.x_t.shape[:3]
-        f = f.expand(b, a, cfg.num_modes, cfg.hidden_dim)
+        f = self.query_init(ctx)  # [M, K, D]
         locs, scales = [], []
         prepared = [None] * len(self.blocks)
         f_prev, y = None, None
@@ -77,13 +76,25 @@ class IterativeDecoder(nn.Module):
             for head in self.heads[i]:
                 h = maybe_checkpoint(cfg.activation_checkpointing,
                                      lambda h_, blk=block, p=prepared[bi]: blk(h_, ctx, p), h)
-                mu, sc = head(h)  # [B, A, K, T_f/S, 2]
+                mu, sc = head(h)  # [M, K, T_f/S, 2]
                 mus.append(mu)
                 bs.append(sc)
-            y = torch.cat(mus, dim=-2)  # [B, A, K, T_f, 2]
+            y = torch.cat(mus, dim=-2)  # [M, K, T_f, 2]
             locs.append(y)
             scales.append(torch.cat(bs, dim=-2))
             f_prev = h
-        world_logits = self.scorer(f_prev, ctx.scorer_mask)  # [B, K]
-        mode_logits = self.mode_head(f_prev).squeeze(-1)  # [B, A, K]
-        return torch.stack(locs), torch.stack(scales), world_logits, mode_logits
+        return finish(ctx, locs, scales, f_prev, self.scorer, self.mode_head)
+
+
+def finish(ctx: DecoderContext, locs: list[torch.Tensor], scales: list[torch.Tensor],
+           h: torch.Tensor, scorer: WorldScorer, mode_head: nn.Module):
+    """Row outputs -> dense ``(loc, scale [I, B, A, K, T_f, 2], world [B, K], mode [B, A, K])``.
+
+    Agents that are not query rows (absent at ``T_h - 1``, never predicted) get loc 0,
+    scale 1 and mode logit 0, all finite.
+    """
+    world_logits = scorer(ctx.to_dense(h), ctx.scorer_mask)  # [B, K]
+    mode_logits = ctx.to_dense(mode_head(h).squeeze(-1))  # [B, A, K]
+    loc = ctx.to_dense(torch.stack(locs), dim=1)
+    scale = ctx.to_dense(torch.stack(scales), fill=1.0, dim=1)
+    return loc, scale, world_logits, mode_logits

@@ -28,7 +28,7 @@ from imr.model.config import ModelConfig
 from imr.model.layers import (
     FourierEmbedding, RelationAttention, embed_pairs, gather_senders, relative_features,
 )
-from imr.model.neighbors import radius_neighbors, temporal_neighbors
+from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
 
 
 def _attn(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
@@ -137,63 +137,72 @@ class AgentEncoder(nn.Module):
         ], dim=-1)
 
     def forward(self, batch, x_pl: torch.Tensor | None) -> torch.Tensor:
+        """Tokens are rows ``(b, a, t)`` of a flat table; with ``compact_relations`` only valid
+        agent-timesteps are computed (the rest stay zero: they are masked everywhere)."""
         cfg = self.cfg
         pos, head, vel = batch.agent_position, batch.agent_heading, batch.agent_velocity
         valid = batch.agent_valid & batch.agent_mask.unsqueeze(-1)  # [B, A, T]
         b, a, t = valid.shape
-        compact = cfg.compact_relations
-        x = self.x_emb(self.input_features(pos, head, vel, valid),
-                       self.agent_type(batch.agent_type).unsqueeze(2))  # [B, A, T, D]
-        # temporal: own previous steps, relation includes the (negative) time gap
-        t_idx, t_valid = temporal_neighbors(valid, cfg.time_span)  # [T, s], [B, A, T, s]
-        gap = (t_idx - torch.arange(t, device=pos.device).unsqueeze(-1)).to(pos.dtype)
-        r_t = relative_features(pos.unsqueeze(3), head.unsqueeze(3), pos[:, :, t_idx],
-                                head[:, :, t_idx])  # [B, A, T, s, 3]
-        r_t = torch.cat([r_t, gap.expand(b, a, t, -1).unsqueeze(-1)], dim=-1)
+        n, compact, dev = b * a * t, cfg.compact_relations, pos.device
+        flat_valid = valid.reshape(n)
+        rows, inv = active_rows(flat_valid, compact)  # [M], [N]
+        b_r, a_r, t_r = rows // (a * t), (rows // t) % a, rows % t
+        tok_pos, tok_head = pos.reshape(n, 2), head.reshape(n)
+        p_r, h_r, ok_r = tok_pos[rows], tok_head[rows], flat_valid[rows]  # [M, 2], [M], [M]
+        feats = self.input_features(pos, head, vel, valid).reshape(n, -1)[rows]  # [M, 4]
+        x = self.x_emb(feats, self.agent_type(batch.agent_type)[b_r, a_r])  # [M, D]
+        # temporal: own previous steps (flat index - gap), relation includes the time gap
+        gaps = torch.arange(1, cfg.time_span + 1, device=dev)
+        src = rows.unsqueeze(-1) - gaps  # [M, s] flat rows of (b, a, t - gap)
+        in_range = (t_r.unsqueeze(-1) - gaps) >= 0
+        src = torch.where(in_range, src, rows.unsqueeze(-1))
+        t_valid = in_range & flat_valid[src] & ok_r.unsqueeze(-1)  # [M, s]
+        t_idx = inv[src]
+        r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[src], tok_head[src])
+        r_t = torch.cat([r_t, (-gaps).to(pos.dtype).expand(r_t.shape[:-1]).unsqueeze(-1)], -1)
         r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact)
-        # map -> agent: polygons near each agent-timestep token
+        # map -> agent: polygons of the token's scene near it
         if cfg.use_map:
             assert x_pl is not None
-            tok_pos, tok_head = pos.reshape(b, a * t, 2), head.reshape(b, a * t)
-            pl_idx, pl_valid = radius_neighbors(
-                tok_pos, valid.reshape(b, a * t), batch.polygon_position, batch.polygon_valid,
-                cfg.pl2a_radius, cfg.pl2a_neighbors)  # [B, A*T, E]
-            r_pl = relative_features(
-                tok_pos.unsqueeze(-2), tok_head.unsqueeze(-1),
-                gather_senders(batch.polygon_position, pl_idx),
-                gather_senders(batch.polygon_orientation.unsqueeze(-1), pl_idx).squeeze(-1))
+            p = x_pl.shape[1]
+            pl_pos = batch.polygon_position.reshape(b * p, 2)
+            pl_ori = batch.polygon_orientation.reshape(b * p)
+            pl_idx, pl_valid = neighbors_in_table(
+                p_r, ok_r, batch.polygon_position[b_r], batch.polygon_valid[b_r],
+                cfg.pl2a_radius, cfg.pl2a_neighbors)  # [M, E]
+            pl_flat = b_r.unsqueeze(-1) * p + pl_idx  # rows of the [B*P] polygon table
+            r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), pl_pos[pl_flat],
+                                     pl_ori[pl_flat])
             r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact)
-        # social: other agents at the same step, per step as a batch of B*T scenes
-        s_pos = pos.transpose(1, 2).reshape(b * t, a, 2)
-        s_head = head.transpose(1, 2).reshape(b * t, a)
-        s_valid = valid.transpose(1, 2).reshape(b * t, a)
-        a_idx, a_valid = radius_neighbors(s_pos, s_valid, s_pos, s_valid, cfg.a2a_radius,
-                                          cfg.a2a_neighbors, exclude_self=True)  # [B*T, A, E]
-        r_a = relative_features(s_pos.unsqueeze(-2), s_head.unsqueeze(-1),
-                                gather_senders(s_pos, a_idx),
-                                gather_senders(s_head.unsqueeze(-1), a_idx).squeeze(-1))
+            x_pl_flat = x_pl.reshape(b * p, -1)
+        # social: other agents of the scene at the same step
+        agents = torch.arange(a, device=dev)
+        cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [M, A] flat rows
+        cand_valid = flat_valid[cand] & (agents != a_r.unsqueeze(-1))
+        a_idx, a_valid = neighbors_in_table(p_r, ok_r, tok_pos[cand], cand_valid,
+                                            cfg.a2a_radius, cfg.a2a_neighbors)  # [M, E]
+        a_src = torch.gather(cand, 1, a_idx)
+        r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[a_src],
+                                tok_head[a_src])
         r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact)
+        a_idx = inv[a_src]
 
         for i in range(cfg.num_agent_layers):
             def layer(x, i=i):
                 t_attn = self.t_attn[i]
-                k, v = t_attn.kv_senders(x)  # [B, A, T, H*d]
-                k_r, v_r = t_attn.kv_relation(r_t)  # [B, A, T, s, H*d]
-                x = t_attn(x, k[:, :, t_idx] + k_r, v[:, :, t_idx] + v_r, t_valid)
-                x = x.reshape(b, a * t, -1)
+                k, v = t_attn.kv_senders(x)  # [M, H*d]
+                k_r, v_r = t_attn.kv_relation(r_t)  # [M, s, H*d]
+                x = t_attn(x, k[t_idx] + k_r, v[t_idx] + v_r, t_valid)
                 if cfg.use_map:
                     pl2a = self.pl2a_attn[i]
-                    k, v = pl2a.kv_senders(x_pl)  # [B, P, H*d]
-                    k_r, v_r = pl2a.kv_relation(r_pl)
-                    x = pl2a(x, gather_senders(k, pl_idx) + k_r,
-                             gather_senders(v, pl_idx) + v_r, pl_valid)
-                x = x.view(b, a, t, -1).transpose(1, 2).reshape(b * t, a, -1)
+                    k, v = pl2a.kv_senders(x_pl_flat)  # [B*P, H*d]
+                    k_r, v_r = pl2a.kv_relation(r_pl)  # [M, E, H*d]
+                    x = pl2a(x, k[pl_flat] + k_r, v[pl_flat] + v_r, pl_valid)
                 a2a = self.a2a_attn[i]
-                k, v = a2a.kv_senders(x)  # [B*T, A, H*d]
+                k, v = a2a.kv_senders(x)
                 k_r, v_r = a2a.kv_relation(r_a)
-                x = a2a(x, gather_senders(k, a_idx) + k_r, gather_senders(v, a_idx) + v_r,
-                        a_valid)
-                return x.view(b, t, a, -1).transpose(1, 2).contiguous()
+                return a2a(x, k[a_idx] + k_r, v[a_idx] + v_r, a_valid)
 
             x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)
-        return x
+        out = x.new_zeros(n, x.shape[-1]).index_copy(0, rows, x)
+        return out.view(b, a, t, -1)

@@ -10,6 +10,7 @@ once and broadcast them (e.g. over the K worlds of the decoder).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -97,14 +98,37 @@ def gather_senders(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 1, flat).view(b, q, e, x.shape[-1])
 
 
+@dataclass
+class Pairs:
+    """Relation embeddings of a neighbour set ``valid [..., E]``.
+
+    ``values`` is ``[M, D]`` for the M valid pairs in row-major order when ``compact``,
+    else ``[..., E, D]`` (zeros where invalid). Made by `embed_pairs`.
+    """
+
+    values: torch.Tensor
+    valid: torch.Tensor
+    compact: bool
+
+    def dense(self, values: torch.Tensor | None = None) -> torch.Tensor:
+        """``[..., E, C]``: ``values`` (default ``self.values``) at valid slots, zeros elsewhere."""
+        x = self.values if values is None else values
+        if not self.compact:
+            return x
+        out = x.new_zeros(*self.valid.shape, x.shape[-1])
+        return out.masked_scatter(self.valid.unsqueeze(-1), x)
+
+
 class RelationAttention(nn.Module):
     """QCNet's attention layer (pre-norm, relation-aware keys/values, gated update, FFN).
 
     Usage (shapes for one relation):
         k, v = layer.kv_senders(x_src)                  # [..., S, H*d] each (pre-norm inside)
-        k_r, v_r = layer.kv_relation(r)                 # [..., Q, E, H*d] each (pre-norm inside)
-        x = layer(x_dst, k_gathered + k_r, v_gathered + v_r, valid)   # x_dst [..., Q, D]
-    Leading dims of keys/values broadcast against those of ``x_dst`` (size-1 dims allowed).
+        k_r, v_r = layer.kv_relation(pairs)             # [..., Q, E, H*d] each (pre-norm inside)
+        x = layer(x_dst, k[idx] + k_r, v[idx] + v_r, valid)      # x_dst [..., Q, D]
+    `forward`: every receiver has its own E senders. `forward_shared`: a group of G receivers
+    ``[..., G, D]`` shares the same senders ``[..., E, H*d]`` (e.g. the K worlds of an agent
+    attending to its history), computed with one matmul per head and no copies over G.
     """
 
     def __init__(self, dim: int, num_heads: int, head_dim: int, dropout: float,
@@ -140,47 +164,51 @@ class RelationAttention(nn.Module):
         s = self.norm_src(x_src)
         return self.to_k(s), self.to_v(s)
 
-    def kv_relation(self, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Relation keys/values ``r [..., D] -> ([..., H*d], [..., H*d])``."""
-        r = self.norm_r(r)
-        return self.to_k_r(r), self.to_v_r(r)
+    def kv_relation(self, pairs: Pairs) -> tuple[torch.Tensor, torch.Tensor]:
+        """Relation keys/values ``[..., E, H*d]`` each (projected on valid pairs only when
+        ``pairs.compact``; zeros at invalid slots then)."""
+        r = self.norm_r(pairs.values)
+        return pairs.dense(self.to_k_r(r)), pairs.dense(self.to_v_r(r))
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                 valid: torch.Tensor) -> torch.Tensor:
-        """``x [..., Q, D]``, ``k, v [..., Q, E, H*d]``, ``valid [..., Q, E]`` -> ``[..., Q, D]``."""
-        x = x + self.post_norm(self._attend(self.norm_dst(x), k, v, valid))
-        return x + self.ff_post(self.ff(self.ff_pre(x)))
+        """``x [..., Q, D]``, ``k, v [..., Q, E, H*d]``, ``valid [..., Q, E]`` -> ``[..., Q, D]``.
 
-    def _attend(self, xd: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                valid: torch.Tensor) -> torch.Tensor:
+        Leading dims of ``k, v, valid`` broadcast against ``x``'s."""
+        xd = self.norm_dst(x)
         h, d = self.num_heads, self.head_dim
-        q = self.to_q(xd).unflatten(-1, (h, d)).unsqueeze(-2)  # [..., Q, H, 1, d]
-        kh = k.unflatten(-1, (h, d)).movedim(-3, -1)  # [..., Q, H, d, E]
-        vh = v.unflatten(-1, (h, d)).movedim(-3, -2)  # [..., Q, H, E, d]
-        sim = torch.matmul(q, kh) * self.scale  # [..., Q, H, 1, E]
-        attn = masked_softmax(sim, valid.unsqueeze(-2).unsqueeze(-2))
-        msg = torch.matmul(self.attn_drop(attn), vh).squeeze(-2).flatten(-2)  # [..., Q, H*d]
+        q = self.to_q(xd).unflatten(-1, (h, d)).unsqueeze(-3)  # [..., Q, 1, H, d]
+        sim = (q * k.unflatten(-1, (h, d))).sum(-1) * self.scale  # [..., Q, E, H]
+        attn = self.attn_drop(masked_softmax(sim, valid.unsqueeze(-1), dim=-2))
+        msg = (attn.unsqueeze(-1) * v.unflatten(-1, (h, d))).sum(-3).flatten(-2)  # [..., Q, H*d]
+        return self._finish(x, xd, msg)
+
+    def forward_shared(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                       valid: torch.Tensor) -> torch.Tensor:
+        """``x [..., G, D]``, ``k, v [..., E, H*d]``, ``valid [..., E]`` -> ``[..., G, D]``."""
+        xd = self.norm_dst(x)
+        h, d = self.num_heads, self.head_dim
+        q = self.to_q(xd).unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, G, d]
+        kh = k.unflatten(-1, (h, d)).movedim(-3, -1)  # [..., H, d, E]
+        vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, E, d]
+        sim = torch.matmul(q, kh) * self.scale  # [..., H, G, E]
+        attn = self.attn_drop(masked_softmax(sim, valid.unsqueeze(-2).unsqueeze(-2)))
+        msg = torch.matmul(attn, vh).transpose(-3, -2).flatten(-2)  # [..., G, H*d]
+        return self._finish(x, xd, msg)
+
+    def _finish(self, x: torch.Tensor, xd: torch.Tensor, msg: torch.Tensor) -> torch.Tensor:
         g = torch.sigmoid(self.to_g(torch.cat([msg, xd], dim=-1)))
         msg = msg + g * (self.to_s(xd) - msg)
-        return self.out_drop(self.to_out(msg))
-
-
-def self_attention_kv(layer: RelationAttention, x: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Keys/values for all-to-all attention within the second-last axis.
-
-    ``x [..., Q, D] -> k, v [..., 1, Q, H*d]`` (broadcast over the Q receivers).
-    """
-    k, v = layer.kv_senders(x)
-    return k.unsqueeze(-3), v.unsqueeze(-3)
+        x = x + self.post_norm(self.out_drop(self.to_out(msg)))
+        return x + self.ff_post(self.ff(self.ff_pre(x)))
 
 
 def self_attention(layer: RelationAttention, x: torch.Tensor,
                    valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Every token of ``x [..., Q, D]`` attends to all (valid ``[..., Q]``) tokens of its axis."""
-    k, v = self_attention_kv(layer, x)
+    """Every token of ``x [..., G, D]`` attends to all (valid ``[..., G]``) tokens of its axis."""
+    k, v = layer.kv_senders(x)
     mask = torch.ones(x.shape[:-1], dtype=torch.bool, device=x.device) if valid is None else valid
-    return layer(x, k, v, mask.unsqueeze(-2))
+    return layer.forward_shared(x, k, v, mask)
 
 
 def relative_features(pos_i: torch.Tensor, head_i: torch.Tensor, pos_j: torch.Tensor,
@@ -209,23 +237,21 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "FourierEmbedding", "RelationAttention", "gather_senders", "init_weights",
-    "masked_softmax", "masked_zero", "relative_features", "self_attention",
-    "self_attention_kv",
+    "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
+    "init_weights", "masked_softmax", "masked_zero", "relative_features", "self_attention",
 ]
 
 
 def embed_pairs(emb: FourierEmbedding, feats: torch.Tensor, valid: torch.Tensor,
-                cats: torch.Tensor | None = None, compact: bool = True) -> torch.Tensor:
-    """Relation embeddings ``[..., D]`` of pair features ``feats [..., C]`` (zeros where invalid).
+                cats: torch.Tensor | None = None, compact: bool = True) -> Pairs:
+    """Relation embeddings of pair features ``feats [..., C]`` on the neighbour set ``valid [...]``.
 
-    ``valid [...]``; ``cats [..., D]`` optional categorical embeddings. With ``compact`` only
-    the valid pairs go through the embedding (much less compute and memory on sparse,
-    padded neighbour sets); without it every slot is embedded (static shapes throughout,
-    for torch.compile / ONNX export). Both give the same values at valid slots.
+    ``cats [..., D]`` optional categorical embeddings. With ``compact`` only the valid pairs
+    are embedded (and later projected, see `RelationAttention.kv_relation`): much less
+    compute and memory on sparse, padded neighbour sets. Without it every slot is embedded
+    (static shapes throughout, for torch.compile / ONNX export). Both give the same values
+    at valid slots.
     """
     if not compact:
-        return masked_zero(emb(feats, cats), valid)
-    sel = emb(feats[valid], None if cats is None else cats[valid])
-    out = sel.new_zeros(*valid.shape, sel.shape[-1])
-    return out.masked_scatter(valid.unsqueeze(-1), sel)
+        return Pairs(masked_zero(emb(feats, cats), valid), valid, compact=False)
+    return Pairs(emb(feats[valid], None if cats is None else cats[valid]), valid, compact=True)

@@ -109,3 +109,27 @@ def neighbor_set_stats(counts: torch.Tensor, recv_valid: torch.Tensor,
         "kept": float(kept), "dropped": float(1 - kept), "padding": float(padding),
         "max": float(c.max()), "p99": float(torch.quantile(c, 0.99)),
     }
+
+
+def active_rows(valid: torch.Tensor, compact: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows a layer computes: ``valid [N] -> rows [M], inverse [N]``.
+
+    ``compact``: only the valid rows (``M = valid.sum()``); else all rows (``M = N``, static
+    shape). ``inverse[n]`` is n's position in ``rows`` (0 for rows left out; always mask
+    those). Rows left out never influence a valid row: they are masked as senders.
+    """
+    n = valid.shape[0]
+    rows = valid.nonzero().squeeze(-1) if compact else torch.arange(n, device=valid.device)
+    inverse = torch.zeros(n, dtype=torch.long, device=valid.device)
+    inverse[rows] = torch.arange(rows.shape[0], device=valid.device)
+    return rows, inverse
+
+
+def neighbors_in_table(recv_pos: torch.Tensor, recv_valid: torch.Tensor,
+                       cand_pos: torch.Tensor, cand_valid: torch.Tensor, radius: float,
+                       num_neighbors: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-row candidate lists: ``recv_pos [M, 2]``, ``recv_valid [M]``, ``cand_pos [M, S, 2]``,
+    ``cand_valid [M, S]`` -> ``idx [M, E]`` (into each row's S candidates), ``valid [M, E]``."""
+    idx, ok = radius_neighbors(recv_pos.unsqueeze(1), recv_valid.unsqueeze(1), cand_pos,
+                               cand_valid, radius, num_neighbors)
+    return idx.squeeze(1), ok.squeeze(1)

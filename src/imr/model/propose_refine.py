@@ -16,7 +16,7 @@ import torch.nn as nn
 from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.decoder import QueryInit
+from imr.model.decoder import QueryInit, finish
 from imr.model.encoder import maybe_checkpoint
 from imr.model.layers import MLP
 
@@ -43,24 +43,21 @@ class ProposeRefineDecoder(nn.Module):
 
     def forward(self, ctx: DecoderContext, iterations: int):
         cfg = self.cfg
-        b, a = ctx.x_t.shape[:2]
-        h = self.query_init(ctx).expand(b, a, cfg.num_modes, cfg.hidden_dim)
+        h = self.query_init(ctx)  # [M, K, D]
         pre = self.propose_block.prepare(ctx)
         steps, scales = [], []
         for _ in range(cfg.num_segments):
             h = self._run(self.propose_block, h, ctx, pre)
-            d, s = self.propose_head(h)  # [B, A, K, T_f/S, 2]
+            d, s = self.propose_head(h)  # [M, K, T_f/S, 2]
             steps.append(d)
             scales.append(s - cfg.min_scale)
-        loc0 = torch.cumsum(torch.cat(steps, dim=-2), dim=-2)  # [B, A, K, T_f, 2]
+        loc0 = torch.cumsum(torch.cat(steps, dim=-2), dim=-2)  # [M, K, T_f, 2]
         scale0 = torch.cumsum(torch.cat(scales, dim=-2), dim=-2) + cfg.min_scale
         locs, out_scales = [loc0], [scale0]
         if iterations > 1:
-            h = self.traj_encoder(loc0.detach())  # [B, A, K, D]
+            h = self.traj_encoder(loc0.detach())  # [M, K, D]
             h = self._run(self.refine_block, h, ctx, self.refine_block.prepare(ctx))
             off, scale1 = self.refine_head(h)
             locs.append(loc0.detach() + off)
             out_scales.append(scale1)
-        world_logits = self.scorer(h, ctx.scorer_mask)
-        mode_logits = self.mode_head(h).squeeze(-1)
-        return torch.stack(locs), torch.stack(out_scales), world_logits, mode_logits
+        return finish(ctx, locs, out_scales, h, self.scorer, self.mode_head)
