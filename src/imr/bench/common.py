@@ -1,0 +1,85 @@
+"""Helpers shared by ``imr bench neighbors`` and ``imr bench model``: the model config, scenes.
+
+- `model_config`: the ``model:`` section of a run config (``configs/av2.yaml``) plus
+  ``--set model.x=...`` overrides, or the `ModelConfig` defaults (the paper values) when the
+  file does not exist, with a line saying which was used.
+- `read_scenes`: real AV2 scenario folders under a directory -> Scenes.
+- `synth_scenes`: ``n`` synthetic AV2 scenes (`imr.data.synth`), written to a temporary
+  folder and read back with the same reader as real data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from imr.config import ConfigError, apply_overrides, from_dict
+from imr.data.av2 import read_scenario
+from imr.data.scene import Scene
+from imr.model.config import ModelConfig
+
+DEFAULT_CONFIG = Path("configs/av2.yaml")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--config`` and ``--set`` (repeatable ``model.key=value``)."""
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                        help=f"run config whose model: section is used (default {DEFAULT_CONFIG}; "
+                             "the paper defaults when the file does not exist)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override a config value, e.g. model.hidden_dim=32")
+
+
+def model_config(path: Path | None, overrides: list[str]) -> tuple[ModelConfig, str]:
+    """``(ModelConfig, where it came from)``; a missing file falls back to the defaults."""
+    from imr.train_config import RunConfig, load_run_config
+
+    if path is not None and Path(path).is_file():
+        return load_run_config(path, overrides).model, str(path)
+    try:
+        cfg = from_dict(RunConfig, apply_overrides({}, overrides)).model
+    except ConfigError as e:
+        raise ConfigError(f"--set: {e}") from None
+    where = "ModelConfig defaults (paper values)"
+    if path is not None:
+        where += f"; {path} does not exist"
+    if overrides:
+        where += f"; overrides {' '.join(overrides)}"
+    return cfg, where
+
+
+def scenario_dirs(raw: Path) -> list[Path]:
+    """Every folder under ``raw`` holding a ``scenario_*.parquet``, sorted."""
+    return sorted({p.parent for p in Path(raw).rglob("scenario_*.parquet")})
+
+
+def read_scenes(raw: Path, limit: int | None = None) -> list[Scene]:
+    """Scenes of the AV2 scenario folders under ``raw`` (at most ``limit``); error if none."""
+    dirs = scenario_dirs(raw)
+    if not dirs:
+        raise FileNotFoundError(f"{raw}: no AV2 scenario folders (scenario_*.parquet) found; "
+                                "give --raw a folder of AV2 scenarios")
+    return [read_scenario(d) for d in dirs[:limit]]
+
+
+def synth_scenes(num: int, seed: int = 0) -> list[Scene]:
+    """``num`` synthetic AV2 scenes of dataset ``seed`` (empty list if ``num`` is 0)."""
+    if num <= 0:
+        return []
+    from imr.data.synth import generate_dataset
+
+    with tempfile.TemporaryDirectory(prefix="imr_bench_synth_") as tmp:
+        generate_dataset(tmp, num, seed, progress=False)
+        return [read_scenario(d) for d in scenario_dirs(Path(tmp))]
+
+
+def write_json(path: Path, obj: dict) -> None:
+    """Write ``obj`` as indented JSON, atomically (temp file in the same folder, then replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
