@@ -207,3 +207,15 @@ def test_gather_senders():
     out = gather_senders(x, idx)
     assert out.shape == (1, 2, 2, 3)
     assert out[0, 0, 0].tolist() == [9.0, 10.0, 11.0] and out[0, 1, 1].tolist() == [3.0, 4.0, 5.0]
+
+
+def test_split_attention_equals_attention_on_summed_keys():
+    layer = _attn()
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(4, 3, 8, generator=g)  # [M, G, D]
+    ke, ve = torch.randn(4, 3, 5, 8, generator=g), torch.randn(4, 3, 5, 8, generator=g)
+    ks, vs = torch.randn(4, 5, 8, generator=g), torch.randn(4, 5, 8, generator=g)
+    valid = torch.rand(4, 5, generator=g) > 0.3
+    valid[1] = False
+    ref = layer(x, ke + ks.unsqueeze(1), ve + vs.unsqueeze(1), valid.unsqueeze(1))
+    torch.testing.assert_close(layer.forward_split(x, ke, ve, ks, vs, valid), ref)

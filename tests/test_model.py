@@ -210,3 +210,20 @@ def test_model_runs_on_real_av2_scenes(av2_dirs):
     q = model(cfg, torch.float64)(transform_batch(batch, 0.8, (20.0, -10.0)))
     torch.testing.assert_close(q.loc, p.loc, atol=1e-6, rtol=0)
 
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("decoder", ["iterative", "propose_refine"])
+def test_compact_rows_equal_the_static_dense_path(decoder):
+    """Computing only valid tokens / pairs / query rows changes no output of a real query."""
+    batch = pad_batch(random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64), extra_agents=2)
+    p = model(tiny(decoder=decoder), torch.float64)(batch)
+    q = model(tiny(decoder=decoder, compact_relations=False), torch.float64)(batch)
+    query = batch.agent_valid[:, :, -1] & batch.agent_mask  # [B, A]
+    assert (~query).any()  # the batch does have non-query agents
+    torch.testing.assert_close(p.loc[:, query], q.loc[:, query], atol=1e-10, rtol=0)
+    torch.testing.assert_close(p.scale[:, query], q.scale[:, query], atol=1e-10, rtol=0)
+    torch.testing.assert_close(p.mode_logits[query], q.mode_logits[query], atol=1e-10, rtol=0)
+    torch.testing.assert_close(p.world_logits, q.world_logits, atol=1e-10, rtol=0)
+    # non-query agents get finite placeholders in the compact path
+    assert (p.loc[:, ~query] == 0).all() and (p.scale[:, ~query] == 1).all()

@@ -44,8 +44,7 @@ class InteractionLayer(nn.Module):
             k, v = self.pl2m.kv_senders(ctx.x_pl)  # [B*P, H*d]
             k_r, v_r = self.pl2m.kv_relation(ctx.r_pl)  # [M, E, H*d]
             out["pl_k"], out["pl_v"] = k[ctx.pl_idx] + k_r, v[ctx.pl_idx] + v_r
-        k_r, v_r = self.a2m.kv_relation(ctx.r_a)  # [M, E, H*d]
-        out["a_kr"], out["a_vr"] = k_r.unsqueeze(1), v_r.unsqueeze(1)  # broadcast over K
+        out["a_kr"], out["a_vr"] = self.a2m.kv_relation(ctx.r_a)  # [M, E, H*d], shared by K
         return out
 
     def forward(self, h: torch.Tensor, ctx: DecoderContext, pre: Prepared) -> torch.Tensor:
@@ -53,10 +52,9 @@ class InteractionLayer(nn.Module):
         h = self.t2m.forward_shared(h, pre["t_k"], pre["t_v"], ctx.t_valid)
         if "pl_k" in pre:
             h = self.pl2m.forward_shared(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid)
-        k, v = self.a2m.kv_senders(h)  # [M, K, H*d]
-        k = k[ctx.a_idx].transpose(1, 2) + pre["a_kr"]  # [M, K, E, H*d]
-        v = v[ctx.a_idx].transpose(1, 2) + pre["a_vr"]
-        return self.a2m(h, k, v, ctx.a_valid.unsqueeze(1))
+        k, v = self.a2m.kv_senders(h)  # [M, K, H*d]: the other agent in the same world
+        k, v = k[ctx.a_idx].transpose(1, 2), v[ctx.a_idx].transpose(1, 2)  # [M, K, E, H*d]
+        return self.a2m.forward_split(h, k, v, pre["a_kr"], pre["a_vr"], ctx.a_valid)
 
 
 class InteractionBlock(nn.Module):

@@ -6,8 +6,12 @@ radii 50 / 150 m, temporal span 10, decoder history span 30). They live here onc
 ``configs/av2.yaml`` mirrors them and small configs (demo, tests) override fields.
 
 The neighbour-set sizes ``*_neighbors`` (``E`` per relation) keep the E nearest senders inside
-the radius; they were chosen from in-radius counts on the real AV2 samples (see
-`imr.model.neighbors.count_in_radius` and ``imr bench neighbors``).
+the radius; they were chosen from in-radius counts on the three real AV2 samples in the
+shared data (`imr.model.neighbors.count_in_radius`; ``imr bench neighbors`` reports them).
+Max in-radius counts there: pl2pl 139, pl2a 77, a2a 17, pl2m 142, a2m 24. With the defaults
+everything is kept except 2.8 % of the pl2a pairs of one scene (a dense map, P = 142);
+padding is 23-88 % of the slots. With ``compact_relations`` the padding costs memory
+traffic only (relation embeddings and projections run on valid pairs).
 """
 
 from __future__ import annotations
@@ -59,9 +63,9 @@ class ModelConfig:
     """Metres; other agents at the same step an agent-timestep token attends to."""
     time_span: int = 10
     """Previous steps of its own track an agent-timestep token attends to."""
-    pl2pl_neighbors: int = 128
+    pl2pl_neighbors: int = 160
     """E for polygon -> polygon."""
-    pl2a_neighbors: int = 48
+    pl2a_neighbors: int = 64
     """E for polygon -> agent-timestep."""
     a2a_neighbors: int = 32
     """E for agent -> agent at the same step."""
@@ -85,9 +89,9 @@ class ModelConfig:
     """Metres; polygons a world query attends to (around the agent at T_h - 1)."""
     a2m_radius: float = 150.0
     """Metres; other agents of the same world a query attends to."""
-    pl2m_neighbors: int = 128
+    pl2m_neighbors: int = 160
     """E for polygon -> world query."""
-    a2m_neighbors: int = 48
+    a2m_neighbors: int = 64
     """E for agent -> agent within a world."""
     min_scale: float = 0.1
     """Floor added to the Laplace scale: b = elu(.) + 1 + min_scale."""

@@ -196,6 +196,29 @@ class RelationAttention(nn.Module):
         msg = torch.matmul(attn, vh).transpose(-3, -2).flatten(-2)  # [..., G, H*d]
         return self._finish(x, xd, msg)
 
+    def forward_split(self, x: torch.Tensor, k_each: torch.Tensor, v_each: torch.Tensor,
+                      k_shared: torch.Tensor, v_shared: torch.Tensor,
+                      valid: torch.Tensor) -> torch.Tensor:
+        """Keys/values = a per-receiver part plus a part shared by a group of receivers.
+
+        ``x [..., G, D]``, ``k_each, v_each [..., G, E, H*d]``, ``k_shared, v_shared
+        [..., E, H*d]``, ``valid [..., E]`` -> ``[..., G, D]``. Equals `forward` with keys
+        ``k_each + k_shared`` without materialising the sum (the shared part, e.g. the
+        relation embedding of an agent pair, goes through one matmul per head).
+        """
+        xd = self.norm_dst(x)
+        h, d = self.num_heads, self.head_dim
+        q = self.to_q(xd).unflatten(-1, (h, d))  # [..., G, H, d]
+        sim = (q.unsqueeze(-3) * k_each.unflatten(-1, (h, d))).sum(-1)  # [..., G, E, H]
+        ks = k_shared.unflatten(-1, (h, d)).movedim(-3, -1)  # [..., H, d, E]
+        sim = sim + torch.matmul(q.transpose(-3, -2), ks).movedim(-3, -1)  # [..., G, E, H]
+        attn = masked_softmax(sim * self.scale, valid.unsqueeze(-2).unsqueeze(-1), dim=-2)
+        attn = self.attn_drop(attn)
+        msg = (attn.unsqueeze(-1) * v_each.unflatten(-1, (h, d))).sum(-3)  # [..., G, H, d]
+        vs = v_shared.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, E, d]
+        msg = msg + torch.matmul(attn.movedim(-1, -3), vs).transpose(-3, -2)  # [..., G, H, d]
+        return self._finish(x, xd, msg.flatten(-2))
+
     def _finish(self, x: torch.Tensor, xd: torch.Tensor, msg: torch.Tensor) -> torch.Tensor:
         g = torch.sigmoid(self.to_g(torch.cat([msg, xd], dim=-1)))
         msg = msg + g * (self.to_s(xd) - msg)
