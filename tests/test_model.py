@@ -227,3 +227,45 @@ def test_compact_rows_equal_the_static_dense_path(decoder):
     torch.testing.assert_close(p.world_logits, q.world_logits, atol=1e-10, rtol=0)
     # non-query agents get finite placeholders in the compact path
     assert (p.loc[:, ~query] == 0).all() and (p.scale[:, ~query] == 1).all()
+
+
+def _count_calls(m: IMR, batch, fn_name: str, cls) -> int:
+    calls = []
+    orig = getattr(cls, fn_name)
+
+    def wrapped(self, *args, **kwargs):
+        calls.append(1)
+        return orig(self, *args, **kwargs)
+
+    setattr(cls, fn_name, wrapped)
+    try:
+        with torch.no_grad():
+            m(batch)
+    finally:
+        setattr(cls, fn_name, orig)
+    return len(calls)
+
+
+def test_relations_are_embedded_once_and_projected_once_per_layer_module():
+    from imr.model.layers import FourierEmbedding, RelationAttention
+
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    emb = {(n, s): _count_calls(model(tiny(num_iterations=n, num_segments=s)), batch, "forward",
+                                FourierEmbedding) for n, s in [(1, 1), (3, 2), (3, 3)]}
+    assert len(set(emb.values())) == 1  # independent of iterations and segments
+    proj = {n: _count_calls(model(tiny(num_iterations=n, share_iterations=True)), batch,
+                            "kv_relation", RelationAttention) for n in (1, 3)}
+    assert proj[1] == proj[3]  # a shared block projects its relations once per forward
+    proj_own = {n: _count_calls(model(tiny(num_iterations=n, num_segments=3)), batch,
+                                "kv_relation", RelationAttention) for n in (1, 3)}
+    per_block = proj_own[3] - proj_own[1]
+    assert per_block == 2 * 3 * tiny().num_layers_per_block  # 3 relations / layer, not x S
+
+
+def test_autocast_outputs_stay_float32():
+    m = model(tiny()).train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        p = m(random_batch(t_h=T_H, t_f=T_F))
+    assert p.loc.dtype == p.scale.dtype == p.world_logits.dtype == torch.float32
+    dummy_loss(p).backward()
+    assert all(torch.isfinite(q.grad).all() for q in m.parameters() if q.grad is not None)

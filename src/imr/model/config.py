@@ -64,7 +64,8 @@ class ModelConfig:
     time_span: int = 10
     """Previous steps of its own track an agent-timestep token attends to."""
     pl2pl_neighbors: int = 160
-    """E for polygon -> polygon."""
+    """E for polygon -> polygon. (Points -> polygon uses every point vector of the polygon,
+    E = V; temporal uses E = time_span; history -> world query E = decoder_history_span.)"""
     pl2a_neighbors: int = 64
     """E for polygon -> agent-timestep."""
     a2a_neighbors: int = 32

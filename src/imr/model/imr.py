@@ -124,5 +124,6 @@ class IMR(nn.Module):
         x_a = self.agent_encoder(batch, x_pl)  # [B, A, T_h, D]
         ctx = self.relations(batch, x_a, x_pl)
         loc, scale, world_logits, mode_logits = self.decoder(ctx, n)
-        return Prediction(loc=loc, scale=scale, world_logits=world_logits,
-                          mode_logits=mode_logits)
+        dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
+        return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
+                          mode_logits=mode_logits.to(dt))
