@@ -219,3 +219,25 @@ def test_split_attention_equals_attention_on_summed_keys():
     valid[1] = False
     ref = layer(x, ke + ks.unsqueeze(1), ve + vs.unsqueeze(1), valid.unsqueeze(1))
     torch.testing.assert_close(layer.forward_split(x, ke, ve, ks, vs, valid), ref)
+
+
+def test_dense_self_attention_equals_masked_path_with_all_valid():
+    from imr.model.layers import self_attention
+
+    layer = _attn(has_relation=False)
+    x = torch.randn(3, 7, 8, generator=torch.Generator().manual_seed(9))
+    k, v = layer.kv_senders(x)
+    ref = layer.forward_shared(x, k, v, torch.ones(3, 7, dtype=torch.bool))
+    torch.testing.assert_close(self_attention(layer, x), ref)
+
+
+def test_trimmed_neighbor_sets_keep_every_valid_pair():
+    g = torch.Generator().manual_seed(10)
+    pos = torch.rand(2, 30, 2, generator=g) * 100
+    valid = torch.rand(2, 30, generator=g) > 0.2
+    idx, ok = radius_neighbors(pos, valid, pos, valid, 20.0, 25, exclude_self=True)
+    tidx, tok = radius_neighbors(pos, valid, pos, valid, 20.0, 25, exclude_self=True, trim=True)
+    e = tok.shape[-1]
+    assert e == int(ok.sum(-1).max()) < 25
+    assert not ok[..., e:].any()
+    assert torch.equal(tidx[tok], idx[..., :e][ok[..., :e]])

@@ -92,7 +92,7 @@ class DecoderRelations(nn.Module):
             p = x_pl.shape[1]
             idx, pl_valid = neighbors_in_table(p_r, ok, batch.polygon_position[b_r],
                                                batch.polygon_valid[b_r], cfg.pl2m_radius,
-                                               cfg.pl2m_neighbors)  # [M, E]
+                                               cfg.pl2m_neighbors, trim=compact)  # [M, E]
             pl_idx = b_r.unsqueeze(-1) * p + idx
             r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1),
                                      batch.polygon_position.reshape(b * p, 2)[pl_idx],
@@ -104,7 +104,7 @@ class DecoderRelations(nn.Module):
         cand = b_r.unsqueeze(-1) * a + agents  # [M, A] flat agent index
         cand_valid = now[cand] & (cand != rows.unsqueeze(-1))
         idx, a_valid = neighbors_in_table(p_r, ok, p0[cand], cand_valid, cfg.a2m_radius,
-                                          cfg.a2m_neighbors)
+                                          cfg.a2m_neighbors, trim=compact)
         a_src = torch.gather(cand, 1, idx)
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), p0[a_src], h0[a_src])
         r_a = embed_pairs(self.r_a_emb, r_a, a_valid, compact=compact)

@@ -83,7 +83,8 @@ class MapEncoder(nn.Module):
         r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=cfg.compact_relations)
         # polygon -> polygon within the radius, with the lane-graph relation type
         idx, nb_valid = radius_neighbors(pl_pos, pl_valid, pl_pos, pl_valid, cfg.pl2pl_radius,
-                                         cfg.pl2pl_neighbors, exclude_self=True)  # [B, P, E]
+                                         cfg.pl2pl_neighbors, exclude_self=True,
+                                         trim=cfg.compact_relations)  # [B, P, E]
         nb_pos = gather_senders(pl_pos, idx)  # [B, P, E, 2]
         nb_ori = gather_senders(pl_ori.unsqueeze(-1), idx).squeeze(-1)  # [B, P, E]
         r_pl = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1), nb_pos, nb_ori)
@@ -169,7 +170,7 @@ class AgentEncoder(nn.Module):
             pl_ori = batch.polygon_orientation.reshape(b * p)
             pl_idx, pl_valid = neighbors_in_table(
                 p_r, ok_r, batch.polygon_position[b_r], batch.polygon_valid[b_r],
-                cfg.pl2a_radius, cfg.pl2a_neighbors)  # [M, E]
+                cfg.pl2a_radius, cfg.pl2a_neighbors, trim=compact)  # [M, E]
             pl_flat = b_r.unsqueeze(-1) * p + pl_idx  # rows of the [B*P] polygon table
             r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), pl_pos[pl_flat],
                                      pl_ori[pl_flat])
@@ -180,7 +181,8 @@ class AgentEncoder(nn.Module):
         cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [M, A] flat rows
         cand_valid = flat_valid[cand] & (agents != a_r.unsqueeze(-1))
         a_idx, a_valid = neighbors_in_table(p_r, ok_r, tok_pos[cand], cand_valid,
-                                            cfg.a2a_radius, cfg.a2a_neighbors)  # [M, E]
+                                            cfg.a2a_radius, cfg.a2a_neighbors,
+                                            trim=compact)  # [M, E]
         a_src = torch.gather(cand, 1, a_idx)
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[a_src],
                                 tok_head[a_src])

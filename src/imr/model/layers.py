@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from imr.geometry import angle_between, wrap_angle
 
@@ -184,11 +185,17 @@ class RelationAttention(nn.Module):
         return self._finish(x, xd, msg)
 
     def forward_shared(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                       valid: torch.Tensor) -> torch.Tensor:
-        """``x [..., G, D]``, ``k, v [..., E, H*d]``, ``valid [..., E]`` -> ``[..., G, D]``."""
+                       valid: torch.Tensor | None) -> torch.Tensor:
+        """``x [..., G, D]``, ``k, v [..., E, H*d]``, ``valid [..., E] | None`` (all valid)
+        -> ``[..., G, D]``."""
         xd = self.norm_dst(x)
         h, d = self.num_heads, self.head_dim
         q = self.to_q(xd).unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, G, d]
+        if valid is None:  # dense attention: the fused kernel
+            msg = F.scaled_dot_product_attention(
+                q, k.unflatten(-1, (h, d)).transpose(-3, -2), v.unflatten(-1, (h, d)).transpose(
+                    -3, -2), dropout_p=self.attn_drop.p if self.training else 0.0)
+            return self._finish(x, xd, msg.transpose(-3, -2).flatten(-2))
         kh = k.unflatten(-1, (h, d)).movedim(-3, -1)  # [..., H, d, E]
         vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, E, d]
         sim = torch.matmul(q, kh) * self.scale  # [..., H, G, E]
@@ -230,8 +237,7 @@ def self_attention(layer: RelationAttention, x: torch.Tensor,
                    valid: torch.Tensor | None = None) -> torch.Tensor:
     """Every token of ``x [..., G, D]`` attends to all (valid ``[..., G]``) tokens of its axis."""
     k, v = layer.kv_senders(x)
-    mask = torch.ones(x.shape[:-1], dtype=torch.bool, device=x.device) if valid is None else valid
-    return layer.forward_shared(x, k, v, mask)
+    return layer.forward_shared(x, k, v, valid)
 
 
 def relative_features(pos_i: torch.Tensor, head_i: torch.Tensor, pos_j: torch.Tensor,

@@ -36,14 +36,26 @@ def pairwise_in_radius(recv_pos: torch.Tensor, recv_valid: torch.Tensor,
 
 def radius_neighbors(recv_pos: torch.Tensor, recv_valid: torch.Tensor,
                      send_pos: torch.Tensor, send_valid: torch.Tensor, radius: float,
-                     num_neighbors: int, exclude_self: bool = False
+                     num_neighbors: int, exclude_self: bool = False, trim: bool = False
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``E = num_neighbors`` nearest valid senders within ``radius`` of each receiver.
 
     ``recv_pos [..., Q, 2]``, ``recv_valid [..., Q]``, ``send_pos [..., S, 2]``,
     ``send_valid [..., S]`` -> ``idx [..., Q, E]`` (indices into S, nearest first; 0 where
     padded) and ``valid [..., Q, E]``. Works for ``S = 0`` and ``S < E`` (padding).
+    ``trim``: drop trailing slots that no receiver uses (``E`` becomes the largest count,
+    at least 1; a data-dependent shape, nothing valid is lost since valid slots come first).
     """
+    idx, valid = _radius_neighbors(recv_pos, recv_valid, send_pos, send_valid, radius,
+                                   num_neighbors, exclude_self)
+    if trim:
+        e = max(int(valid.sum(-1).max()) if valid.numel() else 0, 1)
+        idx, valid = idx[..., :e], valid[..., :e]
+    return idx, valid
+
+
+def _radius_neighbors(recv_pos, recv_valid, send_pos, send_valid, radius, num_neighbors,
+                      exclude_self):
     dist, ok = pairwise_in_radius(recv_pos, recv_valid, send_pos, send_valid, radius,
                                   exclude_self)
     lead = ok.shape[:-1]
@@ -127,9 +139,10 @@ def active_rows(valid: torch.Tensor, compact: bool) -> tuple[torch.Tensor, torch
 
 def neighbors_in_table(recv_pos: torch.Tensor, recv_valid: torch.Tensor,
                        cand_pos: torch.Tensor, cand_valid: torch.Tensor, radius: float,
-                       num_neighbors: int) -> tuple[torch.Tensor, torch.Tensor]:
+                       num_neighbors: int, trim: bool = False
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-row candidate lists: ``recv_pos [M, 2]``, ``recv_valid [M]``, ``cand_pos [M, S, 2]``,
     ``cand_valid [M, S]`` -> ``idx [M, E]`` (into each row's S candidates), ``valid [M, E]``."""
     idx, ok = radius_neighbors(recv_pos.unsqueeze(1), recv_valid.unsqueeze(1), cand_pos,
-                               cand_valid, radius, num_neighbors)
+                               cand_valid, radius, num_neighbors, trim=trim)
     return idx.squeeze(1), ok.squeeze(1)
