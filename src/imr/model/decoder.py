@@ -28,7 +28,7 @@ from imr.model.layers import MLP
 
 
 class QueryInit(nn.Module):
-    """``F_0 [B, A, K, D]``: learned world embedding (N(0, 0.02)) + scored/context embedding."""
+    """``F_0 [M, K, D]``: learned world embedding (N(0, 0.02)) + scored/context embedding."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()

@@ -9,6 +9,8 @@
 Every relation is the Fourier embedding of (distance, azimuth, relative heading[, time gap])
 of the sender seen from the receiver's pose, so the encoder is invariant to moving or
 rotating the scene. Relations are computed once per forward and reused by every layer.
+Agent tokens are rows ``(b, a, t)`` of a flat table (only the valid ones with
+``compact_relations``); each relation is a fixed-size neighbour set per row.
 """
 
 from __future__ import annotations
