@@ -1,0 +1,272 @@
+"""``imr bench model``: parameters, forward GFLOPs, inference / train-step time, peak memory.
+
+One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--batch-size``):
+- parameters; forward FLOPs counted by ``torch.utils.flop_counter.FlopCounterMode`` (one
+  multiply-add = 2 FLOPs; matmuls, convolutions, attention kernels only: elementwise ops,
+  gathers and softmaxes are not counted) for inference and for one train step (fwd + bwd);
+- inference ms: eval mode, ``no_grad``, median of ``--repeat`` after one warm-up;
+- train-step ms: forward + `imr.loss.compute_loss` + backward + AdamW step, median;
+- peak memory: on CPU the process's peak RSS (``ru_maxrss``, monotone, so the train-step
+  figure includes the inference one), with its growth over the RSS before the model ran;
+  on CUDA ``torch.cuda.max_memory_allocated`` per phase;
+- the machine's float32 (and, with ``--precision bf16``, bf16) matmul GFLOP/s measured in the
+  same run (2048 x 2048, median), and achieved / peak of inference and train step.
+``--profile`` adds the top ops (torch.profiler, self time) and the forward time of the
+model's sub-modules (forward hooks) of one inference and one train step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import resource
+import statistics
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from imr.batch import Batch
+from imr.bench.common import add_config_arguments, model_config, read_scenes, write_json
+from imr.data.dataset import collate
+from imr.loss import LossConfig, compute_loss
+from imr.model import IMR
+from imr.optim import build_optimizer
+from imr.paths import shared_data_dir
+
+MATMUL_SIZE = 2048
+MATMUL_REPEAT = 5
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _autocast(device: torch.device, precision: str):
+    if precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def median_seconds(fn: Callable[[], object], repeat: int, device: torch.device,
+                   warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` over ``repeat`` calls after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def matmul_gflops(device: torch.device, dtype: torch.dtype = torch.float32,
+                  n: int = MATMUL_SIZE, repeat: int = MATMUL_REPEAT) -> float:
+    """Measured ``n x n`` matmul throughput in GFLOP/s (2 n^3 FLOPs per product)."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    sec = median_seconds(lambda: a @ b, repeat, device)
+    return 2 * n ** 3 / sec / 1e9
+
+
+def peak_rss_gb() -> float:
+    """Peak resident set size of this process so far (Linux ``ru_maxrss`` is in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+def fill_batch(scenes: list, batch_size: int | None) -> Batch:
+    """Collate ``scenes`` repeated cyclically to ``batch_size`` (all of them if None)."""
+    n = len(scenes) if batch_size is None else batch_size
+    return collate([scenes[i % len(scenes)] for i in range(n)])
+
+
+class Bench:
+    """The model, its optimiser and one batch on one device, with the steps to time."""
+
+    def __init__(self, model: IMR, batch: Batch, device: torch.device, precision: str) -> None:
+        self.model, self.batch, self.device, self.precision = model, batch, device, precision
+        self.loss_cfg = LossConfig()
+        self.opt = build_optimizer(model, lr=5e-4, weight_decay=0.1, betas=(0.9, 0.999), eps=1e-8)
+        self.last_loss = float("nan")
+
+    def infer(self, grad: bool = False) -> None:
+        """One eval-mode forward (``no_grad`` unless ``grad``)."""
+        self.model.eval()
+        with torch.set_grad_enabled(grad), _autocast(self.device, self.precision):
+            self.model(self.batch)
+
+    def train_step(self) -> None:
+        self.model.train()
+        self.opt.zero_grad(set_to_none=True)
+        with _autocast(self.device, self.precision):
+            pred = self.model(self.batch)
+        loss = compute_loss(pred, self.batch, self.loss_cfg)["loss"]
+        loss.backward()
+        self.opt.step()
+        self.last_loss = float(loss.detach())
+
+    def flops(self, fn: Callable[[], None]) -> int:
+        counter = FlopCounterMode(display=False)
+        with counter:
+            fn()
+        return int(counter.get_total_flops())
+
+
+def module_times(model: torch.nn.Module, fn: Callable[[], None], depth: int = 2
+                 ) -> list[tuple[str, float]]:
+    """Forward seconds of every sub-module up to ``depth`` dots deep during ``fn()``, sorted."""
+    times: dict[str, float] = defaultdict(float)
+    handles, starts = [], {}
+    for name, mod in model.named_modules():
+        if not name or name.count(".") >= depth:
+            continue
+
+        def pre(_m, _x, name=name):
+            starts[name] = time.perf_counter()
+
+        def post(_m, _x, _y, name=name):
+            times[name] += time.perf_counter() - starts.pop(name, time.perf_counter())
+
+        handles += [mod.register_forward_pre_hook(pre), mod.register_forward_hook(post)]
+    try:
+        fn()
+    finally:
+        for h in handles:
+            h.remove()
+    return sorted(times.items(), key=lambda kv: -kv[1])
+
+
+def profile(bench: Bench, top: int) -> dict:
+    """Top ops by self time and sub-module forward times (one pass each of inference and a
+    train step, profiler and module hooks together)."""
+    out = {}
+    for phase, fn in (("inference", bench.infer), ("train_step", bench.train_step)):
+        with torch.profiler.profile() as prof:
+            mods = module_times(bench.model, fn)
+        ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+        total = sum(e.self_cpu_time_total for e in ops) or 1
+        out[phase] = {
+            "ops": [(e.key, e.self_cpu_time_total / 1e3, e.self_cpu_time_total / total, e.count)
+                    for e in ops[:top]],
+            "modules": [(n, s * 1e3) for n, s in mods[:top]],
+        }
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--raw", type=Path, default=None,
+                        help="folder of AV2 scenario folders (default: shared data av2/train)")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="scenes per batch; scenes are repeated to fill it (default: all)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--precision", choices=("32", "bf16"), default="32",
+                        help="32 = float32; bf16 = bfloat16 autocast (loss stays float32)")
+    parser.add_argument("--repeat", type=int, default=3, help="timed repetitions (median)")
+    parser.add_argument("--warmup", type=int, default=1,
+                        help="untimed calls before timing (after the FLOP-counting pass)")
+    parser.add_argument("--scenes", type=int, default=None, help="use only the first N scenes")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--seed", type=int, default=0, help="weight-init seed")
+    parser.add_argument("--profile", type=int, default=0, metavar="TOP",
+                        help="also print the TOP ops and sub-modules by time (torch.profiler)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.repeat < 1 or args.warmup < 0 or any(
+            x is not None and x < 1 for x in (args.batch_size, args.scenes)):
+        print("imr bench model: --repeat, --batch-size and --scenes must be >= 1, --warmup >= 0")
+        return 2
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("imr bench model: --device cuda but torch sees no CUDA device")
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2" / "train"
+    cfg, where = model_config(args.config, args.overrides)
+    try:
+        scenes = read_scenes(raw, args.scenes)
+    except FileNotFoundError as e:
+        print(f"imr bench model: {e}")
+        return 2
+    batch = fill_batch(scenes, args.batch_size).to(device)
+    rss0 = peak_rss_gb()
+    torch.manual_seed(args.seed)
+    model = IMR(cfg).to(device)
+    bench = Bench(model, batch, device, args.precision)
+    res: dict = {
+        "config": where, "device": str(device), "precision": args.precision,
+        "threads": torch.get_num_threads(), "repeat": args.repeat, "warmup": args.warmup,
+        "scenes": len(scenes), "batch": batch.num_scenes,
+        "agents": int(batch.agent_mask.shape[1]), "polygons": int(batch.polygon_valid.shape[1]),
+        "params": sum(p.numel() for p in model.parameters()),
+    }
+    res["matmul_gflops_fp32"] = matmul_gflops(device)
+    if args.precision == "bf16":
+        res["matmul_gflops_bf16"] = matmul_gflops(device, torch.bfloat16)
+    peak = res.get("matmul_gflops_bf16", res["matmul_gflops_fp32"])
+    # FlopCounterMode's module tracker fails on views of parameters made under no_grad
+    # (requires_grad without grad_fn), so the forward is counted with grad on: same FLOPs
+    res["fwd_gflop"] = bench.flops(lambda: bench.infer(grad=True)) / 1e9
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    res["infer_s"] = median_seconds(bench.infer, args.repeat, device, args.warmup)
+    res["infer_mem_gb"] = (torch.cuda.max_memory_allocated(device) / 1e9 if device.type == "cuda"
+                           else peak_rss_gb())
+    res["train_gflop"] = bench.flops(bench.train_step) / 1e9
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    res["train_s"] = median_seconds(bench.train_step, args.repeat, device, args.warmup)
+    res["train_mem_gb"] = (torch.cuda.max_memory_allocated(device) / 1e9 if device.type == "cuda"
+                           else peak_rss_gb())
+    res["rss_before_gb"] = rss0 if device.type == "cpu" else None
+    res["loss"] = bench.last_loss
+    res["infer_util"] = res["fwd_gflop"] / res["infer_s"] / peak
+    res["train_util"] = res["train_gflop"] / res["train_s"] / peak
+    print_table(res)
+    if args.profile:
+        res["profile"] = prof = profile(bench, args.profile)
+        print_profile(prof)
+    if args.json is not None:
+        write_json(args.json, res)
+    return 0
+
+
+def print_table(r: dict) -> None:
+    mem = "peak RSS" if r["device"] == "cpu" else "max_memory_allocated"
+    print(f"imr bench model: config from {r['config']}")
+    print(f"device {r['device']} ({r['threads']} threads), precision {r['precision']}, batch "
+          f"{r['batch']} scenes ({r['scenes']} distinct), A={r['agents']}, P={r['polygons']}")
+    print(f"{'parameters':<26}{r['params'] / 1e6:>10.2f} M")
+    print(f"{'matmul fp32 (2048^2)':<26}{r['matmul_gflops_fp32']:>10.1f} GFLOP/s")
+    if "matmul_gflops_bf16" in r:
+        print(f"{'matmul bf16 (2048^2)':<26}{r['matmul_gflops_bf16']:>10.1f} GFLOP/s")
+    print(f"{'':<26}{'GFLOP':>10}{'ms':>12}{'GFLOP/s':>10}{'of peak':>9}{mem:>24}")
+    extra = f" (+{r['infer_mem_gb'] - r['rss_before_gb']:.2f})" if r["rss_before_gb"] else ""
+    print(f"{'inference (eval, no_grad)':<26}{r['fwd_gflop']:>10.1f}{r['infer_s'] * 1e3:>12.1f}"
+          f"{r['fwd_gflop'] / r['infer_s']:>10.1f}{r['infer_util']:>9.1%}"
+          f"{r['infer_mem_gb']:>14.2f} GB{extra}")
+    extra = f" (+{r['train_mem_gb'] - r['rss_before_gb']:.2f})" if r["rss_before_gb"] else ""
+    print(f"{'train step (fwd+bwd+AdamW)':<26}{r['train_gflop']:>10.1f}{r['train_s'] * 1e3:>12.1f}"
+          f"{r['train_gflop'] / r['train_s']:>10.1f}{r['train_util']:>9.1%}"
+          f"{r['train_mem_gb']:>14.2f} GB{extra}")
+    print(f"train-step loss {r['loss']:.4f}")
+
+
+def print_profile(prof: dict) -> None:
+    for phase, p in prof.items():
+        print(f"\n{phase}: top ops by self time")
+        for key, ms, share, count in p["ops"]:
+            print(f"  {ms:10.1f} ms {share:6.1%} {count:>7}x  {key}")
+        print(f"{phase}: sub-module forward time (nested: parents include children)")
+        for name, ms in p["modules"]:
+            print(f"  {ms:10.1f} ms  {name}")
