@@ -83,7 +83,8 @@ class DecoderRelations(nn.Module):
         r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), hist_pos, hist_head)
         gap = torch.arange(-span + 1, 1, device=dev, dtype=pos.dtype)
         r_t = torch.cat([r_t, gap.expand(r_t.shape[:-1]).unsqueeze(-1)], dim=-1)
-        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact)
+        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
+                          recompute=cfg.activation_checkpointing)
         x_t = x_a.reshape(b * a, t_h, -1)[rows, -span:]
         # polygons of the scene near the anchor
         x_pl_flat = pl_idx = pl_valid = r_pl = None
@@ -97,7 +98,8 @@ class DecoderRelations(nn.Module):
             r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1),
                                      batch.polygon_position.reshape(b * p, 2)[pl_idx],
                                      batch.polygon_orientation.reshape(b * p)[pl_idx])
-            r_pl = embed_pairs(self.r_pl_emb, r_pl, pl_valid, compact=compact)
+            r_pl = embed_pairs(self.r_pl_emb, r_pl, pl_valid, compact=compact,
+                               recompute=cfg.activation_checkpointing)
             x_pl_flat = x_pl.reshape(b * p, -1)
         # other agents of the scene near the anchor (their features come from the same world)
         agents = torch.arange(a, device=dev)
@@ -107,7 +109,8 @@ class DecoderRelations(nn.Module):
                                           cfg.a2m_neighbors, trim=compact)
         a_src = torch.gather(cand, 1, idx)
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), p0[a_src], h0[a_src])
-        r_a = embed_pairs(self.r_a_emb, r_a, a_valid, compact=compact)
+        r_a = embed_pairs(self.r_a_emb, r_a, a_valid, compact=compact,
+                          recompute=cfg.activation_checkpointing)
         # who the world scorer reads: scored agents, else predicted, else anyone present
         now_ba = now.view(b, a)
         scorer_mask = batch.score_mask & now_ba

@@ -23,8 +23,7 @@ import torch.nn as nn
 from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.encoder import maybe_checkpoint
-from imr.model.layers import MLP
+from imr.model.layers import MLP, maybe_checkpoint
 
 
 class QueryInit(nn.Module):
@@ -70,7 +69,8 @@ class IterativeDecoder(nn.Module):
             if prepared[bi] is None:
                 prepared[bi] = block.prepare(ctx)
             if i > 0:
-                f = f_prev + self.traj_encoder(y.detach())
+                f = f_prev + maybe_checkpoint(cfg.activation_checkpointing, self.traj_encoder,
+                                              y.detach())
             h = f
             mus, bs = [], []
             for head in self.heads[i]:

@@ -15,11 +15,8 @@ Agent tokens are rows ``(b, a, t)`` of a flat table (only the valid ones with
 
 from __future__ import annotations
 
-from typing import Callable
-
 import torch
 import torch.nn as nn
-from torch.utils.checkpoint import checkpoint
 
 from imr.constants import (
     NUM_OBJECT_TYPES, NUM_POINT_SIDES, NUM_POINT_TYPES, NUM_POLYGON_RELATIONS,
@@ -28,7 +25,8 @@ from imr.constants import (
 from imr.geometry import angle_between
 from imr.model.config import ModelConfig
 from imr.model.layers import (
-    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, relative_features,
+    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, maybe_checkpoint,
+    relative_features,
 )
 from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
 
@@ -36,13 +34,6 @@ from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbor
 def _attn(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
     return RelationAttention(cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
                              has_relation=has_relation, ffn_ratio=cfg.ffn_ratio)
-
-
-def maybe_checkpoint(enabled: bool, fn: Callable[..., torch.Tensor], *args) -> torch.Tensor:
-    """``fn(*args)``, recomputed in backward when ``enabled`` and gradients are on."""
-    if enabled and torch.is_grad_enabled():
-        return checkpoint(fn, *args, use_reentrant=False)
-    return fn(*args)
 
 
 def heading_vector(heading: torch.Tensor) -> torch.Tensor:
@@ -82,7 +73,8 @@ class MapEncoder(nn.Module):
         # points -> polygon: relation of each point vector to its polygon's pose
         r_pt = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1),
                                  batch.point_position, batch.point_orientation)  # [B, P, V, 3]
-        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=cfg.compact_relations)
+        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=cfg.compact_relations,
+                           recompute=cfg.activation_checkpointing)
         # polygon -> polygon within the radius, with the lane-graph relation type
         idx, nb_valid = radius_neighbors(pl_pos, pl_valid, pl_pos, pl_valid, cfg.pl2pl_radius,
                                          cfg.pl2pl_neighbors, exclude_self=True,
@@ -92,7 +84,8 @@ class MapEncoder(nn.Module):
         r_pl = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1), nb_pos, nb_ori)
         rel_type = torch.gather(batch.polygon_relation, 2, idx)  # [B, P, E]
         r_pl = embed_pairs(self.r_pl2pl_emb, r_pl, nb_valid, self.relation_type(rel_type),
-                           compact=cfg.compact_relations)
+                           compact=cfg.compact_relations,
+                           recompute=cfg.activation_checkpointing)
         for pt2pl, pl2pl in zip(self.pt2pl, self.pl2pl):
             k, v = pt2pl.kv_senders(x_pt)  # [B, P, V, H*d]
             k_r, v_r = pt2pl.kv_relation(r_pt)
@@ -163,7 +156,8 @@ class AgentEncoder(nn.Module):
         t_idx = inv[src]
         r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[src], tok_head[src])
         r_t = torch.cat([r_t, (-gaps).to(pos.dtype).expand(r_t.shape[:-1]).unsqueeze(-1)], -1)
-        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact)
+        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
+                          recompute=cfg.activation_checkpointing)
         # map -> agent: polygons of the token's scene near it
         if cfg.use_map:
             assert x_pl is not None
@@ -176,7 +170,8 @@ class AgentEncoder(nn.Module):
             pl_flat = b_r.unsqueeze(-1) * p + pl_idx  # rows of the [B*P] polygon table
             r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), pl_pos[pl_flat],
                                      pl_ori[pl_flat])
-            r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact)
+            r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact,
+                               recompute=cfg.activation_checkpointing)
             x_pl_flat = x_pl.reshape(b * p, -1)
         # social: other agents of the scene at the same step
         agents = torch.arange(a, device=dev)
@@ -188,7 +183,8 @@ class AgentEncoder(nn.Module):
         a_src = torch.gather(cand, 1, a_idx)
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[a_src],
                                 tok_head[a_src])
-        r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact)
+        r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact,
+                          recompute=cfg.activation_checkpointing)
         a_idx = inv[a_src]
 
         for i in range(cfg.num_agent_layers):

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from imr.geometry import angle_between, wrap_angle
 
@@ -267,20 +269,31 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 __all__ = [
     "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
-    "init_weights", "masked_softmax", "masked_zero", "relative_features", "self_attention",
+    "init_weights", "masked_softmax", "masked_zero", "maybe_checkpoint", "relative_features",
+    "self_attention",
 ]
 
 
+def maybe_checkpoint(enabled: bool, fn: Callable[..., torch.Tensor], *args) -> torch.Tensor:
+    """``fn(*args)``, recomputed in backward when ``enabled`` and gradients are on."""
+    if enabled and torch.is_grad_enabled():
+        return checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)
+
+
 def embed_pairs(emb: FourierEmbedding, feats: torch.Tensor, valid: torch.Tensor,
-                cats: torch.Tensor | None = None, compact: bool = True) -> Pairs:
+                cats: torch.Tensor | None = None, compact: bool = True,
+                recompute: bool = False) -> Pairs:
     """Relation embeddings of pair features ``feats [..., C]`` on the neighbour set ``valid [...]``.
 
     ``cats [..., D]`` optional categorical embeddings. With ``compact`` only the valid pairs
     are embedded (and later projected, see `RelationAttention.kv_relation`): much less
     compute and memory on sparse, padded neighbour sets. Without it every slot is embedded
     (static shapes throughout, for torch.compile / ONNX export). Both give the same values
-    at valid slots.
+    at valid slots. ``recompute``: activation checkpointing of the embedding.
     """
     if not compact:
-        return Pairs(masked_zero(emb(feats, cats), valid), valid, compact=False)
-    return Pairs(emb(feats[valid], None if cats is None else cats[valid]), valid, compact=True)
+        out = maybe_checkpoint(recompute, emb, feats, cats)
+        return Pairs(masked_zero(out, valid), valid, compact=False)
+    sel = maybe_checkpoint(recompute, emb, feats[valid], None if cats is None else cats[valid])
+    return Pairs(sel, valid, compact=True)

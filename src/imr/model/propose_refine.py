@@ -17,8 +17,7 @@ from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, W
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
 from imr.model.decoder import QueryInit, finish
-from imr.model.encoder import maybe_checkpoint
-from imr.model.layers import MLP
+from imr.model.layers import MLP, maybe_checkpoint
 
 
 class ProposeRefineDecoder(nn.Module):
