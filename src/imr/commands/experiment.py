@@ -1,0 +1,35 @@
+"""``imr experiment NAME --out DIR [--budget tiny|small|full] [--seeds ...]``: one results experiment
+end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
+
+A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "eth_ucy")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", choices=NAMES, help="which experiment")
+    parser.add_argument("--out", type=Path, default=Path("runs/experiments"),
+                        help="output folder; sub-runs live in OUT/work/<budget> (default runs/experiments)")
+    parser.add_argument("--budget", choices=("tiny", "small", "full"), default="small",
+                        help="data size, steps and model size (imr.experiments.budgets; default small)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="training seeds (default: the budget's; for ensemble: the members)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from imr.experiments import run_experiment
+
+    try:
+        report = run_experiment(args.name, args.out, args.budget, args.seeds)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"imr experiment: error: {e}", file=sys.stderr)
+        return 2
+    print(report)
+    return 0

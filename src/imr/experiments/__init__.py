@@ -1,0 +1,13 @@
+"""Results experiments, end to end: ``imr experiment NAME --out DIR [--budget] [--seeds]``.
+
+`run_experiment(name, out, budget, seeds)` runs synth data -> prep -> train -> predict -> eval
+for one experiment, reusing every finished sub-run in ``DIR/work/<budget>/``
+(`imr.experiments.runner`), and writes ``DIR/<name>/results.md``, ``results.json`` and its PNGs.
+
+Experiments (`EXPERIMENTS`): ``loss_ablation``, ``decoder_ablation``, ``ensemble``
+(`imr.experiments.specs`) and ``eth_ucy`` (`imr.experiments.eth`). Sizes: `imr.experiments.budgets`.
+"""
+
+from imr.experiments.report import EXPERIMENTS, run_experiment
+
+__all__ = ["EXPERIMENTS", "run_experiment"]

@@ -1,0 +1,122 @@
+"""`Budget`: how much data, training and model one experiment run gets, in one place.
+
+Three frozen budgets (`BUDGETS`); every experiment reads its sizes from the one it is given, so
+a table is always "this budget", never a mix:
+
+- ``tiny``: the CI check (tests/test_experiments.py): a handful of scenes, 2 training steps of
+  a 16-wide model, one seed (two for the ensemble). Numbers are meaningless; it proves the
+  pipeline runs end to end.
+- ``small``: what a shared 2-core CPU affords: ~2-4 min of training per run (32-wide model,
+  N = 3 decoder iterations, reduced neighbour sets, 90 steps of 4 scenes on 400 synthetic
+  scenes). Far from the paper's recipe: compare rows with each other, not with the paper.
+- ``full``: ~10 min a run on a free multi-core CPU or any GPU (64-wide model, N = 6, 600 steps
+  of 8 scenes on 2000 scenes).
+
+Every run trains on one torch thread by default: on a machine whose cores are busy, two
+threads were ~10x slower per step than one here (thread oversubscription).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Sizes of one experiment run (synthetic AV2 world and ETH/UCY)."""
+
+    name: str
+    # --- synthetic AV2 world --------------------------------------------------------------
+    num_train: int
+    """synthetic training scenarios (dataset seed 0, indices 0..num_train-1)"""
+    num_val: int
+    """synthetic validation scenarios (disjoint indices); every table is scored on them"""
+    max_steps: int
+    """optimiser steps per training run"""
+    batch_size: int
+    """scenes per training batch"""
+    model: tuple[str, ...]
+    """``model.*`` overrides: width, heads, iterations, neighbour-set sizes"""
+    lr: float
+    """peak AdamW learning rate (cosine to 0 over max_steps)"""
+    seeds: tuple[int, ...]
+    """training seeds of the ablations (mean and std are over these)"""
+    ensemble_seeds: tuple[int, ...]
+    """training seeds of the ensemble members"""
+    val_batches: int
+    """validation batches Lightning runs per check (logging only on synth; last.ckpt is scored)"""
+    num_figure_scenes: int
+    """val scenes drawn side by side in the loss figure"""
+    latency_repeats: int
+    """timed passes over the latency batches (the median is reported)"""
+    latency_batches: int
+    """val batches (of predict_batch_size scenes) timed per number of iterations"""
+    # --- ETH/UCY --------------------------------------------------------------------------
+    eth_scenes: tuple[str, ...]
+    """leave-one-out scenes trained and tested"""
+    eth_max_rows: int | None
+    """rows kept from the start of every ETH/UCY file (None = all; tiny keeps a few windows)"""
+    eth_max_steps: int
+    """optimiser steps per ETH/UCY run"""
+    eth_batch_size: int
+    """windows per ETH/UCY training batch"""
+    eth_val_every: int
+    """validate (and update best.ckpt, selected on val/) every this many training batches"""
+    eth_model: tuple[str, ...]
+    """``model.*`` overrides of the ETH/UCY runs"""
+    # --- machine --------------------------------------------------------------------------
+    threads: int = 1
+    """torch intra-op threads while the experiment runs"""
+    workers: int = 2
+    """worker processes of synth and prep"""
+    predict_batch_size: int = 8
+    """scenes per batch when predicting"""
+
+    def __post_init__(self) -> None:
+        if min(self.num_train, self.num_val, self.max_steps, self.batch_size, self.eth_max_steps) < 1:
+            raise ValueError(f"budget {self.name}: sizes and steps must be >= 1")
+        if not self.seeds or len(self.ensemble_seeds) < 2:
+            raise ValueError(f"budget {self.name}: needs >= 1 seed and >= 2 ensemble seeds")
+
+
+SMALL_NEIGHBOURS = ("model.pl2pl_neighbors=32", "model.pl2a_neighbors=16", "model.a2a_neighbors=8",
+                    "model.pl2m_neighbors=32", "model.a2m_neighbors=16")
+TINY_WIDTH = ("model.hidden_dim=16", "model.num_heads=2", "model.head_dim=8", "model.num_freq_bands=4",
+              "model.ffn_ratio=2", "model.num_layers_per_block=1", "model.num_agent_layers=1")
+SMALL_WIDTH = ("model.hidden_dim=32", "model.num_heads=4", "model.head_dim=8", "model.num_freq_bands=16",
+               "model.ffn_ratio=2", "model.num_layers_per_block=1", "model.num_agent_layers=1")
+FULL_WIDTH = ("model.hidden_dim=64", "model.num_heads=4", "model.head_dim=16", "model.num_freq_bands=32",
+              "model.ffn_ratio=4", "model.num_layers_per_block=2", "model.num_agent_layers=1")
+
+TINY = Budget(
+    name="tiny", num_train=8, num_val=4, max_steps=2, batch_size=2,
+    model=TINY_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=2",), lr=1e-3,
+    seeds=(0,), ensemble_seeds=(0, 1), val_batches=1, num_figure_scenes=1, latency_repeats=1, latency_batches=1,
+    eth_scenes=("zara1",), eth_max_rows=400, eth_max_steps=2, eth_batch_size=2, eth_val_every=2,
+    eth_model=TINY_WIDTH + ("model.num_iterations=2",), predict_batch_size=4,
+)
+SMALL = Budget(
+    name="small", num_train=400, num_val=100, max_steps=90, batch_size=4,
+    model=SMALL_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=3",), lr=1e-3,
+    seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=2, num_figure_scenes=3,
+    latency_repeats=3, latency_batches=4,
+    eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=300,
+    eth_batch_size=8, eth_val_every=100, eth_model=SMALL_WIDTH + ("model.num_iterations=3",),
+)
+FULL = Budget(
+    name="full", num_train=2000, num_val=400, max_steps=600, batch_size=8,
+    model=FULL_WIDTH + ("model.num_iterations=6",), lr=5e-4,
+    seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=10, num_figure_scenes=4,
+    latency_repeats=5, latency_batches=8,
+    eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=2000,
+    eth_batch_size=16, eth_val_every=250, eth_model=FULL_WIDTH + ("model.num_iterations=6",),
+)
+BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, FULL)}
+
+
+def get_budget(name: str) -> Budget:
+    """The budget called ``name``; ValueError listing the choices otherwise."""
+    try:
+        return BUDGETS[name]
+    except KeyError:
+        raise ValueError(f"unknown budget {name!r}; choose one of {sorted(BUDGETS)}") from None

@@ -1,0 +1,70 @@
+"""`run_experiment`: one experiment into ``DIR/<name>/`` (markdown + JSON + PNG)."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence, TextIO
+
+from imr.experiments.budgets import get_budget
+from imr.experiments.runner import Workspace, write_json, write_text
+
+
+def _experiments() -> dict[str, Callable]:
+    from imr.experiments.eth import eth_ucy
+    from imr.experiments.specs import SYNTH_EXPERIMENTS
+
+    return {**SYNTH_EXPERIMENTS, "eth_ucy": eth_ucy}
+
+
+EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "eth_ucy")
+
+
+def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None) -> str:
+    """The ``imr experiment`` command that (re)generates this result."""
+    cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
+    if seeds:
+        cmd += ["--seeds", *map(str, seeds)]
+    return shlex.join(cmd)
+
+
+def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
+                   log: TextIO | None = None) -> Path:
+    """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
+    the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members)."""
+    from imr.demo_report import machine_info
+
+    table = _experiments()
+    if name not in table:
+        raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
+    b = get_budget(budget)
+    out = Path(out)
+    if seeds is not None and name == "ensemble" and len(seeds) < 2:
+        raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
+    use_seeds = tuple(seeds) if seeds else (b.ensemble_seeds if name == "ensemble" else b.seeds)
+    ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log)
+    exp_dir = out / name
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = table[name](ws, exp_dir, use_seeds)
+    seconds = time.perf_counter() - t0
+    machine = machine_info()
+    cmd = command_line(name, out, b.name, seeds)
+    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    head = [f"# {name} (budget {b.name})", "",
+            f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",
+            f"Machine: {machine['nproc']} usable cores ({machine['cpu']}), torch {machine['torch']}, "
+            f"{b.threads} torch thread(s), GPU: {machine['gpu']}. Date: {date}. This run took {seconds:.0f} s.", "",
+            f"Budget: {b}", ""]
+    body = "\n\n".join(result.sections)
+    figs = "\n".join(f"![{f.stem}]({f.name})" for f in result.figures)
+    write_text(exp_dir / "results.md", "\n".join(head) + body + "\n\n" + figs + "\n")
+    write_json(exp_dir / "results.json", {"experiment": name, "budget": b.name, "seeds": list(use_seeds),
+                                          "command": cmd, "machine": machine, "date": date,
+                                          "seconds": seconds, **result.data})
+    ws.say(f"{name}: wrote {exp_dir / 'results.md'} in {seconds:.0f} s")
+    return exp_dir / "results.md"

@@ -1,0 +1,233 @@
+"""`Workspace`: the reusable sub-runs every experiment is built from (data, training, predictions, metrics).
+
+Layout under ``DIR/work/<budget>/``::
+
+    synth/{train,val}/        synthetic AV2 scenarios (`imr.demo.synth_split`)
+    cache/{train,val}/        their scene caches (`imr.demo.prep_split`)
+    train/<key>/              one training run per distinct RunConfig (`imr.demo.train_stage`)
+    predictions/<key>.parquet predictions of one model / baseline on one split
+    predictions/<key>.metrics.json   its metrics (`imr.evaluate.evaluate` or ETH/UCY's)
+    eth_ucy/<scene>/...       ETH/UCY caches and runs (`imr.experiments.eth`)
+
+Reuse (decision, the demo's): every sub-run output carries a marker whose key hashes its
+parameters and the markers of its inputs (`imr.demo`); a sub-run whose key matches is not
+redone. The key of a training run is its whole resolved RunConfig, so experiments that train
+the same configuration (the mode_world seeds of the loss ablation, the decoder ablation and the
+ensemble) share one run. A second ``imr experiment`` only re-reads metrics and rewrites tables.
+
+Models are scored from ``last.ckpt`` on the synthetic val split (no checkpoint selection on it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from imr.experiments.budgets import Budget
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+SYNTH_CONFIG = REPO_ROOT / "configs" / "experiments" / "synth.yaml"
+VAL_OFFSET = 1_000_000  # first synthetic val index (train uses 0..num_train-1), as the demo
+CPU_TRAINER = (
+    "trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto", "trainer.precision='32'",
+    "trainer.enable_progress_bar=false", "trainer.num_sanity_val_steps=0", "data.num_workers=0",
+)
+
+
+def write_json(path: Path, data: Any) -> None:
+    """``data`` as JSON at ``path``, atomically (NaN written as null)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(_nan_to_none(data), indent=1, sort_keys=True, default=float))
+    os.replace(tmp, path)
+
+
+def write_text(path: Path, text: str) -> None:
+    """``text`` at ``path``, atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _nan_to_none(x: Any) -> Any:
+    if isinstance(x, float) and x != x:
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_none(v) for v in x]
+    return x
+
+
+@dataclass
+class TrainedRun:
+    """One finished training run: its folder, marker (train_seconds, global_step, ...) and config."""
+
+    run_dir: Path
+    marker: dict
+    run_cfg: Any
+    label: str
+
+    def checkpoint(self, which: str = "last") -> Path:
+        """``checkpoints/last.ckpt`` or ``checkpoints/best.ckpt`` (falls back to last if no best)."""
+        ckpt = self.run_dir / "checkpoints" / f"{which}.ckpt"
+        return ckpt if ckpt.is_file() else self.run_dir / "checkpoints" / "last.ckpt"
+
+
+@dataclass
+class Workspace:
+    """Sub-runs of one budget under ``root`` (= ``DIR/work/<budget>``); ``log`` gets progress lines."""
+
+    root: Path
+    budget: Budget
+    log: TextIO = field(default_factory=lambda: sys.stderr)
+    _synth: dict | None = None
+    _truth: list | None = None
+
+    def say(self, msg: str) -> None:
+        print(f"[experiment {time.strftime('%H:%M:%S')}] {msg}", file=self.log, flush=True)
+
+    # --- synthetic data ---------------------------------------------------------------------
+
+    def synth(self) -> dict:
+        """``{"raw": {split: Path}, "cache": {split: Path}, "marker": {split: dict}}``, built once."""
+        if self._synth is not None:
+            return self._synth
+        from imr.demo import prep_split, synth_split
+
+        b, out = self.budget, self.root
+        raw = {s: out / "synth" / s for s in ("train", "val")}
+        cache = {s: out / "cache" / s for s in ("train", "val")}
+        markers = {}
+        for split, num, offset in (("train", b.num_train, 0), ("val", b.num_val, VAL_OFFSET)):
+            m, reused = synth_split(raw[split], num, 0, offset, b.workers, False)
+            c, reused_c = prep_split(raw[split], m, cache[split], b.workers, False)
+            markers[split] = c
+            self.say(f"synth {split}: {num} scenes {'reused' if reused and reused_c else 'built'}")
+        self._synth = {"raw": raw, "cache": cache, "marker": markers}
+        return self._synth
+
+    def truth(self) -> list:
+        """``[(Scene, routes)]`` of the synthetic val split (scenario folders with their sidecars)."""
+        if self._truth is None:
+            from imr.demo import load_val_truth
+
+            self._truth = load_val_truth(self.synth()["raw"]["val"])
+        return self._truth
+
+    def synth_config(self, overrides: tuple[str, ...], seed: int):
+        """The RunConfig of one synthetic run: configs/experiments/synth.yaml + budget + ``overrides``."""
+        from imr.train_config import load_run_config
+
+        b, d = self.budget, self.synth()
+        fixed = [
+            "data.source=synth", f"data.train_cache={d['cache']['train'].resolve()}",
+            f"data.val_cache={d['cache']['val'].resolve()}", f"run_root={(self.root / 'train').resolve()}",
+            *CPU_TRAINER, "trainer.max_epochs=-1", f"trainer.max_steps={b.max_steps}",
+            f"trainer.checkpoint_every_n_steps={b.max_steps}", f"trainer.limit_val_batches={b.val_batches}",
+            f"data.batch_size={b.batch_size}", f"data.val_batch_size={b.predict_batch_size}",
+            f"optim.lr={b.lr}", *b.model,
+        ]
+        return load_run_config(SYNTH_CONFIG, fixed + list(overrides) + [f"seed={seed}"])
+
+    def train_synth(self, overrides: tuple[str, ...], seed: int, label: str) -> TrainedRun:
+        """Train (or reuse) one synthetic run of ``overrides`` with ``seed``."""
+        d = self.synth()
+        return self.train(self.synth_config(overrides, seed), d["marker"]["train"], d["marker"]["val"], label)
+
+    def train(self, run_cfg, train_marker: dict, val_marker: dict, label: str) -> TrainedRun:
+        """Train ``run_cfg`` into ``run_root/<key>`` (resuming a killed run) unless it is finished."""
+        import torch
+
+        from imr.demo import train_stage
+
+        self.say(f"train {label}: start")
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.budget.threads)
+        try:
+            run_dir, marker, reused = train_stage(run_cfg, Path(run_cfg.run_root).parent, train_marker, val_marker)
+        finally:
+            torch.set_num_threads(before)
+        self.say(f"train {label}: {'reused' if reused else 'done'} ({marker['train_seconds']:.0f} s, "
+                 f"{marker['global_step']} steps) -> {run_dir}")
+        return TrainedRun(run_dir, marker, run_cfg, label)
+
+    # --- predictions and metrics ------------------------------------------------------------
+
+    def predict(self, model, scenes, key: str, source: str = "", iterations: int | None = None):
+        """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key)."""
+        import torch
+
+        from imr.demo import predict_stage
+
+        path = self.root / "predictions" / f"{key}.parquet"
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.budget.threads)
+        try:
+            if iterations is None:
+                pset, _ = predict_stage(model, scenes, path, key, self.budget.predict_batch_size, False, source)
+            else:
+                pset = self._predict_iterations(model, scenes, path, key, iterations, source)
+        finally:
+            torch.set_num_threads(before)
+        return pset, path
+
+    def _predict_iterations(self, model, scenes, path: Path, key: str, iterations: int, source: str):
+        from imr.demo import _done, _write_marker
+        from imr.predict import predict
+        from imr.predictions import read_predictions
+
+        if _done(path, key) is not None and path.is_file():
+            return read_predictions(path)
+        pset = predict(model, scenes, path, batch_size=self.budget.predict_batch_size, iterations=iterations,
+                       progress=False, source=source)
+        _write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
+        return pset
+
+    def metrics(self, pred_path: Path, compute) -> dict:
+        """``compute()`` cached in ``<pred>.metrics.json`` under the predictions' marker key."""
+        from imr.demo import read_marker
+
+        key = (read_marker(pred_path) or {}).get("key")
+        out = pred_path.with_name(pred_path.stem + ".metrics.json")
+        if key is not None and out.is_file():
+            cached = json.loads(out.read_text())
+            if cached.get("key") == key:
+                return cached["metrics"]
+        result = compute()
+        write_json(out, {"key": key, "metrics": result})
+        return result
+
+    def model_metrics(self, run: TrainedRun, iterations: int | None = None) -> tuple[dict, Any, Path]:
+        """Val-split predictions and `imr.evaluate.evaluate` metrics of ``run``'s last.ckpt."""
+        from imr.checkpoint import load_model
+        from imr.demo import _key
+        from imr.evaluate import evaluate
+        from imr.predict import open_scenes
+
+        d = self.synth()
+        ckpt = run.checkpoint("last")
+        key = _key("predict", run.marker, d["marker"]["val"], iterations)
+        pset, path = self.predict(load_model(ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}", iterations)
+        return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset, path
+
+    def baseline_metrics(self, name: str) -> tuple[dict, Any]:
+        """Val-split metrics of the baseline ``name`` (constant_velocity or cv_multi, K=6)."""
+        from imr.baselines import Baseline
+        from imr.constants import AV2_NUM_FUTURE
+        from imr.demo import _key
+        from imr.evaluate import evaluate
+        from imr.predict import num_future_of, open_scenes
+
+        d = self.synth()
+        scenes = open_scenes(d["cache"]["val"])
+        t_f, dt = num_future_of(scenes, AV2_NUM_FUTURE)
+        base = Baseline(name, t_f, 6, dt)
+        pset, path = self.predict(base, scenes, _key("predict", repr(base), d["marker"]["val"]))
+        return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset
