@@ -269,3 +269,21 @@ def test_autocast_outputs_stay_float32():
     assert p.loc.dtype == p.scale.dtype == p.world_logits.dtype == torch.float32
     dummy_loss(p).backward()
     assert all(torch.isfinite(q.grad).all() for q in m.parameters() if q.grad is not None)
+
+
+@pytest.mark.parametrize("compact", [True, False])
+def test_degenerate_batches_single_agent_no_queries_no_tokens(compact):
+    m = model(tiny(compact_relations=compact))
+    with torch.no_grad():
+        assert m(random_batch(b=1, a=1, t_h=T_H, t_f=T_F)).loc.shape == (3, 1, 1, 3, T_F, 2)
+    batch = random_batch(b=2, a=3, t_h=T_H, t_f=T_F)
+    none_now = batch.agent_valid.clone()
+    none_now[:, :, -1] = False  # nobody present at T_h - 1: no query rows at all
+    off = torch.zeros_like(batch.predict_mask)
+    for valid in (none_now, torch.zeros_like(none_now)):
+        b = dataclasses.replace(batch, agent_valid=valid, predict_mask=off, score_mask=off)
+        p = m.train()(b)
+        assert p.loc.shape == (3, 2, 3, 3, T_F, 2) and torch.isfinite(p.world_logits).all()
+        dummy_loss(p).backward()
+        assert all(torch.isfinite(q.grad).all() for q in m.parameters() if q.grad is not None)
+        m.zero_grad()

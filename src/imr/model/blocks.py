@@ -109,7 +109,7 @@ class TrajectoryEncoder(nn.Module):
         x = self.step_mlp(y.reshape(-1, t, 2)) + self.step_emb  # [N, T_f, D]
         x = self_attention(self.attn, x)
         _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
-        return h_n[0].view(*lead, -1)
+        return h_n[0].view(*lead, h_n.shape[-1])
 
 
 class WorldScorer(nn.Module):
