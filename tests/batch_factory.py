@@ -1,9 +1,10 @@
-"""Random but plausible `Batch`es for model tests, and whole-scene transforms of them.
+"""`Batch`es and `Prediction`s for tests, and whole-scene transforms of them.
 
 `random_batch` builds agents driving smooth arcs (heading along velocity) over a small map of
 straight polygons with left/right/centre point vectors; `transform_batch` rotates and
 translates every scene-frame quantity; `pad_batch` appends masked agents / polygons / points
-filled with garbage.
+filled with garbage. `stub_batch` / `stub_prediction` wrap hand-made targets and outputs for
+loss and metric tests: only the target side is meaningful, history and map are empty stubs.
 """
 
 from __future__ import annotations
@@ -13,12 +14,14 @@ from dataclasses import replace
 
 import torch
 
-from imr.batch import Batch
+from imr.batch import Batch, Prediction
 from imr.constants import (
     NUM_OBJECT_TYPES, NUM_POINT_TYPES, NUM_POLYGON_RELATIONS, NUM_POLYGON_TYPES, PointSide,
     TrackCategory,
 )
 from imr.geometry import rotate, wrap_angle
+
+STUB_HISTORY_STEPS = 2  # T_h of `stub_batch`: its history is never read by loss or metrics
 
 
 def random_batch(b: int = 2, a: int = 5, p: int = 6, v: int = 4, t_h: int = 8, t_f: int = 6,
@@ -164,3 +167,74 @@ def pad_batch(batch: Batch, extra_agents: int = 2, extra_polygons: int = 3,
     pts["point_side"] = pts["point_side"].clamp(0, 2)
     return replace(b, **agent, **poly, **pts,
                    track_id=[ids + ["pad"] * 0 for ids in b.track_id])
+
+
+def stub_batch(target: torch.Tensor, target_valid: torch.Tensor | None = None,
+               predict_mask: torch.Tensor | None = None, score_mask: torch.Tensor | None = None,
+               focal_index: torch.Tensor | list[int] | None = None,
+               agent_origin: torch.Tensor | None = None, agent_theta: torch.Tensor | None = None,
+               scene_origin: float = 0.0) -> Batch:
+    """A Batch around hand-made agent-frame targets ``[B, A, T_f, 2]``; no polygons.
+
+    Defaults: every future step valid, ``predict_mask`` = any valid step, ``score_mask`` =
+    ``predict_mask``, agent 0 focal, agent frames at the global origin with heading 0, scene
+    origin ``(scene_origin, scene_origin)``. History is all-valid zeros.
+    """
+    b, a, t, _ = target.shape
+    th = STUB_HISTORY_STEPS
+    if target_valid is None:
+        target_valid = torch.ones(b, a, t, dtype=torch.bool)
+    if predict_mask is None:
+        predict_mask = target_valid.any(-1)  # [B, A]
+    if score_mask is None:
+        score_mask = predict_mask.clone()
+    if focal_index is None:
+        focal_index = torch.zeros(b, dtype=torch.int64)
+    if agent_origin is None:
+        agent_origin = torch.zeros(b, a, 2, dtype=torch.float64)
+    if agent_theta is None:
+        agent_theta = torch.zeros(b, a, dtype=torch.float64)
+
+    def z(*shape: int, dt: torch.dtype = torch.float32) -> torch.Tensor:
+        return torch.zeros(*shape, dtype=dt)
+
+    return Batch(
+        scenario_id=[f"s{i}" for i in range(b)], city=["c"] * b,
+        track_id=[[str(j) for j in range(a)] for _ in range(b)],
+        origin=torch.full((b, 2), scene_origin, dtype=torch.float64),
+        agent_position=z(b, a, th, 2), agent_heading=z(b, a, th), agent_velocity=z(b, a, th, 2),
+        agent_valid=torch.ones(b, a, th, dtype=torch.bool),
+        agent_type=z(b, a, dt=torch.int64),
+        agent_category=torch.full((b, a), int(TrackCategory.SCORED_TRACK), dtype=torch.int64),
+        agent_mask=torch.ones(b, a, dtype=torch.bool),
+        agent_origin=agent_origin, agent_theta=agent_theta,
+        target=target.float(), target_valid=target_valid,
+        predict_mask=predict_mask, score_mask=score_mask,
+        focal_index=torch.as_tensor(focal_index, dtype=torch.int64),
+        av_index=torch.full((b,), -1, dtype=torch.int64),
+        polygon_position=z(b, 0, 2), polygon_orientation=z(b, 0),
+        polygon_type=z(b, 0, dt=torch.int64), polygon_is_intersection=z(b, 0, dt=torch.int64),
+        polygon_valid=z(b, 0, dt=torch.bool), polygon_relation=z(b, 0, 0, dt=torch.int64),
+        point_position=z(b, 0, 0, 2), point_orientation=z(b, 0, 0), point_magnitude=z(b, 0, 0),
+        point_type=z(b, 0, 0, dt=torch.int64), point_side=z(b, 0, 0, dt=torch.int64),
+        point_valid=z(b, 0, 0, dt=torch.bool),
+    )
+
+
+def stub_prediction(loc: torch.Tensor, scale: torch.Tensor | None = None,
+                    world_logits: torch.Tensor | None = None,
+                    mode_logits: torch.Tensor | None = None,
+                    requires_grad: bool = False) -> Prediction:
+    """A Prediction from ``loc [I, B, A, K, T_f, 2]`` (copied, float32).
+
+    Unit scales and zero logits unless given; ``requires_grad`` makes the copied ``loc`` and
+    the default logits leaves that collect gradients.
+    """
+    _, b, a, k, _, _ = loc.shape
+    loc = loc.clone().float().requires_grad_(requires_grad)
+    scale = torch.ones_like(loc) if scale is None else scale.float()
+    if world_logits is None:
+        world_logits = torch.zeros(b, k, requires_grad=requires_grad)
+    if mode_logits is None:
+        mode_logits = torch.zeros(b, a, k, requires_grad=requires_grad)
+    return Prediction(loc=loc, scale=scale, world_logits=world_logits, mode_logits=mode_logits)

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from imr.batch import Batch, Prediction
+from batch_factory import stub_batch, stub_prediction
 from imr.loss import (
     LossConfig,
     compute_loss,
@@ -12,62 +12,6 @@ from imr.loss import (
     laplace_nll,
     softmax_focal_loss,
 )
-
-
-def make_batch(target, target_valid=None, predict_mask=None, score_mask=None) -> Batch:
-    """A Batch with the given targets [B, A, T_f, 2]; history and map fields are empty stubs."""
-    b, a, t, _ = target.shape
-    th = 2
-    if target_valid is None:
-        target_valid = torch.ones(b, a, t, dtype=torch.bool)
-    if predict_mask is None:
-        predict_mask = target_valid.any(-1)
-    if score_mask is None:
-        score_mask = predict_mask.clone()
-    z = lambda *s, dt=torch.float32: torch.zeros(*s, dtype=dt)  # noqa: E731
-    return Batch(
-        scenario_id=[f"s{i}" for i in range(b)],
-        city=["c"] * b,
-        track_id=[[str(j) for j in range(a)] for _ in range(b)],
-        origin=z(b, 2, dt=torch.float64),
-        agent_position=z(b, a, th, 2),
-        agent_heading=z(b, a, th),
-        agent_velocity=z(b, a, th, 2),
-        agent_valid=torch.ones(b, a, th, dtype=torch.bool),
-        agent_type=z(b, a, dt=torch.int64),
-        agent_category=torch.full((b, a), 2, dtype=torch.int64),
-        agent_mask=torch.ones(b, a, dtype=torch.bool),
-        agent_origin=z(b, a, 2, dt=torch.float64),
-        agent_theta=z(b, a, dt=torch.float64),
-        target=target.float(),
-        target_valid=target_valid,
-        predict_mask=predict_mask,
-        score_mask=score_mask,
-        focal_index=torch.zeros(b, dtype=torch.int64),
-        av_index=torch.full((b,), -1, dtype=torch.int64),
-        polygon_position=z(b, 0, 2),
-        polygon_orientation=z(b, 0),
-        polygon_type=z(b, 0, dt=torch.int64),
-        polygon_is_intersection=z(b, 0, dt=torch.int64),
-        polygon_valid=z(b, 0, dt=torch.bool),
-        polygon_relation=z(b, 0, 0, dt=torch.int64),
-        point_position=z(b, 0, 0, 2),
-        point_orientation=z(b, 0, 0),
-        point_magnitude=z(b, 0, 0),
-        point_type=z(b, 0, 0, dt=torch.int64),
-        point_side=z(b, 0, 0, dt=torch.int64),
-        point_valid=z(b, 0, 0, dt=torch.bool),
-    )
-
-
-def make_pred(loc, scale=None, world_logits=None, mode_logits=None) -> Prediction:
-    """loc [I, B, A, K, T, 2]; unit scales and zero logits unless given."""
-    _, b, a, k, _, _ = loc.shape
-    loc = loc.clone().float().requires_grad_(True)
-    scale = torch.ones_like(loc) if scale is None else scale.float()
-    wl = torch.zeros(b, k, requires_grad=True) if world_logits is None else world_logits
-    ml = torch.zeros(b, a, k, requires_grad=True) if mode_logits is None else mode_logits
-    return Prediction(loc=loc, scale=scale, world_logits=wl, mode_logits=ml)
 
 
 def two_agent_case():
@@ -87,7 +31,7 @@ LOG4 = 2 * math.log(2.0)  # log(2b) summed over x, y with b = 1
 
 def test_mode_and_world_winners_differ():
     loc, target = two_agent_case()
-    out = compute_loss(make_pred(loc), make_batch(target), LossConfig())
+    out = compute_loss(stub_prediction(loc), stub_batch(target), LossConfig())
     assert out["reg_mode"].item() == pytest.approx(LOG4 + (0.0 + 1.0) / 2)
     assert out["reg_world"].item() == pytest.approx(LOG4 + (3.0 + 1.0) / 2)
     expected = 0.5 * (LOG4 + 0.5) + 1.0 * (LOG4 + 2.0)
@@ -98,17 +42,17 @@ def test_mode_and_world_winners_differ():
 def test_world_winner_uses_scored_agents_only():
     loc, target = two_agent_case()
     # agent 1 unscored: world cost = agent 0 only -> (0, 3), winner 0
-    batch = make_batch(target, score_mask=torch.tensor([[True, False]]))
-    out = compute_loss(make_pred(loc), batch, LossConfig())
+    batch = stub_batch(target, score_mask=torch.tensor([[True, False]]))
+    out = compute_loss(stub_prediction(loc), batch, LossConfig())
     assert out["reg_world"].item() == pytest.approx(LOG4 + (0.0 + 10.0) / 2)
 
 
 def test_scene_without_scored_agents_uses_predicted():
     loc, target = two_agent_case()
-    none_scored = make_batch(target, score_mask=torch.zeros(1, 2, dtype=torch.bool))
-    all_scored = make_batch(target)
-    a = compute_loss(make_pred(loc), none_scored, LossConfig())
-    b = compute_loss(make_pred(loc), all_scored, LossConfig())
+    none_scored = stub_batch(target, score_mask=torch.zeros(1, 2, dtype=torch.bool))
+    all_scored = stub_batch(target)
+    a = compute_loss(stub_prediction(loc), none_scored, LossConfig())
+    b = compute_loss(stub_prediction(loc), all_scored, LossConfig())
     for key in ("loss", "reg_world", "reg_mode", "cls_world"):
         assert torch.isfinite(a[key])
         assert a[key].item() == pytest.approx(b[key].item())
@@ -123,7 +67,7 @@ def test_laplace_nll_value():
 def test_nll_scale_enters_loss():
     loc, target = two_agent_case()
     scale = torch.full_like(loc, 2.0)
-    out = compute_loss(make_pred(loc, scale=scale), make_batch(target), LossConfig())
+    out = compute_loss(stub_prediction(loc, scale=scale), stub_batch(target), LossConfig())
     assert out["reg_mode"].item() == pytest.approx(2 * math.log(4.0) + (0.0 + 1.0) / 2 / 2)
 
 
@@ -165,15 +109,15 @@ def test_invalid_steps_change_nothing_and_grads_finite():
     valid[:, :, 0] = True
     wl, ml = torch.randn(2, 4), torch.randn(2, 3, 4)
     cfg = LossConfig()
-    ref = compute_loss(make_pred(loc, scale, wl, ml), make_batch(target, valid), cfg)
+    ref = compute_loss(stub_prediction(loc, scale, wl, ml), stub_batch(target, valid), cfg)
     inv = ~valid
     loc2, target2, scale2 = loc.clone(), target.clone(), scale.clone()
     m = inv[None, :, :, None, :, None].expand_as(loc)  # [I, B, A, K, T, 2]
     loc2[m] = 1e3
     scale2[m] = 0.0
     target2[inv] = float("nan")
-    pred = make_pred(loc2, scale2, wl, ml)
-    out = compute_loss(pred, make_batch(target2, valid), cfg)
+    pred = stub_prediction(loc2, scale2, wl, ml, requires_grad=True)
+    out = compute_loss(pred, stub_batch(target2, valid), cfg)
     for key in ref:
         assert out[key].item() == pytest.approx(ref[key].item(), rel=1e-6), key
     out["loss"].backward()
@@ -183,8 +127,8 @@ def test_invalid_steps_change_nothing_and_grads_finite():
 
 def test_no_predicted_agents_gives_zero_with_graph():
     loc, target = two_agent_case()
-    batch = make_batch(target, predict_mask=torch.zeros(1, 2, dtype=torch.bool))
-    pred = make_pred(loc)
+    batch = stub_batch(target, predict_mask=torch.zeros(1, 2, dtype=torch.bool))
+    pred = stub_prediction(loc, requires_grad=True)
     out = compute_loss(pred, batch, LossConfig())
     assert out["loss"].item() == 0.0
     out["loss"].backward()
@@ -196,17 +140,17 @@ def test_scene_without_agents_contributes_nothing():
     loc2 = torch.cat([loc, torch.randn_like(loc)], dim=1)  # second scene: random, no agents
     target2 = torch.cat([target, torch.randn_like(target)], dim=0)
     pm = torch.tensor([[True, True], [False, False]])
-    out2 = compute_loss(make_pred(loc2), make_batch(target2, predict_mask=pm), LossConfig())
-    out1 = compute_loss(make_pred(loc), make_batch(target), LossConfig())
+    out2 = compute_loss(stub_prediction(loc2), stub_batch(target2, predict_mask=pm), LossConfig())
+    out1 = compute_loss(stub_prediction(loc), stub_batch(target), LossConfig())
     for key in out1:
         assert out2[key].item() == pytest.approx(out1[key].item()), key
 
 
 def test_regression_switch():
     loc, target = two_agent_case()
-    batch = make_batch(target)
+    batch = stub_batch(target)
     res = {
-        r: compute_loss(make_pred(loc), batch, LossConfig(regression=r))
+        r: compute_loss(stub_prediction(loc), batch, LossConfig(regression=r))
         for r in ("mode", "world", "mode_world")
     }
     lm, lw = res["mode_world"]["reg_mode"].item(), res["mode_world"]["reg_world"].item()
@@ -222,17 +166,17 @@ def test_sum_over_iterations_with_own_winners():
     loc, target = two_agent_case()
     other = loc.flip(3)  # iteration 1: worlds swapped, so winners differ from iteration 0
     both = torch.cat([loc, other], dim=0)
-    batch = make_batch(target)
+    batch = stub_batch(target)
     cfg = LossConfig()
-    r0 = compute_loss(make_pred(loc), batch, cfg)["reg"].item()
-    r1 = compute_loss(make_pred(other), batch, cfg)["reg"].item()
-    out = compute_loss(make_pred(both), batch, cfg)
+    r0 = compute_loss(stub_prediction(loc), batch, cfg)["reg"].item()
+    r1 = compute_loss(stub_prediction(other), batch, cfg)["reg"].item()
+    out = compute_loss(stub_prediction(both), batch, cfg)
     assert out["reg"].item() == pytest.approx(r0 + r1)
     assert out["reg_0"].item() == pytest.approx(r0) and out["reg_1"].item() == pytest.approx(r1)
-    w = compute_loss(make_pred(both), batch, LossConfig(iteration_weights=(0.25, 2.0)))
+    w = compute_loss(stub_prediction(both), batch, LossConfig(iteration_weights=(0.25, 2.0)))
     assert w["reg"].item() == pytest.approx(0.25 * r0 + 2.0 * r1)
     with pytest.raises(ValueError, match="iteration_weights"):
-        compute_loss(make_pred(both), batch, LossConfig(iteration_weights=(1.0,)))
+        compute_loss(stub_prediction(both), batch, LossConfig(iteration_weights=(1.0,)))
 
 
 def test_classification_targets_by_fde():
@@ -244,24 +188,24 @@ def test_classification_targets_by_fde():
     loc[..., 1, 1, 0] = 1.0
     wl = torch.tensor([[0.5, -0.2]])
     ml = torch.tensor([[[0.1, 0.7]]])
-    pred = make_pred(loc, world_logits=wl, mode_logits=ml)
-    out = compute_loss(pred, make_batch(target), LossConfig())
+    pred = stub_prediction(loc, world_logits=wl, mode_logits=ml)
+    out = compute_loss(pred, stub_batch(target), LossConfig())
     focal = lambda lg, t: softmax_focal_loss(lg, torch.tensor(t), 2.0).item()  # noqa: E731
     assert out["cls_world"].item() == pytest.approx(focal(wl, [1]))
     assert out["cls_mode"].item() == pytest.approx(focal(ml, [[1]]))
     # with the last step missing, FDE is taken at step 0 -> target 0
     valid = torch.tensor([[[True, False]]])
-    out = compute_loss(pred, make_batch(target, valid), LossConfig())
+    out = compute_loss(pred, stub_batch(target, valid), LossConfig())
     assert out["cls_world"].item() == pytest.approx(focal(wl, [0]))
     assert out["cls_mode"].item() == pytest.approx(focal(ml, [[0]]))
 
 
 def test_float32_under_autocast():
     loc, target = two_agent_case()
-    pred = make_pred(loc)
+    pred = stub_prediction(loc)
     pred.loc = pred.loc.bfloat16()
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = compute_loss(pred, make_batch(target), LossConfig())
+        out = compute_loss(pred, stub_batch(target), LossConfig())
     assert out["loss"].dtype == torch.float32
     assert out["reg_mode"].item() == pytest.approx(LOG4 + 0.5)
 
@@ -269,4 +213,4 @@ def test_float32_under_autocast():
 def test_shape_mismatch_is_reported():
     loc, target = two_agent_case()
     with pytest.raises(ValueError, match="batch.target"):
-        compute_loss(make_pred(loc), make_batch(torch.zeros(1, 3, 1, 2)), LossConfig())
+        compute_loss(stub_prediction(loc), stub_batch(torch.zeros(1, 3, 1, 2)), LossConfig())

@@ -5,58 +5,13 @@ import pytest
 import torch
 from av2.datasets.motion_forecasting.eval import metrics as av2m
 
+from batch_factory import stub_batch, stub_prediction
 from imr.batch import Batch, Prediction
 from imr.geometry import to_global
 from imr.metrics_torch import ForecastMetrics
 
 
-def make_batch(target, score_mask, focal_index, target_valid=None, agent_origin=None,
-               agent_theta=None) -> Batch:  # fmt: skip
-    """A Batch with targets [B, A, T_f, 2] in agent frames; history and map are empty stubs."""
-    b, a, t, _ = target.shape
-    th = 2
-    if target_valid is None:
-        target_valid = torch.ones(b, a, t, dtype=torch.bool)
-    z = lambda *s, dt=torch.float32: torch.zeros(*s, dtype=dt)  # noqa: E731
-    return Batch(
-        scenario_id=[f"s{i}" for i in range(b)],
-        city=["c"] * b,
-        track_id=[[str(j) for j in range(a)] for _ in range(b)],
-        origin=torch.full((b, 2), 1000.0, dtype=torch.float64),
-        agent_position=z(b, a, th, 2),
-        agent_heading=z(b, a, th),
-        agent_velocity=z(b, a, th, 2),
-        agent_valid=torch.ones(b, a, th, dtype=torch.bool),
-        agent_type=z(b, a, dt=torch.int64),
-        agent_category=torch.full((b, a), 2, dtype=torch.int64),
-        agent_mask=torch.ones(b, a, dtype=torch.bool),
-        agent_origin=z(b, a, 2, dt=torch.float64) if agent_origin is None else agent_origin,
-        agent_theta=z(b, a, dt=torch.float64) if agent_theta is None else agent_theta,
-        target=target.float(),
-        target_valid=target_valid,
-        predict_mask=target_valid.any(-1),
-        score_mask=score_mask,
-        focal_index=torch.as_tensor(focal_index, dtype=torch.int64),
-        av_index=torch.full((b,), -1, dtype=torch.int64),
-        polygon_position=z(b, 0, 2),
-        polygon_orientation=z(b, 0),
-        polygon_type=z(b, 0, dt=torch.int64),
-        polygon_is_intersection=z(b, 0, dt=torch.int64),
-        polygon_valid=z(b, 0, dt=torch.bool),
-        polygon_relation=z(b, 0, 0, dt=torch.int64),
-        point_position=z(b, 0, 0, 2),
-        point_orientation=z(b, 0, 0),
-        point_magnitude=z(b, 0, 0),
-        point_type=z(b, 0, 0, dt=torch.int64),
-        point_side=z(b, 0, 0, dt=torch.int64),
-        point_valid=z(b, 0, 0, dt=torch.bool),
-    )
-
-
-def make_pred(loc, world_logits, mode_logits) -> Prediction:
-    """loc [B, A, K, T, 2] as the final (only) iteration."""
-    return Prediction(loc=loc[None].float(), scale=torch.ones_like(loc[None]).float(),
-                      world_logits=world_logits, mode_logits=mode_logits)  # fmt: skip
+SCENE_ORIGIN = 1000.0  # metrics subtract the scene origin: keep it away from 0
 
 
 def random_case(seed, b=4, a=5, k=6, t=12):
@@ -75,8 +30,9 @@ def random_case(seed, b=4, a=5, k=6, t=12):
     target[0, 1] = target[0, 0]
     loc[0, 1] = loc[0, 0] + 0.1 * torch.randn(k, t, 2, generator=g)
     wl, ml = torch.randn(b, k, generator=g), torch.randn(b, a, k, generator=g)
-    batch = make_batch(target, score, focal, agent_origin=origin, agent_theta=theta)
-    return make_pred(loc, wl, ml), batch
+    batch = stub_batch(target, score_mask=score, focal_index=focal, agent_origin=origin,
+                       agent_theta=theta, scene_origin=SCENE_ORIGIN)  # fmt: skip
+    return stub_prediction(loc[None], world_logits=wl, mode_logits=ml), batch
 
 
 def av2_reference(pred: Prediction, batch: Batch) -> dict[str, float]:
@@ -151,9 +107,11 @@ def test_hand_made_scene():
     loc[0, 1, 1, :, 0] = torch.tensor([0.0, 1.0])
     wl = torch.tensor([[0.0, math.log(3.0)]])  # p_world = (1/4, 3/4)
     ml = torch.tensor([[[math.log(4.0), 0.0], [0.0, 0.0]]])  # focal p_mode = (4/5, 1/5)
-    batch = make_batch(target, torch.ones(1, 2, dtype=torch.bool), [0])
+    batch = stub_batch(target, score_mask=torch.ones(1, 2, dtype=torch.bool), focal_index=[0],
+                       scene_origin=SCENE_ORIGIN)  # fmt: skip
+    pred = stub_prediction(loc[None], world_logits=wl, mode_logits=ml)
     m = ForecastMetrics(num_modes=2)
-    m.update(make_pred(loc, wl, ml), batch)
+    m.update(pred, batch)
     out = computed(m)
     assert out["minFDE2"] == pytest.approx(1.0) and out["minADE2"] == pytest.approx(0.5)
     assert out["brierMinFDE2"] == pytest.approx(1.0 + (1 / 5) ** 2)
@@ -166,10 +124,10 @@ def test_hand_made_scene():
     # in world 1 the two agents (same frame) stay 2 m apart: a collision only above 2 m
     assert out["actorCR2"] == 0.0
     m3 = ForecastMetrics(num_modes=2, collision_threshold=2.5)
-    m3.update(make_pred(loc, wl, ml), batch)
+    m3.update(pred, batch)
     assert computed(m3)["actorCR2"] == pytest.approx(1.0)
     m2 = ForecastMetrics(num_modes=2, ade_criterion="ade")
-    m2.update(make_pred(loc, wl, ml), batch)
+    m2.update(pred, batch)
     assert computed(m2)["avgMinADE2"] == pytest.approx(1.5)  # world ADEs (1.5, 1.5)
 
 
@@ -177,9 +135,11 @@ def test_two_updates_equal_one_on_the_union():
     pred, batch = random_case(4, b=4)
     halves = []
     for sl in (slice(0, 2), slice(2, 4)):
-        sub = make_batch(batch.target[sl], batch.score_mask[sl], batch.focal_index[sl],
-                         agent_origin=batch.agent_origin[sl], agent_theta=batch.agent_theta[sl])
-        part = make_pred(pred.loc[-1, sl], pred.world_logits[sl], pred.mode_logits[sl])
+        sub = stub_batch(batch.target[sl], score_mask=batch.score_mask[sl],
+                         focal_index=batch.focal_index[sl], agent_origin=batch.agent_origin[sl],
+                         agent_theta=batch.agent_theta[sl], scene_origin=SCENE_ORIGIN)
+        part = stub_prediction(pred.loc[:, sl], world_logits=pred.world_logits[sl],
+                               mode_logits=pred.mode_logits[sl])  # fmt: skip
         halves.append((part, sub))
     m_all, m_parts = ForecastMetrics(), ForecastMetrics()
     m_all.update(pred, batch)
@@ -201,14 +161,16 @@ def test_missing_final_step_is_skipped():
     pred, batch = random_case(5)
     valid = batch.target_valid.clone()
     valid[:, 1, -1] = False  # agent 1 loses its final step
-    pred2 = make_pred(pred.loc[-1].clone(), pred.world_logits, pred.mode_logits)
+    # stub_prediction copies loc, so pred keeps its values
+    pred2 = stub_prediction(pred.loc, world_logits=pred.world_logits,
+                            mode_logits=pred.mode_logits)  # fmt: skip
     pred2.loc[-1, :, 1] = 1e4  # ... and is predicted very badly: must not matter
-    skipped = make_batch(batch.target, batch.score_mask, batch.focal_index, valid,
-                         batch.agent_origin, batch.agent_theta)  # fmt: skip
+    frames = dict(focal_index=batch.focal_index, agent_origin=batch.agent_origin,
+                  agent_theta=batch.agent_theta, scene_origin=SCENE_ORIGIN)  # fmt: skip
+    skipped = stub_batch(batch.target, valid, score_mask=batch.score_mask, **frames)
     score = batch.score_mask.clone()
     score[:, 1] = False
-    removed = make_batch(batch.target, score, batch.focal_index, None,
-                         batch.agent_origin, batch.agent_theta)  # fmt: skip
+    removed = stub_batch(batch.target, score_mask=score, **frames)
     m1, m2 = ForecastMetrics(), ForecastMetrics()
     m1.update(pred2, skipped)
     m2.update(pred, removed)
@@ -224,7 +186,8 @@ def test_extra_modes_keep_most_probable():
     wl = torch.cat([pred.world_logits, low], 1)
     ml = torch.cat([pred.mode_logits, low[:, None].expand(-1, 5, -1)], 2)
     m, ref = ForecastMetrics(num_modes=6), ForecastMetrics(num_modes=6)
-    m.update(make_pred(loc, wl, ml), batch)  # 8 outputs; the 2 perfect ones are improbable
+    # 8 outputs; the 2 perfect ones are improbable
+    m.update(stub_prediction(loc[None], world_logits=wl, mode_logits=ml), batch)
     ref.update(pred, batch)
     a, b = computed(m), computed(ref)
     for key in a:
