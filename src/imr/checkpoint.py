@@ -8,6 +8,9 @@ Every weight loader in the project goes through here and uses either safetensors
   temp file in the same folder, fsync, ``os.replace``, so a killed run never leaves a torn
   ``last.ckpt``. They hold only tensors and plain containers (the run config is stored as a
   plain dict under ``"imr_config"``), so they load with ``weights_only=True``.
+  `AtomicCheckpointIO` subclasses a Lightning class, so it is built on first access (module
+  ``__getattr__``): importing this module, `load_model` and ``imr predict`` never import
+  Lightning, only training does.
 - Exported weights (``.safetensors``) hold the model ``state_dict`` only, with a JSON sidecar
   ``<name>.json`` carrying the model config (the same JSON is also in the safetensors header
   metadata under ``"imr_model_config"``).
@@ -15,20 +18,23 @@ Every weight loader in the project goes through here and uses either safetensors
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pickle
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
-from lightning.pytorch.plugins.io import TorchCheckpointIO
 from safetensors import safe_open
 from safetensors.torch import save_file
 
 from imr.config import from_dict, to_dict
 from imr.model.config import ModelConfig
+
+if TYPE_CHECKING:
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 CONFIG_KEY = "imr_config"  # plain-dict RunConfig inside a Lightning checkpoint
 MODEL_PREFIX = "model."  # the LightningModule holds the IMR model as `self.model`
@@ -77,21 +83,42 @@ def safe_torch_load(path: str | Path, map_location: Any = "cpu") -> dict[str, An
         ) from None
 
 
-class AtomicCheckpointIO(TorchCheckpointIO):
-    """Lightning CheckpointIO: atomic local writes, ``weights_only=True`` loads."""
+LAZY_CHECKPOINT_IO = "AtomicCheckpointIO"  # the module attribute built on first access
 
-    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
-        if storage_options is not None:
-            raise TypeError("AtomicCheckpointIO.save_checkpoint: storage_options is not supported")
-        atomic_torch_save(checkpoint, path)
 
-    def load_checkpoint(
-        self,
-        path: Any,
-        map_location: Callable | str | None = "cpu",
-        weights_only: bool | None = None,
-    ) -> dict[str, Any]:
-        return safe_torch_load(path, map_location=map_location)
+@functools.cache
+def _atomic_checkpoint_io_class() -> type[TorchCheckpointIO]:
+    """Build `AtomicCheckpointIO` (once): the only place this module imports Lightning."""
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    class AtomicCheckpointIO(TorchCheckpointIO):
+        """Lightning CheckpointIO: atomic local writes, ``weights_only=True`` loads."""
+
+        def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+            if storage_options is not None:
+                raise TypeError("AtomicCheckpointIO.save_checkpoint: storage_options is not supported")
+            atomic_torch_save(checkpoint, path)
+
+        def load_checkpoint(
+            self,
+            path: Any,
+            map_location: Callable | str | None = "cpu",
+            weights_only: bool | None = None,
+        ) -> dict[str, Any]:
+            return safe_torch_load(path, map_location=map_location)
+
+    # found, pickled and shown as imr.checkpoint.AtomicCheckpointIO (see __getattr__ below)
+    AtomicCheckpointIO.__module__, AtomicCheckpointIO.__qualname__ = __name__, LAZY_CHECKPOINT_IO
+    return AtomicCheckpointIO
+
+
+def __getattr__(name: str) -> Any:
+    """``imr.checkpoint.AtomicCheckpointIO``: imports Lightning on first access only."""
+    if name == LAZY_CHECKPOINT_IO:
+        cls = _atomic_checkpoint_io_class()
+        globals()[name] = cls  # later lookups skip this hook
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def model_state_from_checkpoint(ckpt: dict[str, Any], path: Path) -> dict[str, torch.Tensor]:
