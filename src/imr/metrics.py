@@ -28,7 +28,7 @@ any valid future step get NaN and must be left out by the caller.
 
 from __future__ import annotations
 
-from typing import Iterable, Literal
+from typing import Any, Iterable, Literal, get_args
 
 import numpy as np
 
@@ -60,6 +60,13 @@ def displacement_errors(
     return ade, fde
 
 
+def _check_choice(name: str, value: str, choices: Any) -> None:
+    """Raise ``ValueError`` unless ``value`` is one of the ``Literal`` type ``choices``."""
+    allowed = get_args(choices)
+    if value not in allowed:
+        raise ValueError(f"{name} must be {' or '.join(map(repr, allowed))}, got {value!r}")
+
+
 def _normalise(p: np.ndarray) -> np.ndarray:
     p = np.asarray(p, dtype=np.float64)
     if (p < 0).any() or not np.isfinite(p).all():
@@ -79,8 +86,7 @@ def single_agent_errors(
     miss_threshold: float = AV2_MISS_THRESHOLD_M,
 ) -> dict[str, np.ndarray]:
     """Per-agent single-agent metrics ``[N]`` of ``traj [N, K, T, 2]``, ``gt [N, T, 2]``, ``prob [N, K]``."""
-    if ade_of not in ("fde", "own"):
-        raise ValueError(f"ade_of must be 'fde' or 'own', got {ade_of!r}")
+    _check_choice("ade_of", ade_of, AdeOf)
     K = traj.shape[1]
     ade, fde = displacement_errors(traj, gt, valid)  # [N, K]
     p = _normalise(prob)  # [N, K]
@@ -139,8 +145,7 @@ def world_errors(
 
     Returns scene values (floats) and per-actor ``missed`` / ``collided`` ``[M]`` at the best world.
     """
-    if ade_of not in ("fde", "own"):
-        raise ValueError(f"ade_of must be 'fde' or 'own', got {ade_of!r}")
+    _check_choice("ade_of", ade_of, AdeOf)
     K = traj.shape[1]
     ade, fde = displacement_errors(traj, gt, valid)  # [M, K]
     world_ade, world_fde = ade.mean(0), fde.mean(0)  # [K]
@@ -159,8 +164,7 @@ def world_errors(
 
 def aggregate_world_errors(scenes: Iterable[dict], num_worlds: int, pooling: Pooling = "actor") -> dict[str, float]:
     """Dataset multi-agent metrics from per-scene `world_errors` results."""
-    if pooling not in ("actor", "scene"):
-        raise ValueError(f"pooling must be 'actor' or 'scene', got {pooling!r}")
+    _check_choice("pooling", pooling, Pooling)
     scenes = list(scenes)
     K = num_worlds
     if not scenes:
