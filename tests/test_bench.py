@@ -144,3 +144,43 @@ def test_model_cli_bad_raw(tmp_path, capsys):
     rc = main(["bench", "model", "--raw", str(tmp_path), *_set_args(TINY)])
     assert rc == 2
     assert "no AV2 scenario folders" in capsys.readouterr().out
+
+
+def test_measure_reads_inference_memory_before_any_grad_pass(av2_dirs, monkeypatch):
+    # the CPU peak RSS is monotone: a grad-on forward (the FLOP-counting pass) or a train step
+    # before the inference memory reading would be reported as inference memory
+    from imr.bench.common import read_scenes
+    from imr.model import IMR
+
+    cfg, _ = model_config(None, TINY)
+    train = [d for d in av2_dirs if d.parent.name == "train"]  # test-split scenes have no future
+    scenes = read_scenes(train[0].parent, 1)
+    bench = bench_model.Bench(IMR(cfg), bench_model.fill_batch(scenes, 1),
+                              torch.device("cpu"), "32")
+    events: list[str] = []
+    infer, train_step = bench.infer, bench.train_step
+
+    def logged_infer(grad: bool = False) -> None:
+        events.append("grad_forward" if grad else "infer")
+        infer(grad)
+
+    def logged_train_step() -> None:
+        events.append("train")
+        train_step()
+
+    def logged_rss() -> float:
+        events.append("memory")
+        return float(len(events))
+
+    monkeypatch.setattr(bench, "infer", logged_infer)
+    monkeypatch.setattr(bench, "train_step", logged_train_step)
+    monkeypatch.setattr(bench_model, "peak_rss_gb", logged_rss)
+    res = bench_model.measure(bench, repeat=2, warmup=1)
+    first_memory = events.index("memory")
+    assert events[:first_memory] == ["infer"] * 3  # warm-up + 2 timed, all no_grad
+    assert "grad_forward" in events and "train" in events
+    # the train-step memory is read after the timed train steps and before the FLOP passes
+    second_memory = events.index("memory", first_memory + 1)
+    assert events[first_memory + 1:second_memory] == ["train"] * 3
+    assert res["fwd_gflop"] > 0 and res["train_gflop"] > res["fwd_gflop"]
+    assert torch.isfinite(torch.tensor(res["loss"]))

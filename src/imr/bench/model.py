@@ -8,9 +8,12 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
 - train-step ms: forward + `imr.loss.compute_loss` + backward + AdamW step, median;
 - peak memory: on CPU the process's peak RSS (``ru_maxrss``, monotone, so the train-step
   figure includes the inference one), with its growth over the RSS before the model ran;
-  on CUDA ``torch.cuda.max_memory_allocated`` per phase;
+  on CUDA ``torch.cuda.max_memory_allocated`` per phase; inference is measured first, before
+  anything runs with gradients on, and the FLOP-counting passes run last (see `measure`);
 - the machine's float32 (and, with ``--precision bf16``, bf16) matmul GFLOP/s measured in the
-  same run (2048 x 2048, median), and achieved / peak of inference and train step.
+  same run (2048 x 2048, median), at its start (the peak used for achieved / peak of
+  inference and train step) and again at its end: on a shared machine a large gap between
+  the two says the load changed during the run.
 ``--profile`` adds the top ops (torch.profiler, self time) and the forward time of the
 model's sub-modules (forward hooks) of one inference and one train step.
 """
@@ -160,6 +163,42 @@ def profile(bench: Bench, top: int) -> dict:
     return out
 
 
+def _peak_memory_gb(device: torch.device) -> float:
+    """CUDA: ``max_memory_allocated`` since the last reset; CPU: the process's peak RSS."""
+    return torch.cuda.max_memory_allocated(device) / 1e9 if device.type == "cuda" else peak_rss_gb()
+
+
+def _reset_peak_memory(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def measure(bench: Bench, repeat: int, warmup: int) -> dict:
+    """Times, peak memory and FLOPs of inference and of a train step, in this order:
+
+    1. inference (timed, then its peak memory), before anything runs with gradients on: the
+       CPU peak RSS is monotone, so a grad-on forward before it (which stores activations,
+       all of them without checkpointing) would be reported as inference memory;
+    2. train step (timed, then its peak memory and the loss of the last timed step);
+    3. the FLOP-counting passes (a grad-on forward and one train step under
+       ``FlopCounterMode``), last, so that the counter's bookkeeping is in no figure above.
+    """
+    device = bench.device
+    res: dict = {}
+    _reset_peak_memory(device)
+    res["infer_s"] = median_seconds(bench.infer, repeat, device, warmup)
+    res["infer_mem_gb"] = _peak_memory_gb(device)
+    _reset_peak_memory(device)
+    res["train_s"] = median_seconds(bench.train_step, repeat, device, warmup)
+    res["train_mem_gb"] = _peak_memory_gb(device)
+    res["loss"] = bench.last_loss
+    # FlopCounterMode's module tracker fails on views of parameters made under no_grad
+    # (requires_grad without grad_fn), so the forward is counted with grad on: same FLOPs
+    res["fwd_gflop"] = bench.flops(lambda: bench.infer(grad=True)) / 1e9
+    res["train_gflop"] = bench.flops(bench.train_step) / 1e9
+    return res
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--raw", type=Path, default=None,
@@ -171,7 +210,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="32 = float32; bf16 = bfloat16 autocast (loss stays float32)")
     parser.add_argument("--repeat", type=int, default=3, help="timed repetitions (median)")
     parser.add_argument("--warmup", type=int, default=1,
-                        help="untimed calls before timing (after the FLOP-counting pass)")
+                        help="untimed calls before each timing")
     parser.add_argument("--scenes", type=int, default=None, help="use only the first N scenes")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0, help="weight-init seed")
@@ -214,22 +253,9 @@ def run(args: argparse.Namespace) -> int:
     if args.precision == "bf16":
         res["matmul_gflops_bf16"] = matmul_gflops(device, torch.bfloat16)
     peak = res.get("matmul_gflops_bf16", res["matmul_gflops_fp32"])
-    # FlopCounterMode's module tracker fails on views of parameters made under no_grad
-    # (requires_grad without grad_fn), so the forward is counted with grad on: same FLOPs
-    res["fwd_gflop"] = bench.flops(lambda: bench.infer(grad=True)) / 1e9
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    res["infer_s"] = median_seconds(bench.infer, args.repeat, device, args.warmup)
-    res["infer_mem_gb"] = (torch.cuda.max_memory_allocated(device) / 1e9 if device.type == "cuda"
-                           else peak_rss_gb())
-    res["train_gflop"] = bench.flops(bench.train_step) / 1e9
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    res["train_s"] = median_seconds(bench.train_step, args.repeat, device, args.warmup)
-    res["train_mem_gb"] = (torch.cuda.max_memory_allocated(device) / 1e9 if device.type == "cuda"
-                           else peak_rss_gb())
+    res.update(measure(bench, args.repeat, args.warmup))
+    res["matmul_gflops_fp32_end"] = matmul_gflops(device)
     res["rss_before_gb"] = rss0 if device.type == "cpu" else None
-    res["loss"] = bench.last_loss
     res["infer_util"] = res["fwd_gflop"] / res["infer_s"] / peak
     res["train_util"] = res["train_gflop"] / res["train_s"] / peak
     print_table(res)
@@ -247,7 +273,8 @@ def print_table(r: dict) -> None:
     print(f"device {r['device']} ({r['threads']} threads), precision {r['precision']}, batch "
           f"{r['batch']} scenes ({r['scenes']} distinct), A={r['agents']}, P={r['polygons']}")
     print(f"{'parameters':<26}{r['params'] / 1e6:>10.2f} M")
-    print(f"{'matmul fp32 (2048^2)':<26}{r['matmul_gflops_fp32']:>10.1f} GFLOP/s")
+    print(f"{'matmul fp32 (2048^2)':<26}{r['matmul_gflops_fp32']:>10.1f} GFLOP/s "
+          f"(end of run: {r['matmul_gflops_fp32_end']:.1f})")
     if "matmul_gflops_bf16" in r:
         print(f"{'matmul bf16 (2048^2)':<26}{r['matmul_gflops_bf16']:>10.1f} GFLOP/s")
     print(f"{'':<26}{'GFLOP':>10}{'ms':>12}{'GFLOP/s':>10}{'of peak':>9}{mem:>24}")
