@@ -130,6 +130,8 @@ class SceneDataModule(pl.LightningDataModule):
         self.cfg, self.seed = cfg, seed
         self.train_scenes: Sequence[Scene] | None = None
         self.val_scenes: Sequence[Scene] | None = None
+        self._train_loader: ResumableDataLoader | None = None
+        self._pending_state: dict | None = None  # loader state restored from a checkpoint
 
     def check(self) -> None:
         """Raise `MissingCacheError` now if a cache is missing (before any Trainer starts)."""
@@ -164,7 +166,21 @@ class SceneDataModule(pl.LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_scenes, self.cfg.batch_size, train=True)
+        loader = self._loader(self.train_scenes, self.cfg.batch_size, train=True)
+        if self._pending_state is not None:
+            loader.load_state_dict(self._pending_state)
+            self._pending_state = None
+        self._train_loader = loader
+        return loader
+
+    # The data position is also saved here (not only by Lightning's fit loop): Lightning builds
+    # the train loader before it restores the loops when configure_optimizers asks for
+    # trainer.estimated_stepping_batches, and then never hands the loop's loader state over.
+    def state_dict(self) -> dict:
+        return {} if self._train_loader is None else {"train_loader": self._train_loader.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._pending_state = state.get("train_loader")
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_scenes, self.cfg.val_batch_size, train=False)

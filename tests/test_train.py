@@ -1,0 +1,242 @@
+"""Training machinery: param groups, schedule, determinism, overfitting, resume, DDP, NaN."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning.pytorch as pl
+import pytest
+import torch
+import yaml
+from torch import nn
+
+import imr.module
+from imr.checkpoint import safe_torch_load
+from imr.config import to_dict
+from imr.datamodule import EpochSampler, MissingCacheError
+from imr.module import NonFiniteLossError
+from imr.optim import param_groups, warmup_cosine
+from imr.train import train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_helpers import TINY_MODEL, synth_cache, tiny_config  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    """Two synthetic AV2 scenes (`imr synth` + `imr prep`)."""
+    return synth_cache(tmp_path_factory.mktemp("synth"), num=2)
+
+
+class Recorder(pl.Callback):
+    """Training losses per step, and the model weights at the start."""
+
+    def __init__(self):
+        self.losses: list[float] = []
+        self.initial: dict[str, torch.Tensor] = {}
+
+    def on_train_start(self, trainer, module):
+        self.initial = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        if outputs and "loss" in outputs:  # skipped batches give no output
+            self.losses.append(float(outputs["loss"]))
+
+
+class Crash(pl.Callback):
+    """Simulates a kill: raises before the training batch of global step ``at``."""
+
+    def __init__(self, at: int):
+        self.at = at
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        if trainer.global_step == self.at:
+            raise RuntimeError("simulated kill")
+
+
+def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    return safe_torch_load(run_dir / "checkpoints" / "last.ckpt")["state_dict"]
+
+
+# --- optimiser groups and schedule -----------------------------------------------------------
+class _Toy(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(4, 4)
+        self.norm = nn.LayerNorm(4)
+        self.table = nn.Embedding(3, 4)
+        self.lstm = nn.LSTM(4, 4)
+        self.attn = nn.MultiheadAttention(4, 2)
+        self.mode_embedding = nn.Parameter(torch.randn(6, 4))
+        self.freqs = nn.Parameter(torch.randn(2, 8))
+        self.gate = nn.Parameter(torch.ones(4))
+        self.mix = nn.Parameter(torch.randn(4, 4))
+        self.frozen = nn.Parameter(torch.randn(4, 4), requires_grad=False)
+        self.alias = self.lin  # shared module: its params must appear once
+
+
+def test_param_groups_by_type_and_name():
+    m = _Toy()
+    decay, no_decay = param_groups(m, 0.1)
+    assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
+    assert set(decay["names"]) == {
+        "lin.weight", "lstm.weight_ih_l0", "lstm.weight_hh_l0", "attn.in_proj_weight",
+        "attn.out_proj.weight", "mix",
+    }
+    assert {"lin.bias", "norm.weight", "norm.bias", "table.weight", "lstm.bias_ih_l0",
+            "mode_embedding", "freqs", "gate", "attn.in_proj_bias"} <= set(no_decay["names"])
+    ids = [id(p) for g in (decay, no_decay) for p in g["params"]]
+    trainable = [p for p in m.parameters() if p.requires_grad]
+    assert len(ids) == len(set(ids)) == len(trainable)
+
+
+def test_param_groups_on_imr_cover_every_parameter_once():
+    from imr.model.config import ModelConfig
+    from imr.model.imr import IMR
+
+    model = IMR(ModelConfig(**TINY_MODEL))
+    groups = param_groups(model, 0.1)
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert len(ids) == len(set(ids)) == sum(1 for p in model.parameters() if p.requires_grad)
+    owner = dict(model.named_modules())
+    for name in groups[0]["names"]:  # nothing decayed may be a bias, a norm or an embedding table
+        module = owner[name.rpartition(".")[0]]
+        assert "bias" not in name.rpartition(".")[2]
+        assert not isinstance(module, (nn.LayerNorm, nn.Embedding)), name
+    assert groups[0]["params"] and groups[1]["params"]
+
+
+def test_warmup_cosine_hand_values():
+    f = warmup_cosine(total_steps=10, warmup_steps=0, base_lr=1.0, eta_min=0.2)
+    assert f(0) == pytest.approx(1.0)
+    assert f(5) == pytest.approx(0.2 + 0.8 * 0.5)
+    assert f(10) == pytest.approx(0.2) and f(20) == pytest.approx(0.2)
+    g = warmup_cosine(total_steps=12, warmup_steps=2, base_lr=1.0, eta_min=0.0)
+    assert [g(0), g(1), g(2)] == pytest.approx([0.5, 1.0, 1.0])
+    assert g(7) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.5)))
+
+
+def test_epoch_sampler_shards_disjoint_and_resumes():
+    full = EpochSampler(7, shuffle=True, seed=3)
+    full.set_epoch(2)
+    shards = []
+    for r in range(2):
+        s = EpochSampler(7, shuffle=True, seed=3, rank=r, world_size=2)
+        s.set_epoch(2)
+        shards.append(list(s))
+        assert len(s) == 4
+    assert sorted(set(shards[0]) | set(shards[1])) == list(range(7))  # every item, padded to 8
+    assert list(full) != list(range(7))
+    other = EpochSampler(7, shuffle=True, seed=3)
+    other.set_epoch(3)
+    assert list(other) != list(full)  # reshuffled per epoch
+    full.start = 3
+    assert list(full) == full.indices()[3:] and len(full) == 7
+
+
+# --- runs --------------------------------------------------------------------------------
+def test_missing_cache_says_how_to_build(tmp_path):
+    cfg = tiny_config(tmp_path / "nope", tmp_path / "runs")
+    with pytest.raises(MissingCacheError, match=r"nope.*imr prep"):
+        train(cfg)
+
+
+def test_same_seed_same_losses(cache, tmp_path):
+    runs = []
+    for seed in (0, 0, 1):
+        rec = Recorder()
+        cfg = tiny_config(cache, tmp_path, ["trainer.max_steps=3", "trainer.limit_val_batches=0", f"seed={seed}"])
+        train(cfg, callbacks=[rec])
+        runs.append(rec.losses)
+    assert len(runs[0]) == 3 and all(math.isfinite(v) for v in runs[0])
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]
+
+
+def test_overfits_one_scene(cache, tmp_path):
+    rec = Recorder()
+    cfg = tiny_config(cache, tmp_path, [
+        "trainer.max_steps=60", "trainer.limit_val_batches=0", "trainer.limit_train_batches=1",
+        "optim.lr=0.02", "optim.scheduler=constant", "optim.weight_decay=0.0", "model.dropout=0.0",
+        "data.shuffle=false",
+        "trainer.max_epochs=-1",
+    ])
+    train(cfg, callbacks=[rec])
+    first, last = rec.losses[0], min(rec.losses[-3:])
+    assert first - last >= 0.8 * abs(first), rec.losses
+
+
+def test_killed_mid_epoch_resumes_to_identical_weights(cache, tmp_path):
+    # 2 scenes, batch 1 -> 2 steps per epoch; 3 epochs; dropout on, shuffled order.
+    common = ["trainer.max_epochs=3", "trainer.checkpoint_every_n_steps=1", "model.dropout=0.2"]
+    ref = train(tiny_config(cache, tmp_path, common), run_dir=tmp_path / "ref")
+    crashed = tmp_path / "crashed"
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        train(tiny_config(cache, tmp_path, common), run_dir=crashed, callbacks=[Crash(at=3)])
+    mid = safe_torch_load(crashed / "checkpoints" / "last.ckpt")
+    assert mid["global_step"] == 3 and mid["loops"]["fit_loop"]["state_dict"]["combined_loader"][0]["batches"] == 1
+    train(tiny_config(cache, tmp_path, common), resume=crashed)
+    a, b = final_weights(ref), final_weights(crashed)
+    assert safe_torch_load(crashed / "checkpoints" / "last.ckpt")["global_step"] == 6
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert {p.name for p in (crashed / "checkpoints").iterdir()} >= {"last.ckpt", "best.ckpt", "epoch=2.ckpt"}
+    assert not [p for p in (crashed / "checkpoints").iterdir() if p.name.endswith(".tmp")]
+
+
+def _nan_after(monkeypatch, bad_steps: set[int]):
+    """Make the loss NaN on the training calls numbered in ``bad_steps`` (0-based)."""
+    real, calls = imr.module.compute_loss, {"n": 0}
+
+    def patched(pred, batch, cfg):
+        out = real(pred, batch, cfg)
+        if torch.is_grad_enabled():
+            if calls["n"] in bad_steps:
+                out = dict(out, loss=out["loss"] * float("nan"))
+            calls["n"] += 1
+        return out
+
+    monkeypatch.setattr(imr.module, "compute_loss", patched)
+
+
+def test_nan_loss_error_names_the_scenarios(cache, tmp_path, monkeypatch):
+    _nan_after(monkeypatch, {1})
+    cfg = tiny_config(cache, tmp_path, ["trainer.max_steps=3", "trainer.limit_val_batches=0", "data.batch_size=2"])
+    from imr.data.cache import SceneCache
+
+    ids = SceneCache(cache).scenario_ids
+    with pytest.raises(NonFiniteLossError) as e:
+        train(cfg)
+    assert all(i in str(e.value) for i in ids) and "step 1" in str(e.value)
+
+
+def test_nan_loss_skip_counts_and_leaves_weights(cache, tmp_path, monkeypatch):
+    _nan_after(monkeypatch, {0, 1, 2})
+    rec = Recorder()
+    cfg = tiny_config(cache, tmp_path, ["trainer.max_steps=3", "trainer.limit_val_batches=0", "nonfinite_loss=skip"])
+    run = train(cfg, callbacks=[rec], run_dir=tmp_path / "skip")
+    ckpt = safe_torch_load(run / "checkpoints" / "last.ckpt")
+    assert ckpt["imr_skipped_batches"] == 3 and rec.losses == []
+    final = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    assert final.keys() == rec.initial.keys()
+    assert all(torch.equal(final[k], rec.initial[k]) for k in final)  # no update from skipped batches
+    assert "train/skipped_batches" in (run / "csv" / "metrics.csv").read_text()
+
+
+def test_ddp_two_cpu_processes(cache, tmp_path):
+    cfg = tiny_config(cache, tmp_path, ["trainer.max_epochs=1", "trainer.strategy=ddp", "trainer.devices=2"])
+    path = tmp_path / "ddp.yaml"
+    path.write_text(yaml.safe_dump(to_dict(cfg)))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "imr.cli", "train", "--config", str(path), "--run-dir", str(tmp_path / "ddp")],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = safe_torch_load(tmp_path / "ddp" / "checkpoints" / "last.ckpt")
+    assert ckpt["global_step"] == 1  # 2 scenes over 2 ranks at batch 1: one step per epoch
+    assert "val/minFDE6" in (tmp_path / "ddp" / "csv" / "metrics.csv").read_text()
