@@ -50,8 +50,9 @@ class IMRModule(pl.LightningModule):
         super().__init__()
         self.cfg = cfg
         self.model = IMR(cfg.model)
-        self.val_metrics = ForecastMetrics()
-        self.test_metrics = ForecastMetrics()
+        # metrics at the model's K (AV2: 6; ETH/UCY: best of 20), so val/minFDE<K> exists
+        self.val_metrics = ForecastMetrics(num_modes=cfg.model.num_modes)
+        self.test_metrics = ForecastMetrics(num_modes=cfg.model.num_modes)
         self.skipped_batches = 0
         self._rng_to_restore: dict | None = None
         self._current_ids: list[str] = []
@@ -93,9 +94,10 @@ class IMRModule(pl.LightningModule):
         if float(bad) == 0.0:
             return True
         if self.cfg.nonfinite_loss == "error":
-            where = "in this rank's batch" if not math.isfinite(float(loss)) else "on another rank"
+            value = float(loss.detach())
+            where = "in this rank's batch" if not math.isfinite(value) else "on another rank"
             raise NonFiniteLossError(
-                f"non-finite training loss ({float(loss):.4g}) {where} at global step "
+                f"non-finite training loss ({value:.4g}) {where} at global step "
                 f"{self.global_step}; scenario ids of this rank's batch: [{', '.join(self._current_ids)}]. "
                 f"Set nonfinite_loss: skip to skip such batches, or lower optim.lr."
             )
