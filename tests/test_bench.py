@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -131,6 +132,7 @@ def test_model_cli_tiny(av2_dirs, capsys, tmp_path):
     assert r["fwd_gflop"] > 0 and r["train_gflop"] > r["fwd_gflop"]  # backward costs more
     assert torch.isfinite(torch.tensor(r["loss"]))
     assert r["infer_s"] > 0 and r["train_s"] > 0 and r["matmul_gflops_fp32"] > 0
+    assert r["infer_cpu_s"] > 0 and r["train_cpu_s"] > 0 and r["matmul_gflops_fp32_end"] > 0
     assert r["train_mem_gb"] >= r["infer_mem_gb"] >= r["rss_before_gb"] > 0
 
 
@@ -184,3 +186,17 @@ def test_measure_reads_inference_memory_before_any_grad_pass(av2_dirs, monkeypat
     assert events[first_memory + 1:second_memory] == ["train"] * 3
     assert res["fwd_gflop"] > 0 and res["train_gflop"] > res["fwd_gflop"]
     assert torch.isfinite(torch.tensor(res["loss"]))
+
+
+def test_median_times_separates_wall_and_cpu():
+    # sleeping costs wall time but (almost) no CPU time; a busy loop costs both
+    wall, cpu = bench_model.median_times(lambda: time.sleep(0.05), 3, torch.device("cpu"), 0)
+    assert wall >= 0.05 and cpu < 0.5 * wall
+
+    def busy() -> None:
+        t0 = time.process_time()
+        while time.process_time() - t0 < 0.02:
+            pass
+
+    wall, cpu = bench_model.median_times(busy, 3, torch.device("cpu"), 0)
+    assert cpu >= 0.02 and wall >= cpu * 0.99

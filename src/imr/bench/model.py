@@ -4,8 +4,10 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
 - parameters; forward FLOPs counted by ``torch.utils.flop_counter.FlopCounterMode`` (one
   multiply-add = 2 FLOPs; matmuls, convolutions, attention kernels only: elementwise ops,
   gathers and softmaxes are not counted) for inference and for one train step (fwd + bwd);
-- inference ms: eval mode, ``no_grad``, median of ``--repeat`` after one warm-up;
+- inference ms: eval mode, ``no_grad``, median of ``--repeat`` after ``--warmup`` calls;
 - train-step ms: forward + `imr.loss.compute_loss` + backward + AdamW step, median;
+- with each, the median process CPU time per call (all threads), a load-robust estimate on
+  a shared machine (see `median_times`);
 - peak memory: on CPU the process's peak RSS (``ru_maxrss``, monotone, so the train-step
   figure includes the inference one), with its growth over the RSS before the model ran;
   on CUDA ``torch.cuda.max_memory_allocated`` per phase; inference is measured first, before
@@ -55,19 +57,29 @@ def _autocast(device: torch.device, precision: str):
     return contextlib.nullcontext()
 
 
-def median_seconds(fn: Callable[[], object], repeat: int, device: torch.device,
-                   warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` over ``repeat`` calls after ``warmup`` calls."""
+def median_times(fn: Callable[[], object], repeat: int, device: torch.device,
+                 warmup: int = 1) -> tuple[float, float]:
+    """``(wall, cpu)``: median wall time and median process CPU time (all threads, user +
+    system) of ``fn()`` over ``repeat`` calls after ``warmup`` calls. On a CPU shared with
+    other jobs the wall time grows with their load; the CPU time much less (spinning
+    OpenMP threads still inflate it), so ``cpu / threads`` estimates the unloaded wall time."""
     for _ in range(warmup):
         fn()
     _sync(device)
-    times = []
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def median_seconds(fn: Callable[[], object], repeat: int, device: torch.device,
+                   warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` over ``repeat`` calls after ``warmup`` calls."""
+    return median_times(fn, repeat, device, warmup)[0]
 
 
 def matmul_gflops(device: torch.device, dtype: torch.dtype = torch.float32,
@@ -186,10 +198,10 @@ def measure(bench: Bench, repeat: int, warmup: int) -> dict:
     device = bench.device
     res: dict = {}
     _reset_peak_memory(device)
-    res["infer_s"] = median_seconds(bench.infer, repeat, device, warmup)
+    res["infer_s"], res["infer_cpu_s"] = median_times(bench.infer, repeat, device, warmup)
     res["infer_mem_gb"] = _peak_memory_gb(device)
     _reset_peak_memory(device)
-    res["train_s"] = median_seconds(bench.train_step, repeat, device, warmup)
+    res["train_s"], res["train_cpu_s"] = median_times(bench.train_step, repeat, device, warmup)
     res["train_mem_gb"] = _peak_memory_gb(device)
     res["loss"] = bench.last_loss
     # FlopCounterMode's module tracker fails on views of parameters made under no_grad
@@ -286,6 +298,8 @@ def print_table(r: dict) -> None:
     print(f"{'train step (fwd+bwd+AdamW)':<26}{r['train_gflop']:>10.1f}{r['train_s'] * 1e3:>12.1f}"
           f"{r['train_gflop'] / r['train_s']:>10.1f}{r['train_util']:>9.1%}"
           f"{r['train_mem_gb']:>14.2f} GB{extra}")
+    print(f"process CPU time per call (all {r['threads']} threads): inference "
+          f"{r['infer_cpu_s'] * 1e3:.1f} ms, train step {r['train_cpu_s'] * 1e3:.1f} ms")
     print(f"train-step loss {r['loss']:.4f}")
 
 
