@@ -5,6 +5,7 @@ gradients, symmetry over agents and worlds."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -39,10 +40,13 @@ def model(cfg: ModelConfig, dtype=torch.float32, seed: int = 0) -> IMR:
     return IMR(cfg).to(dtype).eval()
 
 
-def close(p, q, atol, agents=None):
+def close(p, q, atol, agents=None, unit: float = 10.0):
+    """Outputs equal to ``atol``; positions and scales in the heads' unit (position_scale m)."""
     a = slice(None) if agents is None else slice(0, agents)
     for name in ("loc", "scale", "mode_logits"):
         x, y = getattr(p, name), getattr(q, name)
+        if name != "mode_logits":
+            x, y = x / unit, y / unit
         x = x[:, :, a] if name != "mode_logits" else x[:, a]
         y = y[:, :, a] if name != "mode_logits" else y[:, a]
         torch.testing.assert_close(x, y, atol=atol, rtol=0, msg=name)
@@ -62,11 +66,12 @@ def test_moving_and_rotating_the_scene_leaves_agent_frame_outputs_unchanged(deco
     batch = random_batch(dtype=torch.float64, t_h=T_H, t_f=T_F)
     p = m(batch)
     for theta, shift in [(1.3, (40.0, -25.0)), (-2.9, (-300.0, 120.0))]:
-        close(p, m(transform_batch(batch, theta, shift)), atol=1e-8)
-    # float32, as the model runs for real
+        close(p, m(transform_batch(batch, theta, shift)), atol=1e-8, unit=1.0)
+    # float32, as the model runs for real: moving the scene rounds its inputs (~4e-6 m); the
+    # outputs agree to 1e-4 of the heads' unit (position_scale metres: 1 mm at the default)
     m32 = model(cfg)
     b32 = random_batch(t_h=T_H, t_f=T_F)
-    close(m32(b32), m32(transform_batch(b32, 2.1, (35.0, 18.0))), atol=1e-4)
+    close(m32(b32), m32(transform_batch(b32, 2.1, (35.0, 18.0))), atol=1e-4, unit=cfg.position_scale)
 
 
 @torch.no_grad()
@@ -177,13 +182,14 @@ def test_permuting_agents_permutes_outputs_and_worlds_are_symmetric():
         "agent_category", "agent_mask", "agent_origin", "agent_theta", "target",
         "target_valid", "predict_mask", "score_mask")}
     q = m(dataclasses.replace(batch, **per_agent))
-    torch.testing.assert_close(q.loc, p.loc[:, :, perm], atol=1e-5, rtol=0)
+    u = m.cfg.position_scale  # positions compared in the heads' unit
+    torch.testing.assert_close(q.loc / u, p.loc[:, :, perm] / u, atol=1e-5, rtol=0)
     torch.testing.assert_close(q.world_logits, p.world_logits, atol=1e-5, rtol=0)
     # swapping two world embeddings swaps those worlds everywhere
     wperm = torch.tensor([2, 0, 1])
     m.decoder.query_init.mode_emb.copy_(m.decoder.query_init.mode_emb[wperm])
     r = m(batch)
-    torch.testing.assert_close(r.loc, p.loc[:, :, :, wperm], atol=1e-5, rtol=0)
+    torch.testing.assert_close(r.loc / u, p.loc[:, :, :, wperm] / u, atol=1e-5, rtol=0)
     torch.testing.assert_close(r.world_logits, p.world_logits[:, wperm], atol=1e-5, rtol=0)
     assert not torch.allclose(p.loc[..., 0, :, :], p.loc[..., 1, :, :])  # worlds differ
 
@@ -287,3 +293,40 @@ def test_degenerate_batches_single_agent_no_queries_no_tokens(compact):
         dummy_loss(p).backward()
         assert all(torch.isfinite(q.grad).all() for q in m.parameters() if q.grad is not None)
         m.zero_grad()
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("kind", ["constant_velocity", "kinematic"])
+def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
+    """With an anchor, outputs = the paper-form outputs + the anchor trajectories; moving and
+    rotating the scene still changes nothing."""
+    from imr.model.anchors import HYPOTHESES, anchor_trajectories
+
+    batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
+    anchor = anchor_trajectories(batch, kind, 3, T_F)  # [B, A, K or 1, T_f, 2]
+    anchored_model = model(tiny(anchor=kind), torch.float64)
+    untrained = anchored_model(batch)  # zero-initialised offsets: exactly the anchors
+    torch.testing.assert_close(untrained.loc, anchor[None].expand_as(untrained.loc), atol=0, rtol=0)
+    plain_model = model(tiny(), torch.float64)
+    plain = plain_model(batch)
+    anchored_model.load_state_dict(plain_model.state_dict())  # same weights, other output form
+    anchored = anchored_model(batch)
+    torch.testing.assert_close(anchored.loc - plain.loc, anchor[None].expand_as(plain.loc))
+    torch.testing.assert_close(anchored.scale, plain.scale)
+    # hand check, agent (0, 0): world 0 repeats the last step k times; world 1 at half speed
+    b, a = 0, 0
+    assert bool(batch.agent_valid[b, a, -1] & batch.agent_valid[b, a, -2])
+    d = batch.agent_position[b, a, -1] - batch.agent_position[b, a, -2]
+    th = -batch.agent_theta[b, a]
+    local = torch.stack([torch.cos(th) * d[0] - torch.sin(th) * d[1], torch.sin(th) * d[0] + torch.cos(th) * d[1]])
+    torch.testing.assert_close(anchor[b, a, 0, 2], 3 * local)
+    if kind == "kinematic":
+        torch.testing.assert_close(anchor[b, a, 1, 2], 1.5 * local)
+        # world 2 turns left by HYPOTHESES[2][1] over the horizon at 0.8 speed: the last step's
+        # direction is turned by (T_f - 1/2) / T_f of it, its chord is 0.8 |step| sinc
+        last = anchor[b, a, 2, -1] - anchor[b, a, 2, -2]
+        turn = torch.atan2(last[1], last[0]) - torch.atan2(local[1], local[0])
+        assert abs(float(turn) - HYPOTHESES[2][1] * (T_F - 0.5) / T_F) < 1e-6
+        w = HYPOTHESES[2][1] / T_F  # turn per step; a step is the chord of its arc
+        assert abs(float(last.norm() / local.norm()) - HYPOTHESES[2][0] * math.sin(w / 2) / (w / 2)) < 1e-9
+    close(anchored, anchored_model(transform_batch(batch, 0.7, (-60.0, 9.0))), atol=1e-8, unit=1.0)

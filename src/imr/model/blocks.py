@@ -81,14 +81,19 @@ class SegmentHead(nn.Module):
     def __init__(self, cfg: ModelConfig, steps: int) -> None:
         super().__init__()
         d = cfg.hidden_dim
-        self.steps, self.min_scale = steps, cfg.min_scale
+        self.steps, self.min_scale, self.unit = steps, cfg.min_scale, cfg.position_scale
         self.loc = MLP(d, d, steps * 2)
         self.scale = MLP(d, d, steps * 2)
 
+    def zero_offsets(self) -> None:
+        """Zero the last position layer: with an anchor, an untrained head emits the anchor."""
+        nn.init.zeros_(self.loc.net[-1].weight)
+        nn.init.zeros_(self.loc.net[-1].bias)
+
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc = self.loc(h).unflatten(-1, (self.steps, 2))
+        loc = self.loc(h).unflatten(-1, (self.steps, 2)) * self.unit  # metres
         scale = nn.functional.elu(self.scale(h).unflatten(-1, (self.steps, 2))) + 1.0
-        return loc, scale + self.min_scale
+        return loc, scale * self.unit + self.min_scale
 
 
 class TrajectoryEncoder(nn.Module):
@@ -103,10 +108,11 @@ class TrajectoryEncoder(nn.Module):
         self.step_emb = nn.Parameter(torch.empty(cfg.num_future, d).normal_(0.0, 0.02))
         self.attn = attention(cfg, has_relation=False)
         self.lstm = nn.LSTM(d, d, batch_first=True)
+        self.unit = cfg.position_scale
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         lead, (t, _) = y.shape[:-2], y.shape[-2:]
-        x = self.step_mlp(y.reshape(-1, t, 2)) + self.step_emb  # [N, T_f, D]
+        x = self.step_mlp(y.reshape(-1, t, 2) / self.unit) + self.step_emb  # [N, T_f, D], O(1) inputs
         x = self_attention(self.attn, x)
         _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
         return h_n[0].view(*lead, h_n.shape[-1])

@@ -26,6 +26,8 @@ import torch
 import torch.nn as nn
 
 from imr.batch import Batch, Prediction
+from imr.model.anchors import anchor_trajectories
+from imr.model.blocks import SegmentHead
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderRelations
 from imr.model.decoder import IterativeDecoder
@@ -104,6 +106,10 @@ class IMR(nn.Module):
             raise ValueError(f"ModelConfig.decoder={cfg.decoder!r}: use 'iterative' or "
                              "'propose_refine'")
         self.apply(init_weights)
+        if cfg.anchor != "none":  # start exactly at the anchors; training learns the offsets
+            for m in self.modules():
+                if isinstance(m, SegmentHead):
+                    m.zero_offsets()
 
     @property
     def max_iterations(self) -> int:
@@ -131,7 +137,9 @@ class IMR(nn.Module):
         x_pl = self.map_encoder(batch) if self.map_encoder is not None else None
         x_a = self.agent_encoder(batch, x_pl)  # [B, A, T_h, D]
         ctx = self.relations(batch, x_a, x_pl)
-        loc, scale, world_logits, mode_logits = self.decoder(ctx, n)
+        loc, scale, world_logits, mode_logits = self.decoder(ctx, n)  # loc [I, B, A, K, T_f, 2]
+        if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
+            loc = loc + anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future)[None]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
                           mode_logits=mode_logits.to(dt))

@@ -1,0 +1,56 @@
+"""Kinematic anchors: what the position heads are relative to under ``ModelConfig.anchor``.
+
+Each agent's motion at ``T_h - 1`` is its last observed step (``p[T_h-1] - p[T_h-2]``, in its
+own frame), so no step length is needed and the anchors work at any frequency (AV2 10 Hz,
+ETH/UCY 2.5 Hz). A hypothesis ``(speed scale s, turn phi)`` rolls that step out at constant
+speed ``s * |step|`` while the heading turns at a constant rate, by ``phi`` radians over the
+whole horizon (`imr.baselines.turn_rollout`, the exact integral of constant-turn-rate motion).
+
+`HYPOTHESES` lists them in world order; the first six are the constant-turn-rate baseline's
+(`imr.baselines.MULTI_HYPOTHESES`, whose yaw rates over AV2's 6 s give the turns here) so that
+``anchor: kinematic`` starts where the ``cv_multi`` baseline is. Up to 20 worlds (ETH/UCY's K).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from imr.baselines import turn_rollout
+from imr.batch import Batch
+from imr.geometry import rotate
+
+# (speed scale, turn over the horizon [rad]) per world
+HYPOTHESES: tuple[tuple[float, float], ...] = (
+    (1.0, 0.0), (0.5, 0.0), (0.8, 1.5), (0.8, -1.5), (1.3, 0.0), (0.0, 0.0),  # = cv_multi at 6 s
+    (1.0, 0.6), (1.0, -0.6), (0.6, 0.75), (0.6, -0.75), (1.15, 0.3), (1.15, -0.3),
+    (0.25, 0.0), (0.8, 0.0), (1.0, 1.1), (1.0, -1.1), (0.4, 1.5), (0.4, -1.5), (1.6, 0.0), (1.3, 0.5),
+)
+
+
+def last_step_local(batch: Batch) -> torch.Tensor:
+    """``[B, A, 2]``: each agent's last observed step T_h-2 -> T_h-1 in its own frame (origin at
+    T_h-1, x along its heading); zero where either step is missing or the agent is padding."""
+    p, v = batch.agent_position, batch.agent_valid  # [B, A, T_h, 2], [B, A, T_h]
+    if p.shape[2] < 2:
+        return p.new_zeros(*p.shape[:2], 2)
+    ok = v[:, :, -1] & v[:, :, -2] & batch.agent_mask  # [B, A]
+    step = torch.where(ok[..., None], p[:, :, -1] - p[:, :, -2], torch.zeros_like(p[:, :, -1]))
+    theta = torch.where(ok, batch.agent_theta, torch.zeros_like(batch.agent_theta))
+    return rotate(step, -theta)
+
+
+def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int) -> torch.Tensor:
+    """``[B, A, K, T_f, 2]`` agent-frame anchors (``[B, A, 1, T_f, 2]`` for constant_velocity),
+    in the dtype of ``batch.agent_position``. Translation- and rotation-invariant."""
+    step = last_step_local(batch)  # [B, A, 2]
+    if kind == "constant_velocity":
+        hyp = torch.tensor([(1.0, 0.0)], dtype=torch.float64)
+    elif kind == "kinematic":
+        if num_modes > len(HYPOTHESES):
+            raise ValueError(f"anchor 'kinematic' has {len(HYPOTHESES)} hypotheses; num_modes={num_modes}")
+        hyp = torch.tensor(HYPOTHESES[:num_modes], dtype=torch.float64)  # [K, 2]
+    else:
+        raise ValueError(f"unknown anchor {kind!r}: use none, constant_velocity or kinematic")
+    # turn_rollout takes a yaw rate per step of length dt = 1 (the step is in metres per step)
+    loc = turn_rollout(step, hyp[:, 0], hyp[:, 1] / num_future, num_future, 1.0)  # [B, A, K, T_f, 2]
+    return loc.to(batch.agent_position.dtype)
