@@ -5,6 +5,8 @@ name: experiment
 data:
   source: synth
   shuffle: true
+model:
+  anchor: kinematic   # as configs/demo.yaml: CPU budgets start the worlds from kinematic anchors
 optim:
   weight_decay: 0.1
   scheduler: cosine

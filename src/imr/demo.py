@@ -86,7 +86,7 @@ class DemoConfig:
 QUICK = DemoConfig(
     num_train=6, num_val=3, num_gallery=2, predict_batch_size=4, threads=1,
     overrides=TINY_MODEL + (
-        "trainer.max_epochs=1", "trainer.max_steps=3", "trainer.limit_val_batches=1",
+        "trainer.max_epochs=1", "trainer.max_steps=3", "trainer.limit_val_batches=1", "trainer.val_check_interval=1.0",
         "trainer.num_sanity_val_steps=0", "trainer.accelerator=cpu", "trainer.devices=1",
         "trainer.log_every_n_steps=1", "data.batch_size=2", "data.val_batch_size=2", "data.num_workers=0",
     ),

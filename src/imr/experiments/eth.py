@@ -31,10 +31,9 @@ from imr.experiments.runner import CPU_TRAINER, REPO_ROOT, Workspace
 from imr.experiments.specs import ExperimentResult
 
 ETH_CONFIG = REPO_ROOT / "configs" / "eth_ucy.yaml"
-ETH_FIXED = ("data.source=eth_ucy", "model.num_history=8", "model.num_future=12", "model.num_modes=20",
-             "model.use_map=false", "model.num_segments=3",
-             # val/minADE1: logged whatever K the module's validation metrics use (they log K = 6 today)
-             "trainer.monitor=val/minADE1")
+# The protocol (8 -> 12 steps, K = 20, no map, selection on val/minFDE20) is configs/eth_ucy.yaml;
+# these only pin what the runner relies on, whatever that file is edited to.
+ETH_FIXED = ("data.source=eth_ucy", "model.num_modes=20", "model.use_map=false")
 
 
 def eth_raw(ws: Workspace, scene: str, split: str) -> Path:
@@ -99,7 +98,7 @@ def eth_config(ws: Workspace, scene: str, caches: dict[str, Path]):
         f"trainer.checkpoint_every_n_steps={b.eth_max_steps}", f"trainer.limit_val_batches={10 * b.val_batches}", f"data.batch_size={b.eth_batch_size}",
         f"data.val_batch_size={b.predict_batch_size}", f"optim.lr={b.lr}", *b.eth_model, "seed=0",
     ]
-    base = load_yaml(ETH_CONFIG) if ETH_CONFIG.is_file() else {}
+    base = load_yaml(ETH_CONFIG)
     return from_dict(RunConfig, apply_overrides(base, fixed))
 
 

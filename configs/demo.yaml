@@ -1,0 +1,53 @@
+# The demo: IMR trained on the synthetic AV2 world (imr synth) on a 2-core CPU in about
+# 5 minutes. `imr demo` (make demo) replaces the cache paths with its own; by hand:
+#
+#   imr synth --out data/synth/train --num 800 --seed 0
+#   imr synth --out data/synth/val --num 200 --seed 0 --split-offset 1000000
+#   imr prep --source synth --raw data/synth/train --out data/synth/cache/train
+#   imr prep --source synth --raw data/synth/val --out data/synth/cache/val
+#   imr train --config configs/demo.yaml
+#
+# Everything not written here is the paper recipe (configs/av2.yaml / the dataclass
+# defaults); this file shrinks the model and the schedule to fit the CPU budget, and starts
+# the K worlds from kinematic anchors (model.anchor, see imr.model.config): in the paper form
+# a 5-minute run does not get past constant velocity (docs/results.md).
+name: demo
+data:
+  source: synth
+  train_cache: data/synth/cache/train
+  val_cache: data/synth/cache/val
+  batch_size: 8
+  val_batch_size: 16
+  num_workers: 0
+  pin_memory: false
+model:
+  hidden_dim: 32
+  num_heads: 4
+  head_dim: 8
+  num_freq_bands: 16
+  ffn_ratio: 2
+  dropout: 0.0
+  num_agent_layers: 1
+  num_iterations: 3
+  num_layers_per_block: 1
+  pl2pl_neighbors: 32
+  pl2a_neighbors: 16
+  a2a_neighbors: 8
+  pl2m_neighbors: 32
+  a2m_neighbors: 16
+  anchor: kinematic
+optim:
+  lr: 2.0e-3
+  weight_decay: 0.01
+  warmup_steps: 10
+  grad_clip_norm: 5.0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: "32"
+  max_epochs: -1
+  max_steps: 150           # ~2 s a step of 8 scenes on 2 cores: about 5 minutes
+  limit_val_batches: 4
+  num_sanity_val_steps: 0
+  checkpoint_every_n_steps: 50
+  log_every_n_steps: 10

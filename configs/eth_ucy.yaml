@@ -1,0 +1,46 @@
+# ETH/UCY pedestrians, standard leave-one-out protocol: 8 observed / 12 predicted steps at
+# 2.5 Hz, best of K = 20, no map. One run per held-out scene; best.ckpt is picked on that
+# scene's val/ split only. `imr experiment eth_ucy` (src/imr/experiments/eth.py) runs all five
+# and fills in the cache paths; by hand, for zara1:
+#
+#   imr prep --source eth_ucy --raw ../shared/data/eth_ucy/zara1/train --out data/eth_ucy/zara1/train
+#   imr prep --source eth_ucy --raw ../shared/data/eth_ucy/zara1/val --out data/eth_ucy/zara1/val
+#   imr train --config configs/eth_ucy.yaml --set data.train_cache=data/eth_ucy/zara1/train \
+#       --set data.val_cache=data/eth_ucy/zara1/val --set name=eth_ucy_zara1
+name: eth_ucy
+data:
+  source: eth_ucy
+  train_cache: data/eth_ucy/zara1/train
+  val_cache: data/eth_ucy/zara1/val
+  batch_size: 32
+  val_batch_size: 64
+  num_workers: 0
+model:
+  hidden_dim: 64
+  num_heads: 4
+  head_dim: 16
+  num_freq_bands: 32
+  use_map: false
+  num_history: 8
+  num_future: 12
+  num_modes: 20
+  num_segments: 3          # 3 segments of 4 steps
+  num_iterations: 3
+  num_layers_per_block: 2
+  a2a_radius: 10.0         # metres: pedestrians interact at a few metres, not 50
+  a2m_radius: 10.0
+  a2a_neighbors: 16
+  a2m_neighbors: 16
+  time_span: 8
+  decoder_history_span: 8
+  anchor: kinematic        # the 20 worlds start from 20 (speed, turn) hypotheses
+loss:
+  regression: mode_world
+optim:
+  lr: 1.0e-3
+  weight_decay: 0.01
+  grad_clip_norm: 5.0
+trainer:
+  max_epochs: 100
+  monitor: val/minFDE20
+  precision: "32"
