@@ -147,6 +147,17 @@ def test_ensemble_rows(tiny_runs):
     assert best_row["multi/avgBrierMinFDE6"]["mean"] == pytest.approx(best)
 
 
+def test_anchor_ablation_rows_and_shared_default_run(tiny_runs):
+    out, reports = tiny_runs
+    r = _results(out, "anchor_ablation")
+    assert set(r["per_seed"]) == {"none", "kinematic"}
+    assert "| IMR, anchor=none (paper form) |" in reports["anchor_ablation"].read_text()
+    # the kinematic run is the shared IMR default (trained once for every experiment)
+    la = _results(out, "loss_ablation")
+    assert r["per_seed"]["kinematic"][0]["multi"] == la["per_seed"]["mode_world"][0]["multi"]
+    assert r["per_seed"]["none"][0]["multi"] != r["per_seed"]["kinematic"][0]["multi"]
+
+
 def test_eth_ucy_k20_rows(tiny_runs):
     out, reports = tiny_runs
     r = _results(out, "eth_ucy")
@@ -183,3 +194,12 @@ def test_bad_names_are_errors(tmp_path):
         run_experiment("nope", tmp_path, "tiny")
     with pytest.raises(ValueError, match="unknown budget"):
         run_experiment("loss_ablation", tmp_path, "huge")
+
+
+def test_eth_scene_subset_is_checked(tmp_path):
+    from imr.experiments import run_experiment
+
+    with pytest.raises(ValueError, match="subset"):
+        run_experiment("eth_ucy", tmp_path, "tiny", scenes=["atlantis"])
+    with pytest.raises(ValueError, match="eth_ucy"):
+        run_experiment("loss_ablation", tmp_path, "tiny", scenes=["zara1"])

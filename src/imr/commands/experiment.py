@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "eth_ucy")
+NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "eth_ucy")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,13 +21,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="data size, steps and model size (imr.experiments.budgets; default small)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="training seeds (default: the budget's; for ensemble: the members)")
+    parser.add_argument("--scenes", nargs="+", default=None,
+                        help="eth_ucy only: a subset of the leave-one-out scenes (default: all five)")
 
 
 def run(args: argparse.Namespace) -> int:
     from imr.experiments import run_experiment
 
     try:
-        report = run_experiment(args.name, args.out, args.budget, args.seeds)
+        report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes)
     except (ValueError, FileNotFoundError) as e:
         print(f"imr experiment: error: {e}", file=sys.stderr)
         return 2

@@ -6,9 +6,9 @@ a table is always "this budget", never a mix:
 - ``tiny``: the CI check (tests/test_experiments.py): a handful of scenes, 2 training steps of
   a 16-wide model, one seed (two for the ensemble). Numbers are meaningless; it proves the
   pipeline runs end to end.
-- ``small``: what a shared 2-core CPU affords: ~2-4 min of training per run (32-wide model,
-  N = 3 decoder iterations, reduced neighbour sets, 90 steps of 4 scenes on 400 synthetic
-  scenes). Far from the paper's recipe: compare rows with each other, not with the paper.
+- ``small``: what a shared 2-core CPU affords: ~5 min of training per run (the demo's 32-wide
+  model, N = 3 decoder iterations, reduced neighbour sets, 120 steps of 8 scenes on 800
+  synthetic scenes). Far from the paper's recipe: compare rows with each other, not with the paper.
 - ``full``: ~10 min a run on a free multi-core CPU or any GPU (64-wide model, N = 6, 600 steps
   of 8 scenes on 2000 scenes).
 
@@ -96,8 +96,8 @@ TINY = Budget(
     eth_model=TINY_WIDTH + ("model.num_iterations=2",), predict_batch_size=4,
 )
 SMALL = Budget(
-    name="small", num_train=400, num_val=100, max_steps=90, batch_size=4,
-    model=SMALL_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=3",), lr=1e-3,
+    name="small", num_train=800, num_val=200, max_steps=120, batch_size=8,
+    model=SMALL_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=3",), lr=2e-3,
     seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=2, num_figure_scenes=3,
     latency_repeats=3, latency_batches=4,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=300,

@@ -165,7 +165,7 @@ def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResul
         ws.say(f"eth_ucy {scene}: windows {counts}")
         run = ws.train(eth_config(ws, scene, caches), markers["train"], markers["val"], f"eth_ucy {scene}")
         test = SceneCache(caches["test"])
-        ckpt = run.checkpoint("last")
+        ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
         model = load_model(ckpt)
         t0 = time.perf_counter()
         pset, path = ws.predict(model, test, _key("predict", run.marker, markers["test"], ckpt.name), f"imr:{ckpt}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import os
 import shlex
@@ -21,27 +22,36 @@ def _experiments() -> dict[str, Callable]:
     return {**SYNTH_EXPERIMENTS, "eth_ucy": eth_ucy}
 
 
-EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "eth_ucy")
+EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "eth_ucy")
 
 
-def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None) -> str:
+def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
+                 scenes: Sequence[str] | None = None) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
         cmd += ["--seeds", *map(str, seeds)]
+    if scenes:
+        cmd += ["--scenes", *scenes]
     return shlex.join(cmd)
 
 
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
-                   log: TextIO | None = None) -> Path:
+                   log: TextIO | None = None, scenes: Sequence[str] | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
-    the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members)."""
+    the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members);
+    ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out scenes."""
     from imr.demo_report import machine_info
 
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
     b = get_budget(budget)
+    if scenes:
+        unknown = sorted(set(scenes) - set(b.eth_scenes))
+        if name != "eth_ucy" or unknown:
+            raise ValueError(f"--scenes is for eth_ucy, a subset of {list(b.eth_scenes)}; got {list(scenes)}")
+        b = dataclasses.replace(b, eth_scenes=tuple(s for s in b.eth_scenes if s in scenes))
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
@@ -53,7 +63,7 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds)
+    cmd = command_line(name, out, b.name, seeds, scenes)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",

@@ -1,4 +1,5 @@
-"""The synthetic-world experiments: ``loss_ablation``, ``decoder_ablation``, ``ensemble``.
+"""The synthetic-world experiments: ``loss_ablation``, ``decoder_ablation``, ``ensemble``,
+``anchor_ablation``.
 
 Each one trains (or reuses) its runs in a `Workspace`, scores them on the synthetic val split
 with `imr.evaluate.evaluate` and returns an `ExperimentResult` (markdown sections, the JSON of
@@ -229,8 +230,29 @@ def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Exp
     return res
 
 
+# --- 4. anchor ablation -------------------------------------------------------------------
+
+ANCHORS = ("none", "kinematic")
+
+
+def anchor_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
+    """``model.anchor`` in {none (the paper form), kinematic (the CPU-budget default of
+    configs/experiments/synth.yaml)}: what the output form is worth at this budget."""
+    res = ExperimentResult("anchor_ablation")
+    per = {}
+    for anchor in ANCHORS:
+        ov = IMR_DEFAULT if anchor == "kinematic" else IMR_DEFAULT + (f"model.anchor={anchor}",)
+        per[anchor] = [with_run_info(ws.model_metrics(r)[0], r)
+                       for r in (ws.train_synth(ov, s, f"anchor={anchor} seed={s}") for s in seeds)]
+    rows = {f"IMR, anchor={a}" + (" (paper form)" if a == "none" else ""): aggregate(v) for a, v in per.items()}
+    res.sections += metric_tables(rows | baseline_rows(ws))
+    res.data = {"rows": rows, "per_seed": per, "seeds": list(seeds)}
+    return res
+
+
 SYNTH_EXPERIMENTS: dict[str, Callable] = {
     "loss_ablation": loss_ablation,
     "decoder_ablation": decoder_ablation,
     "ensemble": ensemble_experiment,
+    "anchor_ablation": anchor_ablation,
 }
