@@ -157,17 +157,41 @@ def test_same_seed_same_losses(cache, tmp_path):
     assert runs[0] != runs[2]
 
 
+def _min_ade(model: nn.Module, cache: Path) -> float:
+    """Mean over predicted agents of the best-of-K average displacement on the first scene."""
+    from imr.data.cache import SceneCache
+    from imr.data.dataset import collate
+
+    batch = collate([SceneCache(cache)[0]])
+    with torch.no_grad():
+        loc = model.eval()(batch).loc[-1]  # [1, A, K, T_f, 2]
+    valid = (batch.target_valid & batch.predict_mask[..., None])[:, :, None]  # [1, A, 1, T_f]
+    err = torch.where(valid, (loc - batch.target[:, :, None]).norm(dim=-1), 0.0).sum(-1)  # [1, A, K]
+    ade = err / valid.sum(-1).clamp(min=1)
+    return float(ade.amin(-1)[batch.predict_mask].mean())
+
+
 def test_overfits_one_scene(cache, tmp_path):
+    """A tiny model memorises one scene in 80 steps: its best-of-K displacement error falls by at
+    least 75 % (measured: 24.1 -> 5.0 m) and its loss by at least half (30.3 -> 11.1). The
+    error is the scale-free check: the Laplace NLL has no zero and its starting value depends
+    on the heads' unit (model.position_scale), so a fixed "% of the loss" means little alone."""
+    from imr.checkpoint import load_model
+    from imr.model.imr import IMR
+
     rec = Recorder()
     cfg = tiny_config(cache, tmp_path, [
-        "trainer.max_steps=60", "trainer.limit_val_batches=0", "trainer.limit_train_batches=1",
-        "optim.lr=0.02", "optim.scheduler=constant", "optim.weight_decay=0.0", "model.dropout=0.0",
-        "data.shuffle=false",
-        "trainer.max_epochs=-1",
+        "trainer.max_steps=80", "trainer.limit_val_batches=0", "trainer.limit_train_batches=1",
+        "optim.lr=0.04", "optim.scheduler=constant", "optim.weight_decay=0.0", "model.dropout=0.0",
+        "data.shuffle=false", "trainer.max_epochs=-1",
     ])
-    train(cfg, callbacks=[rec])
+    run = train(cfg, callbacks=[rec])
+    untrained = IMR(cfg.model)
+    untrained.load_state_dict(rec.initial)
+    before, after = _min_ade(untrained, cache), _min_ade(load_model(run / "checkpoints" / "last.ckpt"), cache)
+    assert after <= 0.25 * before, (before, after)
     first, last = rec.losses[0], min(rec.losses[-3:])
-    assert first - last >= 0.8 * abs(first), rec.losses
+    assert first - last >= 0.5 * abs(first), rec.losses
 
 
 def test_killed_mid_epoch_resumes_to_identical_weights(cache, tmp_path):
