@@ -38,7 +38,7 @@ model:
   a2a_radius: 50.0
   time_span: 10
   pl2pl_neighbors: 160
-  pl2a_neighbors: 64
+  pl2a_neighbors: 80
   a2a_neighbors: 32
   decoder: iterative
   num_iterations: 6        # N

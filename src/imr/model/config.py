@@ -9,8 +9,9 @@ The neighbour-set sizes ``*_neighbors`` (``E`` per relation) keep the E nearest 
 the radius; they were chosen from in-radius counts on the three real AV2 samples in the
 shared data (`imr.model.neighbors.count_in_radius`; ``imr bench neighbors`` reports them).
 Max in-radius counts there: pl2pl 139, pl2a 77, a2a 17, pl2m 142, a2m 24. With the defaults
-everything is kept except 2.8 % of the pl2a pairs of one scene (a dense map, P = 142);
-padding is 23-88 % of the slots. With ``compact_relations`` the padding costs memory
+everything is kept (pl2a was 64 until `imr bench neighbors` showed it dropping 2.8 % of the
+pl2a pairs of the dense-map test scene, P = 142; 80 drops none); padding is 23-88 % of the
+slots (docs/benchmarks.md, "Neighbour sets"). With ``compact_relations`` the padding costs memory
 traffic only (relation embeddings and projections run on valid pairs).
 """
 
@@ -66,7 +67,7 @@ class ModelConfig:
     pl2pl_neighbors: int = 160
     """E for polygon -> polygon. (Points -> polygon uses every point vector of the polygon,
     E = V; temporal uses E = time_span; history -> world query E = decoder_history_span.)"""
-    pl2a_neighbors: int = 64
+    pl2a_neighbors: int = 80
     """E for polygon -> agent-timestep."""
     a2a_neighbors: int = 32
     """E for agent -> agent at the same step."""
