@@ -15,7 +15,6 @@ This module needs numpy and pyarrow only (torch is imported inside `from_model_o
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
@@ -23,6 +22,8 @@ from typing import TYPE_CHECKING, Iterator
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from imr.paths import atomic_output
 
 if TYPE_CHECKING:  # pragma: no cover
     from imr.batch import Batch, Prediction
@@ -179,16 +180,9 @@ def write_predictions(pset: PredictionSet, path: str | os.PathLike) -> Path:
             "iteration": pset.iteration, "source": pset.source}
     schema = _table([], K, T).schema.with_metadata({f"{_META_PREFIX}{k}": str(v) for k, v in meta.items()})
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with pq.ParquetWriter(tmp, schema) as writer:
-            for i in range(0, max(len(pset.scenes), 1), _SCENES_PER_ROW_GROUP):
-                writer.write_table(_table(pset.scenes[i : i + _SCENES_PER_ROW_GROUP], K, T).replace_schema_metadata(schema.metadata))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_output(path) as tmp, pq.ParquetWriter(tmp, schema) as writer:
+        for i in range(0, max(len(pset.scenes), 1), _SCENES_PER_ROW_GROUP):
+            writer.write_table(_table(pset.scenes[i : i + _SCENES_PER_ROW_GROUP], K, T).replace_schema_metadata(schema.metadata))
     return path
 
 

@@ -23,7 +23,6 @@ lists, or else that the predictions' own ``category`` marks.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Collection, Iterable, Literal, Mapping
 
@@ -33,6 +32,7 @@ import pyarrow.parquet as pq
 
 from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, TrackCategory
 from imr.data.scene import Scene
+from imr.paths import atomic_output
 from imr.predictions import PredictionSet, ScenePrediction
 
 SUM_TOLERANCE = 1e-3  # |sum(p) - 1| above this is refused; below it p is renormalised
@@ -149,18 +149,11 @@ def write_submission(
         ("scenario_id", pa.string()), ("track_id", pa.string()), ("probability", pa.float64()),
         ("predicted_trajectory_x", pa.list_(pa.float64())), ("predicted_trajectory_y", pa.list_(pa.float64())),
     ])
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
-        with pq.ParquetWriter(tmp, schema) as writer:
-            for start in range(0, len(pset.scenes), _SCENES_PER_ROW_GROUP):
-                chunk = pset.scenes[start : start + _SCENES_PER_ROW_GROUP]
-                rows = [_scene_rows(s, benchmark, None if required is None else required[s.scenario_id]) for s in chunk]
-                writer.write_table(_table(chunk, rows, schema))
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_output(out) as tmp, pq.ParquetWriter(tmp, schema) as writer:
+        for start in range(0, len(pset.scenes), _SCENES_PER_ROW_GROUP):
+            chunk = pset.scenes[start : start + _SCENES_PER_ROW_GROUP]
+            rows = [_scene_rows(s, benchmark, None if required is None else required[s.scenario_id]) for s in chunk]
+            writer.write_table(_table(chunk, rows, schema))
     return out
 
 

@@ -90,7 +90,7 @@ def crop_box(scene: Scene, pred: ScenePrediction | None = None, margin: float = 
         margin = margin / 3 if margin == MARGIN_M else margin
         min_size = MIN_SIZE_NO_MAP_M if min_size is None else min_size
     min_size = MIN_SIZE_M if min_size is None else min_size
-    ag, H = scene.agents, scene.num_history
+    ag = scene.agents
     idx = _scored(scene)
     pts = [ag.position[idx][ag.valid[idx]]]  # observed and future rows of the scored agents
     if pred is not None:
@@ -270,17 +270,7 @@ def iterations_figure(scene: Scene, preds: Sequence[ScenePrediction], iterations
 
 def save_figure(fig: Figure, path, dpi: int = 130) -> None:
     """Write ``fig`` as PNG at ``path`` atomically (temp file in the same folder, then replace)."""
-    import os
-    import tempfile
-    from pathlib import Path
+    from imr.paths import atomic_output
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_output(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

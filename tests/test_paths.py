@@ -1,0 +1,33 @@
+"""`imr.paths.atomic_output`: all-or-nothing writes with normal permissions."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import pytest
+
+from imr.paths import atomic_output
+
+
+def test_success_replaces_with_umask_permissions(tmp_path):
+    path = tmp_path / "sub" / "out.json"
+    with atomic_output(path) as tmp:
+        assert tmp.parent == path.parent and tmp != path
+        tmp.write_text("new")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.read_text() == "new"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask  # not mkstemp's 0600
+    assert [p.name for p in path.parent.iterdir()] == ["out.json"]
+
+
+def test_failure_keeps_the_previous_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "out.json"
+    path.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_output(path) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("killed")
+    assert path.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
