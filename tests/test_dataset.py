@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from imr.batch import Batch
-from imr.constants import AV2_NUM_HISTORY, ObjectType, PolygonRelation, TrackCategory
+from imr.constants import AV2_NUM_HISTORY, PolygonRelation, TrackCategory
 from imr.data.dataset import SceneDataset, collate, scene_origin, to_agent_frame, to_global
 from imr.data.scene import Agents, MapFeatures, Scene
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from imr.constants import AV2_NUM_FUTURE, AV2_NUM_HISTORY, AV2_NUM_STEPS, AV_TRACK_ID, TrackCategory
+from imr.constants import AV2_NUM_HISTORY, AV2_NUM_STEPS, AV_TRACK_ID, TrackCategory
 from imr.data.synth.roads import PATH_SPACING_M, RoadMap, Route, build_intersection, place
 from imr.data.synth.traffic import Actor, Record, make_path, simulate, with_ghosts
 
