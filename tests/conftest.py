@@ -21,3 +21,14 @@ def shared_data() -> Path:
 def av2_dirs(shared_data: Path) -> list[Path]:
     """Every AV2 scenario folder in the shared data (train and test splits)."""
     return sorted(p for p in (shared_data / "av2").glob("*/*") if p.is_dir())
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP contention on a shared 2-core box."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

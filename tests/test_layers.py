@@ -19,13 +19,7 @@ from imr.model.neighbors import (
 
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one intra-op thread avoids OpenMP contention on a shared 2-core box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def test_masked_softmax_matches_softmax_on_valid_and_zero_rows_are_finite():
     g = torch.Generator().manual_seed(0)

@@ -17,13 +17,7 @@ T_H, T_F = 8, 6
 
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one intra-op thread avoids OpenMP contention on a shared 2-core box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def tiny(**kw) -> ModelConfig:
     base = dict(hidden_dim=16, num_heads=2, head_dim=8, num_freq_bands=4, num_history=T_H,
