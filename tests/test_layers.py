@@ -235,3 +235,28 @@ def test_trimmed_neighbor_sets_keep_every_valid_pair():
     assert e == int(ok.sum(-1).max()) < 25
     assert not ok[..., e:].any()
     assert torch.equal(tidx[tok], idx[..., :e][ok[..., :e]])
+
+
+@pytest.mark.parametrize("compact", [True, False])
+def test_relation_space_attention_equals_attention_on_projected_relations(compact):
+    layer = _attn()
+    g = torch.Generator().manual_seed(11)
+    with torch.no_grad():  # non-zero biases, so the value-bias term is exercised
+        for p in layer.parameters():
+            p.copy_(0.3 * torch.randn(p.shape, generator=g))
+    x = torch.randn(2, 5, 8, generator=g)  # [B, Q, D]
+    k, v = torch.randn(2, 5, 6, 8, generator=g), torch.randn(2, 5, 6, 8, generator=g)
+    valid = torch.rand(2, 5, 6, generator=g) > 0.4
+    valid[1, 2] = False  # a receiver without senders
+    emb = FourierEmbedding(3, 8, 4)
+    pairs = embed_pairs(emb, torch.randn(2, 5, 6, 3, generator=g), valid, compact=compact)
+    k_r, v_r = layer.kv_relation(pairs)
+    ref = layer(x, k + k_r, v + v_r, valid)
+    out = layer.forward_relation(x, k, v, pairs, valid)
+    torch.testing.assert_close(out, ref)
+    assert torch.isfinite(out).all()
+    grads = [torch.autograd.grad(o.square().sum(), list(layer.parameters()), allow_unused=True)
+             for o in (ref, out)]
+    for a, b in zip(*grads):
+        if a is not None or b is not None:
+            torch.testing.assert_close(a, b)

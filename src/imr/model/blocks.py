@@ -35,26 +35,29 @@ class InteractionLayer(nn.Module):
         self.a2m = attention(cfg)
 
     def prepare(self, ctx: DecoderContext) -> Prepared:
-        """K-independent keys/values ``[M, E, H*d]`` for this layer's weights."""
+        """K-independent keys/values for this layer's weights, in head layout ``[M, H, E, d]``
+        (`RelationAttention.split_heads`), computed once and reused by every segment."""
         out: Prepared = {}
         k, v = self.t2m.kv_senders(ctx.x_t)  # [M, T_s, H*d]
         k_r, v_r = self.t2m.kv_relation(ctx.r_t)
-        out["t_k"], out["t_v"] = k + k_r, v + v_r
+        out["t_k"], out["t_v"] = self.t2m.split_heads(k + k_r), self.t2m.split_heads(v + v_r)
         if self.pl2m is not None and ctx.x_pl is not None:
             k, v = self.pl2m.kv_senders(ctx.x_pl)  # [B*P, H*d]
             k_r, v_r = self.pl2m.kv_relation(ctx.r_pl)  # [M, E, H*d]
-            out["pl_k"], out["pl_v"] = k[ctx.pl_idx] + k_r, v[ctx.pl_idx] + v_r
-        out["a_kr"], out["a_vr"] = self.a2m.kv_relation(ctx.r_a)  # [M, E, H*d], shared by K
+            out["pl_k"] = self.pl2m.split_heads(k[ctx.pl_idx] + k_r)
+            out["pl_v"] = self.pl2m.split_heads(v[ctx.pl_idx] + v_r)
+        k_r, v_r = self.a2m.kv_relation(ctx.r_a)  # [M, E, H*d], shared by the K worlds
+        out["a_kr"], out["a_vr"] = self.a2m.split_heads(k_r), self.a2m.split_heads(v_r)
         return out
 
     def forward(self, h: torch.Tensor, ctx: DecoderContext, pre: Prepared) -> torch.Tensor:
         """``h [M, K, D] -> [M, K, D]``."""
-        h = self.t2m.forward_shared(h, pre["t_k"], pre["t_v"], ctx.t_valid)
+        h = self.t2m.forward_shared(h, pre["t_k"], pre["t_v"], ctx.t_valid, split=True)
         if "pl_k" in pre:
-            h = self.pl2m.forward_shared(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid)
+            h = self.pl2m.forward_shared(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid, split=True)
         k, v = self.a2m.kv_senders(h)  # [M, K, H*d]: the other agent in the same world
         k, v = k[ctx.a_idx].transpose(1, 2), v[ctx.a_idx].transpose(1, 2)  # [M, K, E, H*d]
-        return self.a2m.forward_split(h, k, v, pre["a_kr"], pre["a_vr"], ctx.a_valid)
+        return self.a2m.forward_split(h, k, v, pre["a_kr"], pre["a_vr"], ctx.a_valid, split=True)
 
 
 class InteractionBlock(nn.Module):

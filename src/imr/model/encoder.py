@@ -88,12 +88,10 @@ class MapEncoder(nn.Module):
                            recompute=cfg.activation_checkpointing)
         for pt2pl, pl2pl in zip(self.pt2pl, self.pl2pl):
             k, v = pt2pl.kv_senders(x_pt)  # [B, P, V, H*d]
-            k_r, v_r = pt2pl.kv_relation(r_pt)
-            x_pl = pt2pl(x_pl, k + k_r, v + v_r, pt_valid)
+            x_pl = pt2pl.forward_relation(x_pl, k, v, r_pt, pt_valid)
             k, v = pl2pl.kv_senders(x_pl)  # [B, P, H*d]
-            k_r, v_r = pl2pl.kv_relation(r_pl)
-            x_pl = pl2pl(x_pl, gather_senders(k, idx) + k_r, gather_senders(v, idx) + v_r,
-                         nb_valid)
+            x_pl = pl2pl.forward_relation(x_pl, gather_senders(k, idx), gather_senders(v, idx),
+                                          r_pl, nb_valid)
         return x_pl
 
 
@@ -191,17 +189,14 @@ class AgentEncoder(nn.Module):
             def layer(x, i=i):
                 t_attn = self.t_attn[i]
                 k, v = t_attn.kv_senders(x)  # [M, H*d]
-                k_r, v_r = t_attn.kv_relation(r_t)  # [M, s, H*d]
-                x = t_attn(x, k[t_idx] + k_r, v[t_idx] + v_r, t_valid)
+                x = t_attn.forward_relation(x, k[t_idx], v[t_idx], r_t, t_valid)  # E = span
                 if cfg.use_map:
                     pl2a = self.pl2a_attn[i]
                     k, v = pl2a.kv_senders(x_pl_flat)  # [B*P, H*d]
-                    k_r, v_r = pl2a.kv_relation(r_pl)  # [M, E, H*d]
-                    x = pl2a(x, k[pl_flat] + k_r, v[pl_flat] + v_r, pl_valid)
+                    x = pl2a.forward_relation(x, k[pl_flat], v[pl_flat], r_pl, pl_valid)
                 a2a = self.a2a_attn[i]
                 k, v = a2a.kv_senders(x)
-                k_r, v_r = a2a.kv_relation(r_a)
-                return a2a(x, k[a_idx] + k_r, v[a_idx] + v_r, a_valid)
+                return a2a.forward_relation(x, k[a_idx], v[a_idx], r_a, a_valid)
 
             x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)
         out = x.new_zeros(n, x.shape[-1]).index_copy(0, rows, x)

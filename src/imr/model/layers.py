@@ -72,10 +72,19 @@ class FourierEmbedding(nn.Module):
         out = cats
         if self.input_dim:
             assert x is not None and x.shape[-1] == self.input_dim, "FourierEmbedding: bad input"
-            phase = x.unsqueeze(-1) * self.freqs.to(x.dtype) * (2 * math.pi)  # [..., C, F]
-            feats = torch.cat([phase.cos(), phase.sin(), x.unsqueeze(-1)], dim=-1)  # [..., C, 2F+1]
+            lead, f = x.shape[:-1], self.freqs.shape[1]
+            x2 = x.reshape(-1, self.input_dim)  # [N, C]
             for c, mlp in enumerate(self.mlps):
-                e = mlp(feats[..., c, :])
+                # the first Linear of [cos, sin, x] split by input block: no concatenation
+                # and contiguous [N, F] operands (~18 % faster than cat + Linear)
+                lin, norm, lin2 = mlp.net[0], mlp.net[1], mlp.net[3]
+                xc = x2[:, c:c + 1]  # [N, 1]
+                phase = xc * (self.freqs[c].to(x.dtype) * (2 * math.pi))  # [N, F]
+                w = lin.weight.to(x.dtype)  # [D, 2F+1]
+                hid = torch.addcmul(lin.bias.to(x.dtype), xc, w[:, 2 * f])  # [N, D]
+                hid = torch.addmm(torch.addmm(hid, phase.cos(), w[:, :f].t()), phase.sin(),
+                                  w[:, f:2 * f].t())
+                e = lin2(torch.relu(norm(hid))).view(*lead, hid.shape[-1])
                 out = e if out is None else out + e
         if out is None:
             raise ValueError("FourierEmbedding: neither continuous nor categorical inputs given")
@@ -129,6 +138,8 @@ class RelationAttention(nn.Module):
         k, v = layer.kv_senders(x_src)                  # [..., S, H*d] each (pre-norm inside)
         k_r, v_r = layer.kv_relation(pairs)             # [..., Q, E, H*d] each (pre-norm inside)
         x = layer(x_dst, k[idx] + k_r, v[idx] + v_r, valid)      # x_dst [..., Q, D]
+    `forward_relation(x_dst, k[idx], v[idx], pairs, valid)` is the same with the relation
+    projections folded into the query (cheaper when the relation is used once).
     `forward`: every receiver has its own E senders. `forward_shared`: a group of G receivers
     ``[..., G, D]`` shares the same senders ``[..., E, H*d]`` (e.g. the K worlds of an agent
     attending to its history), computed with one matmul per head and no copies over G.
@@ -186,45 +197,84 @@ class RelationAttention(nn.Module):
         msg = (attn.unsqueeze(-1) * v.unflatten(-1, (h, d))).sum(-3).flatten(-2)  # [..., Q, H*d]
         return self._finish(x, xd, msg)
 
+    def forward_relation(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                         pairs: Pairs, valid: torch.Tensor) -> torch.Tensor:
+        """`forward` with keys ``k + k_r`` and values ``v + v_r`` where ``k_r, v_r`` are this
+        layer's projections of the relation embeddings ``pairs``, computed in relation space.
+
+        ``x [..., Q, D]``, sender parts ``k, v [..., Q, E, H*d]`` (e.g. ``kv_senders(x)[idx]``),
+        ``pairs`` of ``valid [..., Q, E]`` -> ``[..., Q, D]``. The same numbers as
+        ``forward(x, k + k_r, v + v_r, valid)`` up to float rounding, without materialising
+        ``k_r, v_r [..., Q, E, H*d]``: per head, ``q . W_k r = (W_k^T q) . r`` and
+        ``sum_e a_e (W_v r_e + b) = W_v (sum_e a_e r_e) + b sum_e a_e``, so the relation
+        projections act on ``[..., Q, H, D]`` instead of ``[..., Q, E, H*d]`` (E times
+        fewer rows; on the encoder's neighbour sets 1.6x faster per layer, measured in
+        docs/benchmarks.md). For relations used once per layer; `kv_relation` +
+        `forward_shared` stay better when the projected keys are reused (the decoder).
+        """
+        xd = self.norm_dst(x)
+        h, d = self.num_heads, self.head_dim
+        q = self.to_q(xd).unflatten(-1, (h, d))  # [..., Q, H, d]
+        r = pairs.dense(self.norm_r(pairs.values))  # [..., Q, E, D]
+        w_k = self.to_k_r.weight.view(h, d, -1)  # [H, d, D]
+        w_v = self.to_v_r.weight.view(h, d, -1)
+        u = torch.einsum("...hd,hdc->...hc", q, w_k)  # [..., Q, H, D]
+        sim = torch.matmul(u, r.transpose(-1, -2))  # [..., Q, H, E]
+        sim = sim + (q.unsqueeze(-3) * k.unflatten(-1, (h, d))).sum(-1).transpose(-1, -2)
+        attn = self.attn_drop(masked_softmax(sim * self.scale, valid.unsqueeze(-2)))  # [..., Q, H, E]
+        rho = torch.matmul(attn, r)  # [..., Q, H, D]
+        msg = torch.einsum("...hc,hdc->...hd", rho, w_v)
+        msg = msg + self.to_v_r.bias.view(h, d) * attn.sum(-1, keepdim=True)
+        vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., Q, H, E, d]
+        msg = msg + torch.matmul(attn.unsqueeze(-2), vh).squeeze(-2)  # [..., Q, H, d]
+        return self._finish(x, xd, msg.flatten(-2))
+
+    def split_heads(self, t: torch.Tensor) -> torch.Tensor:
+        """``[..., E, H*d] -> [..., H, E, d]`` (contiguous): the layout `forward_shared` and
+        `forward_split` take with ``split=True``, for keys/values prepared once and reused."""
+        return self._heads(t).contiguous()
+
+    def _heads(self, t: torch.Tensor) -> torch.Tensor:
+        return t.unflatten(-1, (self.num_heads, self.head_dim)).transpose(-3, -2)  # a view
+
     def forward_shared(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                       valid: torch.Tensor | None) -> torch.Tensor:
-        """``x [..., G, D]``, ``k, v [..., E, H*d]``, ``valid [..., E] | None`` (all valid)
-        -> ``[..., G, D]``."""
+                       valid: torch.Tensor | None, split: bool = False) -> torch.Tensor:
+        """``x [..., G, D]``, ``k, v [..., E, H*d]`` (``[..., H, E, d]`` when ``split``),
+        ``valid [..., E] | None`` (all valid) -> ``[..., G, D]``."""
         xd = self.norm_dst(x)
         h, d = self.num_heads, self.head_dim
         q = self.to_q(xd).unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, G, d]
+        kh, vh = (k, v) if split else (self._heads(k), self._heads(v))  # [..., H, E, d]
         if valid is None:  # dense attention: the fused kernel
             msg = F.scaled_dot_product_attention(
-                q, k.unflatten(-1, (h, d)).transpose(-3, -2), v.unflatten(-1, (h, d)).transpose(
-                    -3, -2), dropout_p=self.attn_drop.p if self.training else 0.0)
+                q, kh, vh, dropout_p=self.attn_drop.p if self.training else 0.0)
             return self._finish(x, xd, msg.transpose(-3, -2).flatten(-2))
-        kh = k.unflatten(-1, (h, d)).movedim(-3, -1)  # [..., H, d, E]
-        vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, E, d]
-        sim = torch.matmul(q, kh) * self.scale  # [..., H, G, E]
+        sim = torch.matmul(q, kh.transpose(-1, -2)) * self.scale  # [..., H, G, E]
         attn = self.attn_drop(masked_softmax(sim, valid.unsqueeze(-2).unsqueeze(-2)))
         msg = torch.matmul(attn, vh).transpose(-3, -2).flatten(-2)  # [..., G, H*d]
         return self._finish(x, xd, msg)
 
     def forward_split(self, x: torch.Tensor, k_each: torch.Tensor, v_each: torch.Tensor,
                       k_shared: torch.Tensor, v_shared: torch.Tensor,
-                      valid: torch.Tensor) -> torch.Tensor:
+                      valid: torch.Tensor, split: bool = False) -> torch.Tensor:
         """Keys/values = a per-receiver part plus a part shared by a group of receivers.
 
         ``x [..., G, D]``, ``k_each, v_each [..., G, E, H*d]``, ``k_shared, v_shared
-        [..., E, H*d]``, ``valid [..., E]`` -> ``[..., G, D]``. Equals `forward` with keys
-        ``k_each + k_shared`` without materialising the sum (the shared part, e.g. the
-        relation embedding of an agent pair, goes through one matmul per head).
+        [..., E, H*d]`` (``[..., H, E, d]`` when ``split``), ``valid [..., E]`` ->
+        ``[..., G, D]``. Equals `forward` with keys ``k_each + k_shared`` without
+        materialising the sum (the shared part, e.g. the relation embedding of an agent
+        pair, goes through one matmul per head).
         """
         xd = self.norm_dst(x)
         h, d = self.num_heads, self.head_dim
         q = self.to_q(xd).unflatten(-1, (h, d))  # [..., G, H, d]
         sim = (q.unsqueeze(-3) * k_each.unflatten(-1, (h, d))).sum(-1)  # [..., G, E, H]
-        ks = k_shared.unflatten(-1, (h, d)).movedim(-3, -1)  # [..., H, d, E]
-        sim = sim + torch.matmul(q.transpose(-3, -2), ks).movedim(-3, -1)  # [..., G, E, H]
+        ks, vs = (k_shared, v_shared) if split else (self._heads(k_shared),
+                                                     self._heads(v_shared))  # [..., H, E, d]
+        sim = sim + torch.matmul(q.transpose(-3, -2), ks.transpose(-1, -2)).movedim(-3, -1)
         attn = masked_softmax(sim * self.scale, valid.unsqueeze(-2).unsqueeze(-1), dim=-2)
-        attn = self.attn_drop(attn)
+        attn = self.attn_drop(attn)  # [..., G, E, H]
         msg = (attn.unsqueeze(-1) * v_each.unflatten(-1, (h, d))).sum(-3)  # [..., G, H, d]
-        vs = v_shared.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, E, d]
         msg = msg + torch.matmul(attn.movedim(-1, -3), vs).transpose(-3, -2)  # [..., G, H, d]
         return self._finish(x, xd, msg.flatten(-2))
 
