@@ -51,6 +51,7 @@ model:
   a2m_radius: 150.0
   pl2m_neighbors: 160
   a2m_neighbors: 64
+  traj_patch: 3            # re-encoder tokens of 3 steps: a speed deviation (imr.model.config)
   min_scale: 0.1
   position_scale: 10.0     # metres per unit of the heads (see imr.model.config)
   compact_relations: true

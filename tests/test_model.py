@@ -53,9 +53,10 @@ def dummy_loss(p) -> torch.Tensor:
 
 
 @torch.no_grad()
-@pytest.mark.parametrize("decoder", ["iterative", "propose_refine"])
-def test_moving_and_rotating_the_scene_leaves_agent_frame_outputs_unchanged(decoder):
-    cfg = tiny(decoder=decoder)
+@pytest.mark.parametrize("kw", [{"decoder": "iterative"}, {"decoder": "propose_refine"},
+                                {"traj_patch": 3}], ids=["iterative", "propose_refine", "patch3"])
+def test_moving_and_rotating_the_scene_leaves_agent_frame_outputs_unchanged(kw):
+    cfg = tiny(**kw)
     m = model(cfg, torch.float64)
     batch = random_batch(dtype=torch.float64, t_h=T_H, t_f=T_F)
     p = m(batch)
@@ -125,6 +126,8 @@ def test_config_and_input_checks():
         tiny(num_future=7, num_segments=2)
     with pytest.raises(ValueError, match="inference_iterations"):
         tiny(inference_iterations=5)
+    with pytest.raises(ValueError, match="traj_patch=4"):
+        tiny(traj_patch=4)  # does not divide T_f = 6
     m = model(tiny())
     with pytest.raises(ValueError, match="num_history"):
         m(random_batch(t_h=T_H + 2, t_f=T_F))
@@ -143,7 +146,8 @@ def test_share_iterations_reduces_parameters_and_propose_refine_runs():
         torch.testing.assert_close(m(batch, iterations=1).loc, p.loc[:1])
 
 
-@pytest.mark.parametrize("kw", [{}, {"share_iterations": True}, {"decoder": "propose_refine"}])
+@pytest.mark.parametrize("kw", [{}, {"share_iterations": True}, {"decoder": "propose_refine"},
+                                {"traj_patch": 2}])
 def test_gradients_reach_every_parameter(kw):
     m = model(tiny(dropout=0.1, **kw)).train()
     p = m(random_batch(t_h=T_H, t_f=T_F))

@@ -100,22 +100,24 @@ class SegmentHead(nn.Module):
 
 
 class TrajectoryEncoder(nn.Module):
-    """Re-embeds a whole trajectory: per-step MLP + step embedding, temporal self-attention
-    over T_f, then an LSTM over T_f whose final state is the output.
-    ``y [..., T_f, 2] -> [..., D]``."""
+    """Re-embeds a whole trajectory: positions grouped into tokens of ``traj_patch`` steps,
+    per-token MLP + token embedding, temporal self-attention over the T_f / p tokens, then
+    an LSTM over them whose final state is the output. ``y [..., T_f, 2] -> [..., D]``."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         d = cfg.hidden_dim
-        self.step_mlp = MLP(2, d, d)
-        self.step_emb = nn.Parameter(torch.empty(cfg.num_future, d).normal_(0.0, 0.02))
+        self.patch = cfg.traj_patch
+        self.step_mlp = MLP(2 * self.patch, d, d)
+        self.step_emb = nn.Parameter(torch.empty(cfg.num_future // self.patch, d).normal_(0.0, 0.02))
         self.attn = attention(cfg, has_relation=False)
         self.lstm = nn.LSTM(d, d, batch_first=True)
         self.unit = cfg.position_scale
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         lead, (t, _) = y.shape[:-2], y.shape[-2:]
-        x = self.step_mlp(y.reshape(-1, t, 2) / self.unit) + self.step_emb  # [N, T_f, D], O(1) inputs
+        tokens = y.reshape(-1, t // self.patch, 2 * self.patch) / self.unit  # [N, T_f/p, 2p], O(1)
+        x = self.step_mlp(tokens) + self.step_emb  # [N, T_f/p, D]
         x = self_attention(self.attn, x)
         _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
         return h_n[0].view(*lead, h_n.shape[-1])

@@ -95,6 +95,14 @@ class ModelConfig:
     """E for polygon -> world query."""
     a2m_neighbors: int = 64
     """E for agent -> agent within a world."""
+    traj_patch: int = 1
+    """Future steps per token of the trajectory re-encoder (temporal self-attention + LSTM
+    over T_f / traj_patch tokens, each token embedding its steps' positions together). 1 = one
+    token per step (DESIGN.md); the re-encoder then costs about half the decoder's time
+    (docs/benchmarks.md), and a patch of p steps divides its work by about p while every
+    position still enters. Must divide num_future. configs/av2.yaml uses 3 (20 tokens of
+    0.3 s), a speed deviation checked on the small budget in docs/results.md (decoder
+    ablation); the other configs keep 1."""
     min_scale: float = 0.1
     """Floor added to the Laplace scale: b = position_scale * (elu(.) + 1) + min_scale."""
     anchor: Literal["none", "constant_velocity", "kinematic"] = "none"
@@ -127,6 +135,11 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig: num_future={self.num_future} is not divisible by "
                 f"num_segments={self.num_segments}; pick segments that split the horizon"
+            )
+        if self.traj_patch < 1 or self.num_future % self.traj_patch:
+            raise ValueError(
+                f"ModelConfig: traj_patch={self.traj_patch} must be >= 1 and divide "
+                f"num_future={self.num_future}"
             )
         if self.inference_iterations is not None and not (
             1 <= self.inference_iterations <= self.num_iterations
