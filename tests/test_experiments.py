@@ -126,7 +126,9 @@ def test_loss_ablation_table_and_figure(tiny_runs):
 def test_decoder_ablation_sweep_and_shared_run(tiny_runs):
     out, reports = tiny_runs
     r = _results(out, "decoder_ablation")
-    assert {"IMR, iterative decoder", "IMR, propose_refine decoder"} <= set(r["rows"])
+    assert {"IMR, iterative decoder", "IMR, propose_refine decoder",
+            "IMR, iterative decoder, 3-step trajectory tokens"} <= set(r["rows"])
+    assert {x["decoder"] for x in r["iterations"]} == {"iterative", "propose_refine", "iterative_patch3"}
     its = [x["iterations"] for x in r["iterations"] if x["decoder"] == "iterative"]
     assert its == list(range(1, len(its) + 1)) and len(its) >= 2
     assert all(x["latency_ms"] > 0 for x in r["iterations"])

@@ -34,6 +34,7 @@ from imr.experiments.tables import (
 LOSSES = ("mode", "world", "mode_world")
 IMR_DEFAULT = ("loss.regression=mode_world",)  # the shared spelling of the default run
 PROPOSE_REFINE = IMR_DEFAULT + ("model.decoder=propose_refine",)
+TRAJ_PATCH = IMR_DEFAULT + ("model.traj_patch=3",)  # configs/av2.yaml's re-encoder tokens
 RUN_COLUMNS = ("run/train_seconds", "run/steps")
 
 
@@ -130,8 +131,10 @@ def forward_latency(model, scenes, batch_size: int, num_batches: int, iterations
 
 
 def decoder_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
-    """Iterative vs propose_refine (same encoder, loss, budget), plus accuracy and latency vs
-    the number of inference iterations of the seed-``seeds[0]`` iterative model."""
+    """Iterative vs propose_refine (same encoder, loss, budget), the iterative decoder with
+    3-step trajectory tokens (``model.traj_patch=3``, what configs/av2.yaml runs for speed),
+    plus accuracy and latency vs the number of inference iterations of the seed-``seeds[0]``
+    model of each."""
     import torch
 
     from imr.checkpoint import load_model
@@ -139,14 +142,17 @@ def decoder_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experi
     from imr.predict import open_scenes
 
     res = ExperimentResult("decoder_ablation")
-    per, runs = {"iterative": [], "propose_refine": []}, {}
-    for name, ov in (("iterative", IMR_DEFAULT), ("propose_refine", PROPOSE_REFINE)):
+    variants = {"iterative": (IMR_DEFAULT, "IMR, iterative decoder"),
+                "propose_refine": (PROPOSE_REFINE, "IMR, propose_refine decoder"),
+                "iterative_patch3": (TRAJ_PATCH, "IMR, iterative decoder, 3-step trajectory tokens")}
+    per, runs = {name: [] for name in variants}, {}
+    for name, (ov, _) in variants.items():
         for s in seeds:
             run = ws.train_synth(ov, s, f"decoder={name} seed={s}")
             m, _, _ = ws.model_metrics(run)
             per[name].append(with_run_info(m, run))
             runs.setdefault(name, run)
-    rows = {f"IMR, {k} decoder": aggregate(v) for k, v in per.items()} | baseline_rows(ws)
+    rows = {variants[k][1]: aggregate(v) for k, v in per.items()} | baseline_rows(ws)
     res.sections += metric_tables(rows)
 
     b = ws.budget
