@@ -260,3 +260,29 @@ def test_relation_space_attention_equals_attention_on_projected_relations(compac
     for a, b in zip(*grads):
         if a is not None or b is not None:
             torch.testing.assert_close(a, b)
+
+
+def test_grouped_senders_equal_gathered_senders():
+    from imr.model.layers import GroupedSenders
+
+    layer = _attn()
+    g = torch.Generator().manual_seed(12)
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.copy_(0.3 * torch.randn(p.shape, generator=g))
+    counts = [3, 0, 4]  # receivers per group (sorted by group); group 1 has none
+    q_n, s_n, e_n = sum(counts), 5, 4
+    x = torch.randn(q_n, 8, generator=g)
+    src = torch.randn(len(counts), s_n, 8, generator=g, requires_grad=True)  # [G, S, D]
+    idx = torch.randint(0, s_n, (q_n, e_n), generator=g)  # sender rows within each group
+    valid = torch.rand(q_n, e_n, generator=g) > 0.3
+    valid[2] = False
+    pairs = embed_pairs(FourierEmbedding(3, 8, 4), torch.randn(q_n, e_n, 3, generator=g), valid)
+    group = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts))  # [Q]
+    k, v = layer.kv_senders(src)  # [G, S, H*d]
+    ref = layer.forward_relation(x, k[group.unsqueeze(-1), idx], v[group.unsqueeze(-1), idx], pairs, valid)
+    out = layer.forward_relation(x, GroupedSenders(k, v, counts, idx), None, pairs, valid)
+    torch.testing.assert_close(out, ref)
+    ga, = torch.autograd.grad(ref.square().sum(), src, retain_graph=True)
+    gb, = torch.autograd.grad(out.square().sum(), src)
+    torch.testing.assert_close(ga, gb)

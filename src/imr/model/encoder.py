@@ -25,8 +25,8 @@ from imr.constants import (
 from imr.geometry import angle_between
 from imr.model.config import ModelConfig
 from imr.model.layers import (
-    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, maybe_checkpoint,
-    relative_features,
+    FourierEmbedding, GroupedSenders, RelationAttention, embed_pairs, gather_senders,
+    maybe_checkpoint, relative_features,
 )
 from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
 
@@ -170,7 +170,7 @@ class AgentEncoder(nn.Module):
                                      pl_ori[pl_flat])
             r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact,
                                recompute=cfg.activation_checkpointing)
-            x_pl_flat = x_pl.reshape(b * p, -1)
+            scene_counts = torch.bincount(b_r, minlength=b).tolist()  # rows are sorted by scene
         # social: other agents of the scene at the same step
         agents = torch.arange(a, device=dev)
         cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [M, A] flat rows
@@ -192,8 +192,9 @@ class AgentEncoder(nn.Module):
                 x = t_attn.forward_relation(x, k[t_idx], v[t_idx], r_t, t_valid)  # E = span
                 if cfg.use_map:
                     pl2a = self.pl2a_attn[i]
-                    k, v = pl2a.kv_senders(x_pl_flat)  # [B*P, H*d]
-                    x = pl2a.forward_relation(x, k[pl_flat], v[pl_flat], r_pl, pl_valid)
+                    k, v = pl2a.kv_senders(x_pl)  # [B, P, H*d]: scored per scene, not gathered
+                    senders = GroupedSenders(k, v, scene_counts, pl_idx)
+                    x = pl2a.forward_relation(x, senders, None, r_pl, pl_valid)
                 a2a = self.a2a_attn[i]
                 k, v = a2a.kv_senders(x)
                 return a2a.forward_relation(x, k[a_idx], v[a_idx], r_a, a_valid)

@@ -131,6 +131,40 @@ class Pairs:
         return out.masked_scatter(self.valid.unsqueeze(-1), x)
 
 
+@dataclass
+class GroupedSenders:
+    """Sender keys/values held per group instead of gathered per receiver.
+
+    ``k, v [G, S, H*d]``: the S senders of each of G groups (e.g. the polygons of each
+    scene); the receivers are sorted by group, ``counts[g]`` of them in group g, and receiver
+    q picks senders ``idx [Q, E]`` (rows within its group's S). `RelationAttention.
+    forward_relation` then scores every receiver against its group's S senders with one
+    matmul per group and gathers the E it uses, instead of gathering ``[Q, E, H*d]`` keys and
+    values (E / S x fewer bytes through memory when S ~ E, as for polygons near an agent).
+    """
+
+    k: torch.Tensor
+    v: torch.Tensor
+    counts: list[int]
+    idx: torch.Tensor
+
+    def scores(self, q: torch.Tensor) -> torch.Tensor:
+        """``q [Q, H, d] -> [Q, H, E]``: q . k of each receiver's E senders."""
+        h, d = q.shape[-2:]
+        per = [torch.einsum("qhd,shd->qhs", qg, self.k[g].unflatten(-1, (h, d)))
+               for g, qg in enumerate(q.split(self.counts))]  # [Q_g, H, S] each
+        s = torch.cat(per) if per else q.new_zeros(0, h, self.k.shape[1])
+        return s.gather(-1, self.idx.unsqueeze(1).expand(-1, h, -1))
+
+    def messages(self, attn: torch.Tensor, h: int, d: int) -> torch.Tensor:
+        """``attn [Q, H, E] -> [Q, H, d]``: sum_e attn_e v_e over each receiver's senders."""
+        a = attn.new_zeros(*attn.shape[:2], self.k.shape[1]).scatter_add(
+            -1, self.idx.unsqueeze(1).expand_as(attn), attn)  # [Q, H, S]
+        per = [torch.einsum("qhs,shd->qhd", ag, self.v[g].unflatten(-1, (h, d)))
+               for g, ag in enumerate(a.split(self.counts))]
+        return torch.cat(per) if per else attn.new_zeros(0, h, d)
+
+
 class RelationAttention(nn.Module):
     """QCNet's attention layer (pre-norm, relation-aware keys/values, gated update, FFN).
 
@@ -197,13 +231,15 @@ class RelationAttention(nn.Module):
         msg = (attn.unsqueeze(-1) * v.unflatten(-1, (h, d))).sum(-3).flatten(-2)  # [..., Q, H*d]
         return self._finish(x, xd, msg)
 
-    def forward_relation(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                         pairs: Pairs, valid: torch.Tensor) -> torch.Tensor:
+    def forward_relation(self, x: torch.Tensor, k: torch.Tensor | GroupedSenders,
+                         v: torch.Tensor | None, pairs: Pairs,
+                         valid: torch.Tensor) -> torch.Tensor:
         """`forward` with keys ``k + k_r`` and values ``v + v_r`` where ``k_r, v_r`` are this
         layer's projections of the relation embeddings ``pairs``, computed in relation space.
 
-        ``x [..., Q, D]``, sender parts ``k, v [..., Q, E, H*d]`` (e.g. ``kv_senders(x)[idx]``),
-        ``pairs`` of ``valid [..., Q, E]`` -> ``[..., Q, D]``. The same numbers as
+        ``x [..., Q, D]``, sender parts ``k, v [..., Q, E, H*d]`` (e.g. ``kv_senders(x)[idx]``;
+        or ``k`` a `GroupedSenders`, ``v`` None, ``x [Q, D]``), ``pairs`` of
+        ``valid [..., Q, E]`` -> ``[..., Q, D]``. The same numbers as
         ``forward(x, k + k_r, v + v_r, valid)`` up to float rounding, without materialising
         ``k_r, v_r [..., Q, E, H*d]``: per head, ``q . W_k r = (W_k^T q) . r`` and
         ``sum_e a_e (W_v r_e + b) = W_v (sum_e a_e r_e) + b sum_e a_e``, so the relation
@@ -220,13 +256,19 @@ class RelationAttention(nn.Module):
         w_v = self.to_v_r.weight.view(h, d, -1)
         u = torch.einsum("...hd,hdc->...hc", q, w_k)  # [..., Q, H, D]
         sim = torch.matmul(u, r.transpose(-1, -2))  # [..., Q, H, E]
-        sim = sim + (q.unsqueeze(-3) * k.unflatten(-1, (h, d))).sum(-1).transpose(-1, -2)
+        if isinstance(k, GroupedSenders):
+            sim = sim + k.scores(q)
+        else:
+            sim = sim + (q.unsqueeze(-3) * k.unflatten(-1, (h, d))).sum(-1).transpose(-1, -2)
         attn = self.attn_drop(masked_softmax(sim * self.scale, valid.unsqueeze(-2)))  # [..., Q, H, E]
         rho = torch.matmul(attn, r)  # [..., Q, H, D]
         msg = torch.einsum("...hc,hdc->...hd", rho, w_v)
         msg = msg + self.to_v_r.bias.view(h, d) * attn.sum(-1, keepdim=True)
-        vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., Q, H, E, d]
-        msg = msg + torch.matmul(attn.unsqueeze(-2), vh).squeeze(-2)  # [..., Q, H, d]
+        if isinstance(k, GroupedSenders):
+            msg = msg + k.messages(attn, h, d)
+        else:
+            vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., Q, H, E, d]
+            msg = msg + torch.matmul(attn.unsqueeze(-2), vh).squeeze(-2)  # [..., Q, H, d]
         return self._finish(x, xd, msg.flatten(-2))
 
     def split_heads(self, t: torch.Tensor) -> torch.Tensor:
@@ -318,7 +360,7 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
+    "MLP", "FourierEmbedding", "GroupedSenders", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
     "init_weights", "masked_softmax", "masked_zero", "maybe_checkpoint", "relative_features",
     "self_attention",
 ]
