@@ -10,7 +10,7 @@ once and broadcast them (e.g. over the K worlds of the decoder).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
@@ -121,14 +121,19 @@ class Pairs:
     values: torch.Tensor
     valid: torch.Tensor
     compact: bool
+    _slots: torch.Tensor | None = field(default=None, repr=False)
 
     def dense(self, values: torch.Tensor | None = None) -> torch.Tensor:
         """``[..., E, C]``: ``values`` (default ``self.values``) at valid slots, zeros elsewhere."""
         x = self.values if values is None else values
         if not self.compact:
             return x
-        out = x.new_zeros(*self.valid.shape, x.shape[-1])
-        return out.masked_scatter(self.valid.unsqueeze(-1), x)
+        if self._slots is None:  # flat slot of each valid pair, found once per forward
+            self._slots = self.valid.reshape(-1).nonzero().squeeze(1)
+        # index_copy, not masked_scatter: same values, and its backward is a gather (~4x
+        # faster than masked_scatter's masked_select on the encoder's pl2a pairs)
+        out = x.new_zeros(self.valid.numel(), x.shape[-1]).index_copy(0, self._slots, x)
+        return out.view(*self.valid.shape, x.shape[-1])
 
 
 @dataclass
