@@ -9,8 +9,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from batch_factory import stub_batch
 
-from imr.batch import Batch, Prediction
+from imr.batch import Prediction
 from imr.predictions import (
     PredictionFormatError,
     PredictionSet,
@@ -115,25 +116,11 @@ def test_refuses_unnormalised_probabilities(tmp_path):
         write_predictions(pset, tmp_path / "p.parquet")
 
 
-def _batch(origin, theta, predict, T_h=2, T_f=3, A=3):
-    """A Batch with only the fields `from_model_output` reads filled meaningfully."""
-    B = origin.shape[0]
-    f, z = torch.float32, torch.zeros
-    return Batch(
-        scenario_id=[f"s{b}" for b in range(B)], city=["x"] * B,
-        track_id=[[f"a{a}" for a in range(A)] for _ in range(B)], origin=z(B, 2, dtype=torch.float64),
-        agent_position=z(B, A, T_h, 2), agent_heading=z(B, A, T_h), agent_velocity=z(B, A, T_h, 2),
-        agent_valid=torch.ones(B, A, T_h, dtype=torch.bool), agent_type=z(B, A, dtype=torch.long),
-        agent_category=torch.full((B, A), 2), agent_mask=torch.ones(B, A, dtype=torch.bool),
-        agent_origin=origin, agent_theta=theta, target=z(B, A, T_f, 2, dtype=f),
-        target_valid=torch.ones(B, A, T_f, dtype=torch.bool), predict_mask=predict, score_mask=predict,
-        focal_index=z(B, dtype=torch.long), av_index=z(B, dtype=torch.long) - 1,
-        polygon_position=z(B, 0, 2), polygon_orientation=z(B, 0), polygon_type=z(B, 0, dtype=torch.long),
-        polygon_is_intersection=z(B, 0, dtype=torch.long), polygon_valid=z(B, 0, dtype=torch.bool),
-        polygon_relation=z(B, 0, 0, dtype=torch.long), point_position=z(B, 0, 0, 2), point_orientation=z(B, 0, 0),
-        point_magnitude=z(B, 0, 0), point_type=z(B, 0, 0, dtype=torch.long), point_side=z(B, 0, 0, dtype=torch.long),
-        point_valid=z(B, 0, 0, dtype=torch.bool),
-    )
+def _batch(origin, theta, predict, T_f=3):
+    """A stub Batch with these agent frames and predict mask (what `from_model_output` reads)."""
+    b, a = predict.shape
+    return stub_batch(torch.zeros(b, a, T_f, 2), predict_mask=predict, agent_origin=origin,
+                      agent_theta=theta)
 
 
 def test_from_model_output_hand_case():
@@ -149,7 +136,7 @@ def test_from_model_output_hand_case():
                       mode_logits=torch.zeros(1, 3, K))
     pset = from_model_output(_batch(origin, theta, predict), pred)
     (s,) = pset.scenes
-    assert list(s.track_id) == ["a0", "a2"] and pset.iteration == 1
+    assert list(s.track_id) == ["0", "2"] and pset.iteration == 1
     np.testing.assert_allclose(s.trajectory[0, 0], [[1000.0, 2001.0]] * 3, atol=1e-12)
     np.testing.assert_allclose(s.trajectory[0, 1], [[998.0, 2000.0]] * 3, atol=1e-12)
     np.testing.assert_allclose(s.trajectory[1], 5.0)  # zero offset -> the agent's origin

@@ -15,6 +15,7 @@ AV2_NUM_HISTORY = 50  # observed steps: timestep 0..49
 AV2_NUM_FUTURE = 60  # steps to predict: 50..109
 AV2_NUM_STEPS = AV2_NUM_HISTORY + AV2_NUM_FUTURE
 AV2_MAX_WORLDS = 6  # the leaderboard accepts at most 6 predictions
+NUM_KINEMATIC_ANCHORS = 20  # (speed, turn) hypotheses in imr.model.anchors: the most worlds it serves
 AV2_MISS_THRESHOLD_M = 2.0  # FDE above which a prediction is a miss
 AV2_COLLISION_THRESHOLD_M = 1.0  # two actors closer than this at one step collide
 AV_TRACK_ID = "AV"

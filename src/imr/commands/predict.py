@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
             model = Baseline(args.baseline, args.num_future or t_f, args.num_modes, dt)
             source = repr(model)
         else:
-            from imr.checkpoint import UnsafeCheckpointError, load_model  # torch + safetensors, only when a model is used
+            from imr.checkpoint import UnsafeCheckpointError, load_model  # torch, only when a model is used
 
             errors = (*USER_ERRORS, UnsafeCheckpointError)
             model = load_model(args.ckpt, map_location=resolve_device(args.device))

@@ -17,6 +17,7 @@ import torch
 
 from imr.baselines import turn_rollout
 from imr.batch import Batch
+from imr.constants import NUM_KINEMATIC_ANCHORS
 from imr.geometry import rotate
 
 # (speed scale, turn over the horizon [rad]) per world
@@ -25,6 +26,7 @@ HYPOTHESES: tuple[tuple[float, float], ...] = (
     (1.0, 0.6), (1.0, -0.6), (0.6, 0.75), (0.6, -0.75), (1.15, 0.3), (1.15, -0.3),
     (0.25, 0.0), (0.8, 0.0), (1.0, 1.1), (1.0, -1.1), (0.4, 1.5), (0.4, -1.5), (1.6, 0.0), (1.3, 0.5),
 )
+assert len(HYPOTHESES) == NUM_KINEMATIC_ANCHORS, "update imr.constants.NUM_KINEMATIC_ANCHORS"
 
 
 def last_step_local(batch: Batch) -> torch.Tensor:

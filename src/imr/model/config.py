@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, AV2_NUM_HISTORY
+from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, AV2_NUM_HISTORY, NUM_KINEMATIC_ANCHORS
 
 
 @dataclass(frozen=True)
@@ -148,8 +148,8 @@ class ModelConfig:
                 f"ModelConfig: inference_iterations={self.inference_iterations} must be in "
                 f"[1, num_iterations={self.num_iterations}] or null"
             )
-        if self.anchor == "kinematic" and self.num_modes > 20:
-            raise ValueError(f"ModelConfig: anchor 'kinematic' has 20 hypotheses (imr.model.anchors); "
+        if self.anchor == "kinematic" and self.num_modes > NUM_KINEMATIC_ANCHORS:
+            raise ValueError(f"ModelConfig: anchor 'kinematic' has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
                              f"num_modes={self.num_modes}: use anchor none or constant_velocity")
         if not self.position_scale > 0:
             raise ValueError(f"ModelConfig: position_scale must be > 0 metres, got {self.position_scale}")
