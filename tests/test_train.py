@@ -265,3 +265,19 @@ def test_ddp_two_cpu_processes(cache, tmp_path):
     ckpt = safe_torch_load(tmp_path / "ddp" / "checkpoints" / "last.ckpt")
     assert ckpt["global_step"] == 1  # 2 scenes over 2 ranks at batch 1: one step per epoch
     assert "val/minFDE6" in (tmp_path / "ddp" / "csv" / "metrics.csv").read_text()
+
+
+def test_trainer_keeps_lightning_info_but_drops_the_litlogger_tip(tmp_path, capfd):
+    import logging
+
+    from imr.train import build_trainer
+
+    log = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    handler = logging.StreamHandler()  # what a user's console shows, whatever Lightning set up
+    log.addHandler(handler)
+    try:
+        build_trainer(tiny_config(tmp_path / "cache", tmp_path / "runs"), tmp_path / "run")
+    finally:
+        log.removeHandler(handler)
+    err = capfd.readouterr().err
+    assert "GPU available" in err and "litlogger" not in err

@@ -24,6 +24,7 @@ node runs the same command and must be given the same ``run_dir`` (on a shared f
 from __future__ import annotations
 
 import datetime
+import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -94,9 +95,24 @@ def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint
     return out
 
 
+class _NoAdvertisement(logging.Filter):
+    """Drops Lightning's "try installing litlogger" tip, printed by every Trainer."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "litlogger" not in record.getMessage()
+
+
+def _quiet_lightning_tips() -> None:
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+        log = logging.getLogger(name)
+        if not any(isinstance(f, _NoAdvertisement) for f in log.filters):
+            log.addFilter(_NoAdvertisement())
+
+
 def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] = ()) -> pl.Trainer:
     """The Lightning Trainer for ``cfg`` writing into ``run_dir``."""
     t = cfg.trainer
+    _quiet_lightning_tips()
     loggers = [
         TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""),
         CSVLogger(save_dir=str(run_dir), name="csv", version=""),
