@@ -98,7 +98,7 @@ class ModelConfig:
     traj_patch: int = 1
     """Future steps per token of the trajectory re-encoder (temporal self-attention + LSTM
     over T_f / traj_patch tokens, each token embedding its steps' positions together). 1 = one
-    token per step (DESIGN.md); the re-encoder then costs about half the decoder's time
+    token per step (DESIGN.md); the re-encoder then costs about 40 % of the decoder's time
     (docs/benchmarks.md), and a patch of p steps divides its work by about p while every
     position still enters. Must divide num_future. configs/av2.yaml uses 3 (20 tokens of
     0.3 s), a speed deviation checked on the small budget in docs/results.md (decoder
