@@ -365,8 +365,8 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "FourierEmbedding", "GroupedSenders", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
-    "init_weights", "masked_softmax", "masked_zero", "maybe_checkpoint", "relative_features",
+    "MLP", "FourierEmbedding", "GroupedSenders", "Pairs", "RelationAttention", "embed_pairs",
+    "gather_senders", "init_weights", "masked_softmax", "masked_zero", "maybe_checkpoint", "relative_features",
     "self_attention",
 ]
 
