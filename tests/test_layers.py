@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from imr.model.layers import (
-    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, masked_softmax,
-    relative_features,
+    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, relative_features,
 )
+from imr.model.ops import masked_softmax
+from imr.model.senders import scene_rows
 from imr.model.neighbors import (
     count_in_radius, neighbor_set_stats, radius_neighbors, temporal_neighbors,
 )
@@ -203,16 +204,35 @@ def test_gather_senders():
     assert out[0, 0, 0].tolist() == [9.0, 10.0, 11.0] and out[0, 1, 1].tolist() == [3.0, 4.0, 5.0]
 
 
-def test_split_attention_equals_attention_on_summed_keys():
-    layer = _attn()
+@pytest.mark.parametrize("width", [None, 6])
+def test_scene_attention_equals_attention_on_gathered_keys(width):
+    """`forward_scene` (rows scored per scene on a dense table) = `forward` on keys gathered
+    per row plus the K-shared part: values and parameter gradients (float64, so rounding
+    does not hide a wrong term), a scene without rows, a row without senders, and a fixed
+    (padded) table width."""
+    layer = _attn().double()
     g = torch.Generator().manual_seed(8)
-    x = torch.randn(4, 3, 8, generator=g)  # [M, G, D]
-    ke, ve = torch.randn(4, 3, 5, 8, generator=g), torch.randn(4, 3, 5, 8, generator=g)
-    ks, vs = torch.randn(4, 5, 8, generator=g), torch.randn(4, 5, 8, generator=g)
-    valid = torch.rand(4, 5, generator=g) > 0.3
+    scene = torch.tensor([0, 0, 0, 2, 2, 2, 2])  # scene 1 has no rows; rows sorted by scene
+    m, kk, e = scene.shape[0], 3, 3
+    first = torch.tensor([0, 3, 3])
+    senders = first[scene, None] + torch.randint(0, 3, (m, e), generator=g)  # same scene
+    senders[3:] = 3 + torch.randint(0, 4, (4, e), generator=g)
+    valid = torch.rand(m, e, generator=g) > 0.3
     valid[1] = False
-    ref = layer(x, ke + ks.unsqueeze(1), ve + vs.unsqueeze(1), valid.unsqueeze(1))
-    torch.testing.assert_close(layer.forward_split(x, ke, ve, ks, vs, valid), ref)
+    rows = scene_rows(scene, 3, senders, width=width)
+    assert rows.width == (width or 4)
+    x = torch.randn(m, kk, 8, generator=g, dtype=torch.float64, requires_grad=True)  # [M, K, D]
+    ks, vs = (torch.randn(m, e, 8, generator=g, dtype=torch.float64) for _ in range(2))
+    k, v = layer.kv_senders(x)  # [M, K, H*d]
+    k_each, v_each = k[senders].transpose(1, 2), v[senders].transpose(1, 2)  # [M, K, E, H*d]
+    ref = layer(x, k_each + ks.unsqueeze(1), v_each + vs.unsqueeze(1), valid.unsqueeze(1))
+    out = layer.forward_scene(x, rows, layer.split_heads(ks), layer.split_heads(vs), valid)
+    torch.testing.assert_close(out, ref)
+    params = [x, *layer.parameters()]
+    grads = [torch.autograd.grad(o.square().sum(), params, allow_unused=True) for o in (ref, out)]
+    for a, b in zip(*grads):
+        if a is not None or b is not None:
+            torch.testing.assert_close(a, b)
 
 
 def test_dense_self_attention_equals_masked_path_with_all_valid():
@@ -263,7 +283,7 @@ def test_relation_space_attention_equals_attention_on_projected_relations(compac
 
 
 def test_grouped_senders_equal_gathered_senders():
-    from imr.model.layers import GroupedSenders
+    from imr.model.senders import GroupedSenders
 
     layer = _attn()
     g = torch.Generator().manual_seed(12)

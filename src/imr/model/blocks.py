@@ -14,6 +14,7 @@ import torch.nn as nn
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
 from imr.model.layers import MLP, RelationAttention, self_attention
+from imr.model.ops import take_rows
 
 
 def attention(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
@@ -44,8 +45,8 @@ class InteractionLayer(nn.Module):
         if self.pl2m is not None and ctx.x_pl is not None:
             k, v = self.pl2m.kv_senders(ctx.x_pl)  # [B*P, H*d]
             k_r, v_r = self.pl2m.kv_relation(ctx.r_pl)  # [M, E, H*d]
-            out["pl_k"] = self.pl2m.split_heads(k[ctx.pl_idx] + k_r)
-            out["pl_v"] = self.pl2m.split_heads(v[ctx.pl_idx] + v_r)
+            out["pl_k"] = self.pl2m.split_heads(take_rows(k, ctx.pl_idx) + k_r)
+            out["pl_v"] = self.pl2m.split_heads(take_rows(v, ctx.pl_idx) + v_r)
         k_r, v_r = self.a2m.kv_relation(ctx.r_a)  # [M, E, H*d], shared by the K worlds
         out["a_kr"], out["a_vr"] = self.a2m.split_heads(k_r), self.a2m.split_heads(v_r)
         return out
@@ -55,9 +56,8 @@ class InteractionLayer(nn.Module):
         h = self.t2m.forward_shared(h, pre["t_k"], pre["t_v"], ctx.t_valid, split=True)
         if "pl_k" in pre:
             h = self.pl2m.forward_shared(h, pre["pl_k"], pre["pl_v"], ctx.pl_valid, split=True)
-        k, v = self.a2m.kv_senders(h)  # [M, K, H*d]: the other agent in the same world
-        k, v = k[ctx.a_idx].transpose(1, 2), v[ctx.a_idx].transpose(1, 2)  # [M, K, E, H*d]
-        return self.a2m.forward_split(h, k, v, pre["a_kr"], pre["a_vr"], ctx.a_valid, split=True)
+        # the other agents of the same scene, in the same world
+        return self.a2m.forward_scene(h, ctx.a_rows, pre["a_kr"], pre["a_vr"], ctx.a_valid)
 
 
 class InteractionBlock(nn.Module):

@@ -17,6 +17,7 @@ from imr.constants import TrackCategory
 from imr.model.config import ModelConfig
 from imr.model.layers import FourierEmbedding, Pairs, embed_pairs, relative_features
 from imr.model.neighbors import active_rows, neighbors_in_table
+from imr.model.senders import SceneRows, scene_rows
 
 
 @dataclass
@@ -34,7 +35,7 @@ class DecoderContext:
     pl_idx: torch.Tensor | None  # [M, E_pl] rows of the polygon table
     pl_valid: torch.Tensor | None  # [M, E_pl]
     r_pl: Pairs | None  # [M, E_pl]
-    a_idx: torch.Tensor  # [M, E_a] query rows of other agents (same scene) near the anchor
+    a_rows: SceneRows  # the rows per scene, each with its E_a other agents near the anchor
     a_valid: torch.Tensor  # [M, E_a]
     r_a: Pairs  # [M, E_a]
     is_scored: torch.Tensor  # [M] int64, 1 for SCORED / FOCAL category tracks, else 0
@@ -119,7 +120,8 @@ class DecoderRelations(nn.Module):
         scored = (batch.agent_category >= int(TrackCategory.SCORED_TRACK)) & batch.agent_mask
         return DecoderContext(
             rows=rows, num_scenes=b, num_agents=a, x_t=x_t, t_valid=t_valid, r_t=r_t,
-            x_pl=x_pl_flat, pl_idx=pl_idx, pl_valid=pl_valid, r_pl=r_pl, a_idx=inv[a_src],
+            x_pl=x_pl_flat, pl_idx=pl_idx, pl_valid=pl_valid, r_pl=r_pl,
+            a_rows=scene_rows(b_r, b, inv[a_src], width=None if compact else a),
             a_valid=a_valid, r_a=r_a, is_scored=scored.reshape(b * a)[rows].long(),
             scorer_mask=scorer_mask,
         )

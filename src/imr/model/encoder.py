@@ -29,6 +29,7 @@ from imr.model.layers import (
     maybe_checkpoint, relative_features,
 )
 from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
+from imr.model.ops import take_rows
 
 
 def _attn(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
@@ -189,7 +190,8 @@ class AgentEncoder(nn.Module):
             def layer(x, i=i):
                 t_attn = self.t_attn[i]
                 k, v = t_attn.kv_senders(x)  # [M, H*d]
-                x = t_attn.forward_relation(x, k[t_idx], v[t_idx], r_t, t_valid)  # E = span
+                k, v = take_rows(k, t_idx), take_rows(v, t_idx)  # [M, span, H*d]
+                x = t_attn.forward_relation(x, k, v, r_t, t_valid)
                 if cfg.use_map:
                     pl2a = self.pl2a_attn[i]
                     k, v = pl2a.kv_senders(x_pl)  # [B, P, H*d]: scored per scene, not gathered
@@ -197,7 +199,8 @@ class AgentEncoder(nn.Module):
                     x = pl2a.forward_relation(x, senders, None, r_pl, pl_valid)
                 a2a = self.a2a_attn[i]
                 k, v = a2a.kv_senders(x)
-                return a2a.forward_relation(x, k[a_idx], v[a_idx], r_a, a_valid)
+                return a2a.forward_relation(x, take_rows(k, a_idx), take_rows(v, a_idx), r_a,
+                                           a_valid)
 
             x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)
         out = x.new_zeros(n, x.shape[-1]).index_copy(0, rows, x)

@@ -19,6 +19,8 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from imr.geometry import angle_between, wrap_angle
+from imr.model.ops import Dropout, masked_softmax
+from imr.model.senders import GroupedSenders, SceneRows
 
 
 def init_weights(m: nn.Module) -> None:
@@ -91,18 +93,6 @@ class FourierEmbedding(nn.Module):
         return self.to_out(out)
 
 
-def masked_softmax(sim: torch.Tensor, valid: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """Softmax of ``sim`` over ``dim`` restricted to ``valid`` (broadcastable bool).
-
-    A row with no valid entry gives all zeros (finite, with finite gradients), not NaN.
-    """
-    fill = torch.finfo(sim.dtype).min
-    sim = sim.masked_fill(~valid, fill)
-    m = sim.amax(dim=dim, keepdim=True).detach()
-    e = torch.exp(sim - m) * valid
-    return e / e.sum(dim=dim, keepdim=True).clamp_min(torch.finfo(sim.dtype).tiny)
-
-
 def gather_senders(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Gather sender rows: ``x [B, S, C]``, ``idx [B, Q, E]`` -> ``[B, Q, E, C]``."""
     b, q, e = idx.shape
@@ -134,40 +124,6 @@ class Pairs:
         # faster than masked_scatter's masked_select on the encoder's pl2a pairs)
         out = x.new_zeros(self.valid.numel(), x.shape[-1]).index_copy(0, self._slots, x)
         return out.view(*self.valid.shape, x.shape[-1])
-
-
-@dataclass
-class GroupedSenders:
-    """Sender keys/values held per group instead of gathered per receiver.
-
-    ``k, v [G, S, H*d]``: the S senders of each of G groups (e.g. the polygons of each
-    scene); the receivers are sorted by group, ``counts[g]`` of them in group g, and receiver
-    q picks senders ``idx [Q, E]`` (rows within its group's S). `RelationAttention.
-    forward_relation` then scores every receiver against its group's S senders with one
-    matmul per group and gathers the E it uses, instead of gathering ``[Q, E, H*d]`` keys and
-    values (E / S x fewer bytes through memory when S ~ E, as for polygons near an agent).
-    """
-
-    k: torch.Tensor
-    v: torch.Tensor
-    counts: list[int]
-    idx: torch.Tensor
-
-    def scores(self, q: torch.Tensor) -> torch.Tensor:
-        """``q [Q, H, d] -> [Q, H, E]``: q . k of each receiver's E senders."""
-        h, d = q.shape[-2:]
-        per = [torch.einsum("qhd,shd->qhs", qg, self.k[g].unflatten(-1, (h, d)))
-               for g, qg in enumerate(q.split(self.counts))]  # [Q_g, H, S] each
-        s = torch.cat(per) if per else q.new_zeros(0, h, self.k.shape[1])
-        return s.gather(-1, self.idx.unsqueeze(1).expand(-1, h, -1))
-
-    def messages(self, attn: torch.Tensor, h: int, d: int) -> torch.Tensor:
-        """``attn [Q, H, E] -> [Q, H, d]``: sum_e attn_e v_e over each receiver's senders."""
-        a = attn.new_zeros(*attn.shape[:2], self.k.shape[1]).scatter_add(
-            -1, self.idx.unsqueeze(1).expand_as(attn), attn)  # [Q, H, S]
-        per = [torch.einsum("qhs,shd->qhd", ag, self.v[g].unflatten(-1, (h, d)))
-               for g, ag in enumerate(a.split(self.counts))]
-        return torch.cat(per) if per else attn.new_zeros(0, h, d)
 
 
 class RelationAttention(nn.Module):
@@ -202,12 +158,12 @@ class RelationAttention(nn.Module):
         self.to_s = nn.Linear(dim, inner)
         self.to_g = nn.Linear(inner + dim, inner)
         self.to_out = nn.Linear(inner, dim)
-        self.attn_drop = nn.Dropout(dropout)
-        self.out_drop = nn.Dropout(dropout)
+        self.attn_drop = Dropout(dropout)
+        self.out_drop = Dropout(dropout)
         self.post_norm = nn.LayerNorm(dim)
         self.ff_pre = nn.LayerNorm(dim)
         self.ff = nn.Sequential(
-            nn.Linear(dim, ffn_ratio * dim), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(dim, ffn_ratio * dim), nn.ReLU(inplace=True), Dropout(dropout),
             nn.Linear(ffn_ratio * dim, dim),
         )
         self.ff_post = nn.LayerNorm(dim)
@@ -301,28 +257,34 @@ class RelationAttention(nn.Module):
         msg = torch.matmul(attn, vh).transpose(-3, -2).flatten(-2)  # [..., G, H*d]
         return self._finish(x, xd, msg)
 
-    def forward_split(self, x: torch.Tensor, k_each: torch.Tensor, v_each: torch.Tensor,
-                      k_shared: torch.Tensor, v_shared: torch.Tensor,
-                      valid: torch.Tensor, split: bool = False) -> torch.Tensor:
-        """Keys/values = a per-receiver part plus a part shared by a group of receivers.
+    def forward_scene(self, x: torch.Tensor, rows: SceneRows, k_shared: torch.Tensor,
+                      v_shared: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Each query row attends to E other rows of its scene in the same world.
 
-        ``x [..., G, D]``, ``k_each, v_each [..., G, E, H*d]``, ``k_shared, v_shared
-        [..., E, H*d]`` (``[..., H, E, d]`` when ``split``), ``valid [..., E]`` ->
-        ``[..., G, D]``. Equals `forward` with keys ``k_each + k_shared`` without
-        materialising the sum (the shared part, e.g. the relation embedding of an agent
-        pair, goes through one matmul per head).
+        ``x [M, K, D]`` (M rows, K worlds), ``rows`` the rows' scene layout and each row's E
+        senders (`SceneRows`), ``k_shared, v_shared [M, H, E, d]`` the part of the keys /
+        values shared by the K worlds (relation projections, `split_heads` layout),
+        ``valid [M, E]`` -> ``[M, K, D]``. Equals `forward` with keys ``kv_senders(x)[senders]
+        + k_shared`` (same for values) without gathering ``[M, K, E, H*d]`` sender keys:
+        every row is scored against all W rows of its scene with one batched matmul on the
+        dense ``[B, K, H, W, d]`` layout, and the E scores it uses are picked from those
+        (on the AV2 batch 20x less memory traffic than the gathered form, and ~1/10 of the
+        saved activations of a train step).
         """
         xd = self.norm_dst(x)
-        h, d = self.num_heads, self.head_dim
-        q = self.to_q(xd).unflatten(-1, (h, d))  # [..., G, H, d]
-        sim = (q.unsqueeze(-3) * k_each.unflatten(-1, (h, d))).sum(-1)  # [..., G, E, H]
-        ks, vs = (k_shared, v_shared) if split else (self._heads(k_shared),
-                                                     self._heads(v_shared))  # [..., H, E, d]
-        sim = sim + torch.matmul(q.transpose(-3, -2), ks.transpose(-1, -2)).movedim(-3, -1)
-        attn = masked_softmax(sim * self.scale, valid.unsqueeze(-2).unsqueeze(-1), dim=-2)
-        attn = self.attn_drop(attn)  # [..., G, E, H]
-        msg = (attn.unsqueeze(-1) * v_each.unflatten(-1, (h, d))).sum(-3)  # [..., G, H, d]
-        msg = msg + torch.matmul(attn.movedim(-1, -3), vs).transpose(-3, -2)  # [..., G, H, d]
+        m, kk = x.shape[:2]
+        h, d, w = self.num_heads, self.head_dim, rows.width
+        q = self.to_q(xd).unflatten(-1, (h, d))  # [M, K, H, d]
+        k, v = (t.unflatten(-1, (h, d)) for t in self.kv_senders(x))  # [M, K, H, d]
+        dense = lambda t: rows.to_dense(t).permute(0, 2, 3, 1, 4)  # [M, K, H, C] -> [B, K, H, W, C]
+        rowwise = lambda t: rows.from_dense(t.permute(0, 3, 1, 2, 4))  # the inverse
+        slot = rows.slot[:, None, None, :].expand(m, kk, h, -1)  # [M, K, H, E]
+        sim = rowwise(torch.matmul(dense(q), dense(k).transpose(-1, -2))).gather(-1, slot)
+        sim = sim + torch.matmul(q.transpose(1, 2), k_shared.transpose(-1, -2)).transpose(1, 2)
+        attn = self.attn_drop(masked_softmax(sim * self.scale, valid[:, None, None, :]))
+        msg = torch.matmul(attn.transpose(1, 2), v_shared).transpose(1, 2)  # [M, K, H, d]
+        a = attn.new_zeros(m, kk, h, w).scatter_add(-1, slot, attn)  # [M, K, H, W]
+        msg = msg + rowwise(torch.matmul(dense(a), dense(v)))  # [M, K, H, d]
         return self._finish(x, xd, msg.flatten(-2))
 
     def _finish(self, x: torch.Tensor, xd: torch.Tensor, msg: torch.Tensor) -> torch.Tensor:
@@ -365,7 +327,7 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "FourierEmbedding", "GroupedSenders", "Pairs", "RelationAttention", "embed_pairs",
+    "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs",
     "gather_senders", "init_weights", "masked_softmax", "masked_zero", "maybe_checkpoint", "relative_features",
     "self_attention",
 ]

@@ -1,0 +1,87 @@
+"""Two elementwise ops of every attention layer, written for speed on CPU.
+
+- `masked_softmax`: a softmax over the valid entries whose backward needs only its output
+  (autograd of the composed form saves ~4 intermediates of the attention-weight size and
+  runs ~8 kernels backward; this saves one tensor and runs 3).
+- `Dropout`: on CPU, keep-masks come from 15-bit integers (two per ``int32`` of
+  ``Tensor.random_``), about 4x faster than ``bernoulli_`` (the CPU's dropout mask was
+  ~10 % of a paper-config train step, docs/benchmarks.md). On other devices it is
+  ``F.dropout`` (fused there).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+MASK_BITS = 15
+"""Random bits per CPU dropout decision: the drop probability is rounded to a multiple of 2^-15."""
+
+
+class _MaskedSoftmax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sim: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+        y = torch.where(valid, sim, torch.finfo(sim.dtype).min)
+        y.sub_(y.amax(dim=dim, keepdim=True)).exp_().mul_(valid)
+        y.div_(y.sum(dim=dim, keepdim=True).clamp_min_(torch.finfo(sim.dtype).tiny))
+        ctx.save_for_backward(y)
+        ctx.dim = dim
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (y,) = ctx.saved_tensors
+        gy = g * y
+        return gy.sub_(y * gy.sum(dim=ctx.dim, keepdim=True)), None, None
+
+
+def masked_softmax(sim: torch.Tensor, valid: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Softmax of ``sim`` over ``dim`` restricted to ``valid`` (bool, broadcastable to
+    ``sim``'s shape). Invalid entries are exactly 0; a row with no valid entry gives all
+    zeros (finite, with zero gradients), not NaN."""
+    return _MaskedSoftmax.apply(sim, valid, dim)
+
+
+def keep_mask(shape: torch.Size, p: float, device: torch.device) -> tuple[torch.Tensor, float]:
+    """``(keep [shape] bool, p_eff)``: each entry False with probability ``p_eff``, where
+    ``p_eff = round(p * 2^15) / 2^15``, from the CPU generator (so activation checkpointing,
+    which restores its state, recomputes the same mask)."""
+    n = shape.numel()
+    threshold = round(p * (1 << MASK_BITS))
+    words = torch.empty((n + 1) // 2, dtype=torch.int32, device=device).random_()
+    bits = words.view(torch.int16)[:n].view(shape).bitwise_and_((1 << MASK_BITS) - 1)
+    return bits >= threshold, threshold / (1 << MASK_BITS)
+
+
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout: ``x`` zeroed where dropped, else scaled by ``1 / (1 - p)``; see the module docstring for the CPU path."""
+    if not training or p == 0.0:
+        return x
+    if x.device.type != "cpu" or p >= 1.0:
+        return F.dropout(x, p, True)
+    keep, p_eff = keep_mask(x.shape, p, x.device)
+    return x.mul(keep).mul_(1.0 / (1.0 - p_eff))  # autograd saves only the bool mask
+
+
+class Dropout(nn.Module):
+    """`dropout` as a module (the drop-in for ``nn.Dropout``; same ``p`` attribute, no state)."""
+
+    def __init__(self, p: float) -> None:
+        super().__init__()
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1], got {p}")
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return dropout(x, self.p, self.training)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
+def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]`` for an integer ``idx [*I]`` into the first axis of ``x [N, *C]`` ->
+    ``[*I, *C]``, by ``index_select``: its backward is ``index_add_`` (~6x faster on CPU than
+    the ``index_put_(accumulate=True)`` behind advanced indexing, on the decoder's gathers)."""
+    return x.index_select(0, idx.reshape(-1)).view(*idx.shape, *x.shape[1:])
