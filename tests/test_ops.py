@@ -99,3 +99,12 @@ def test_take_rows_equals_indexing_with_gradients():
     (g1,) = torch.autograd.grad((out * w).sum(), x)
     (g2,) = torch.autograd.grad((x[idx] * w).sum(), x)
     torch.testing.assert_close(g1, g2)  # repeated rows accumulate
+
+
+def test_masked_softmax_floor_changes_nothing_on_far_apart_scores():
+    """Scores 100-10^4 below the row maximum (whose exponents EXP_FLOOR clamps) still get
+    weights of ~0 and the rest match torch.softmax."""
+    sim = torch.tensor([[0.0, -1.0, -100.0, -1e4], [5.0, 5.0, -300.0, 2.0]])
+    out = masked_softmax(sim, torch.ones_like(sim, dtype=torch.bool))
+    torch.testing.assert_close(out, torch.softmax(sim, -1), atol=1e-30, rtol=1e-6)
+    assert torch.all(out[:, 2:3] < 1e-34)

@@ -2,7 +2,8 @@
 
 - `masked_softmax`: a softmax over the valid entries whose backward needs only its output
   (autograd of the composed form saves ~4 intermediates of the attention-weight size and
-  runs ~8 kernels backward; this saves one tensor and runs 3).
+  runs ~8 kernels backward; this saves one tensor and runs 3), and whose exponents never
+  reach the denormal range (`EXP_FLOOR`).
 - `Dropout`: on CPU, keep-masks come from 15-bit integers (two per ``int32`` of
   ``Tensor.random_``), about 4x faster than ``bernoulli_`` (the CPU's dropout mask was
   ~10 % of a paper-config train step, docs/benchmarks.md). On other devices it is
@@ -15,6 +16,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+EXP_FLOOR = -80.0
+"""Softmax exponents are clamped here: ``exp`` of a float32 below about -87 is a denormal (or
+underflows), which x86 CPUs compute ~100x slower (measured 18 us vs 1.7 ms on 60k entries);
+``exp(-80) = 1.8e-35`` is negligible against the row's largest term, 1. Masked entries are
+zeroed afterwards, so they are exact zeros as before."""
+
 MASK_BITS = 15
 """Random bits per CPU dropout decision: the drop probability is rounded to a multiple of 2^-15."""
 
@@ -23,7 +30,7 @@ class _MaskedSoftmax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sim: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
         y = torch.where(valid, sim, torch.finfo(sim.dtype).min)
-        y.sub_(y.amax(dim=dim, keepdim=True)).exp_().mul_(valid)
+        y.sub_(y.amax(dim=dim, keepdim=True)).clamp_min_(EXP_FLOOR).exp_().mul_(valid)
         y.div_(y.sum(dim=dim, keepdim=True).clamp_min_(torch.finfo(sim.dtype).tiny))
         ctx.save_for_backward(y)
         ctx.dim = dim
