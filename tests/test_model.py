@@ -157,11 +157,15 @@ def test_gradients_reach_every_parameter(kw):
     assert all(torch.isfinite(q.grad).all() for q in m.parameters())
 
 
-def test_activation_checkpointing_gives_the_same_gradients():
+@pytest.mark.parametrize("decoder_blocks", [True, False])
+def test_activation_checkpointing_gives_the_same_gradients(decoder_blocks):
+    """Recomputation (with dropout on: the masks must replay) changes no gradient, whether
+    or not the decoder blocks are among the recomputed parts."""
     batch = random_batch(t_h=T_H, t_f=T_F)
     grads = []
     for ckpt in (False, True):
-        m = model(tiny(activation_checkpointing=ckpt)).train()
+        m = model(tiny(activation_checkpointing=ckpt, checkpoint_decoder_blocks=decoder_blocks,
+                       dropout=0.1)).train()  # model() seeds: the same masks in both runs
         p = m(batch)
         dummy_loss(p).backward()
         grads.append({n: q.grad.clone() for n, q in m.named_parameters()})

@@ -128,7 +128,15 @@ class ModelConfig:
     static shape (torch.compile with fullgraph, CUDA graphs, ONNX export)."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: bool = False
-    """Recompute encoder layers and decoder blocks in backward (torch.utils.checkpoint)."""
+    """Recompute in backward (torch.utils.checkpoint) the encoder layers, the relation
+    embeddings, the trajectory re-encoder and (see `checkpoint_decoder_blocks`) the decoder's
+    interaction blocks."""
+    checkpoint_decoder_blocks: bool = True
+    """With `activation_checkpointing`, also recompute the decoder's interaction blocks. On
+    the paper config they hold about a third of a train step's saved activations (~1 GB of
+    3.1 at the two-scene AV2 batch) but are most of the recomputation (~70 % of the forward
+    runs in them): False trades that memory for ~20-25 % of the step time (measured in
+    docs/benchmarks.md, "Activation checkpointing")."""
 
     def __post_init__(self) -> None:
         if self.num_future % self.num_segments:

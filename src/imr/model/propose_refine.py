@@ -37,7 +37,8 @@ class ProposeRefineDecoder(nn.Module):
 
     def _run(self, block: InteractionBlock, h: torch.Tensor, ctx: DecoderContext,
              pre) -> torch.Tensor:
-        return maybe_checkpoint(self.cfg.activation_checkpointing,
+        cfg = self.cfg
+        return maybe_checkpoint(cfg.activation_checkpointing and cfg.checkpoint_decoder_blocks,
                                 lambda h_: block(h_, ctx, pre), h)
 
     def forward(self, ctx: DecoderContext, iterations: int):
