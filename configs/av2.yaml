@@ -8,7 +8,8 @@
 #   imr train --config configs/av2.yaml --set trainer.devices=8 --set data.batch_size=4
 #
 # data.batch_size is per device: the paper's batch of 32 scenes is 32 on one GPU
-# (activation checkpointing keeps it under 80 GB) or 4 per GPU on 8 GPUs.
+# (activation checkpointing of the encoder keeps it under 80 GB: ~0.6 GB of saved
+# activations per scene, measured on CPU, docs/benchmarks.md) or 4 per GPU on 8 GPUs.
 name: av2
 seed: 0
 data:
@@ -56,6 +57,7 @@ model:
   position_scale: 10.0     # metres per unit of the heads (see imr.model.config)
   compact_relations: true
   activation_checkpointing: true   # batch 32 on one 80 GB GPU
+  checkpoint_decoder_blocks: false # keep the decoder's activations: ~1/4 less step time
 loss:
   regression: mode_world
   w_mode: 0.5

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU figures of issue 3 / docs/benchmarks.md in one run: the paper config
 # (configs/av2.yaml) at the paper's batch of 32 scenes (the shared real AV2 scenarios
-# repeated), bf16 autocast, with and without activation checkpointing, plus float32.
+# repeated), bf16 autocast as shipped (encoder checkpointed, decoder blocks kept), with
+# the decoder blocks checkpointed too, without checkpointing, plus float32.
 # Prints the tables and writes JSON next to them.
 #
 #   scripts/bench_gpu.sh [OUT_DIR]      (default: bench_gpu/)
@@ -25,6 +26,7 @@ run() {  # name, extra args...
       --json "$out/$name.json" "$@" 2>&1 | tee "$out/$name.txt" || echo "== $name FAILED (see $out/$name.txt)"
 }
 run b32_bf16_ckpt --precision bf16
+run b32_bf16_ckpt_all --precision bf16 --set model.checkpoint_decoder_blocks=true
 run b32_bf16_nockpt --precision bf16 --set model.activation_checkpointing=false
 run b32_fp32_ckpt --precision 32
 run b2_bf16 --precision bf16 --batch-size 2
