@@ -138,6 +138,7 @@ class RelationAttention(nn.Module):
     `forward`: every receiver has its own E senders. `forward_shared`: a group of G receivers
     ``[..., G, D]`` shares the same senders ``[..., E, H*d]`` (e.g. the K worlds of an agent
     attending to its history), computed with one matmul per head and no copies over G.
+    `forward_scene`: rows attend to other rows of their scene in the same world (`SceneRows`).
     """
 
     def __init__(self, dim: int, num_heads: int, head_dim: int, dropout: float,
@@ -233,8 +234,9 @@ class RelationAttention(nn.Module):
         return self._finish(x, xd, msg.flatten(-2))
 
     def split_heads(self, t: torch.Tensor) -> torch.Tensor:
-        """``[..., E, H*d] -> [..., H, E, d]`` (contiguous): the layout `forward_shared` and
-        `forward_split` take with ``split=True``, for keys/values prepared once and reused."""
+        """``[..., E, H*d] -> [..., H, E, d]`` (contiguous): the layout `forward_shared` takes
+        with ``split=True`` and `forward_scene` takes for its shared part, for keys/values
+        prepared once and reused."""
         return self._heads(t).contiguous()
 
     def _heads(self, t: torch.Tensor) -> torch.Tensor:
