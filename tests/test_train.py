@@ -281,3 +281,19 @@ def test_trainer_keeps_lightning_info_but_drops_the_litlogger_tip(tmp_path, capf
         log.removeHandler(handler)
     err = capfd.readouterr().err
     assert "GPU available" in err and "litlogger" not in err
+
+
+def test_trainer_silences_lightnings_leafspec_deprecation_only(tmp_path):
+    import warnings
+
+    from lightning.pytorch.utilities._pytree import _tree_flatten
+
+    from imr.train import build_trainer
+
+    build_trainer(tiny_config(tmp_path / "cache", tmp_path / "runs"), tmp_path / "run")
+    with warnings.catch_warnings(record=True) as seen:  # entering re-arms shown warnings
+        _tree_flatten(1.0)  # builds a LeafSpec, as Lightning does on every fit
+        warnings.warn("another FutureWarning", FutureWarning)
+    messages = [str(w.message) for w in seen]
+    assert not any("LeafSpec" in m for m in messages)
+    assert "another FutureWarning" in messages

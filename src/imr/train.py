@@ -26,6 +26,7 @@ from __future__ import annotations
 import datetime
 import logging
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -102,17 +103,23 @@ class _NoAdvertisement(logging.Filter):
         return "litlogger" not in record.getMessage()
 
 
-def _quiet_lightning_tips() -> None:
+LEAFSPEC_WARNING = r"`isinstance\(treespec, LeafSpec\)` is deprecated"
+"""torch (2.13 here) deprecates ``LeafSpec``, which Lightning's own pytree helper still builds on
+every fit (lightning/pytorch/utilities/_pytree.py): a FutureWarning no user of imr can act on."""
+
+
+def _quiet_lightning_noise() -> None:
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
         log = logging.getLogger(name)
         if not any(isinstance(f, _NoAdvertisement) for f in log.filters):
             log.addFilter(_NoAdvertisement())
+    warnings.filterwarnings("ignore", message=LEAFSPEC_WARNING, category=FutureWarning)
 
 
 def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] = ()) -> pl.Trainer:
     """The Lightning Trainer for ``cfg`` writing into ``run_dir``."""
     t = cfg.trainer
-    _quiet_lightning_tips()
+    _quiet_lightning_noise()
     loggers = [
         TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""),
         CSVLogger(save_dir=str(run_dir), name="csv", version=""),
