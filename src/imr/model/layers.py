@@ -269,9 +269,9 @@ class RelationAttention(nn.Module):
         ``valid [M, E]`` -> ``[M, K, D]``. Equals `forward` with keys ``kv_senders(x)[senders]
         + k_shared`` (same for values) without gathering ``[M, K, E, H*d]`` sender keys:
         every row is scored against all W rows of its scene with one batched matmul on the
-        dense ``[B, K, H, W, d]`` layout, and the E scores it uses are picked from those
-        (on the AV2 batch 20x less memory traffic than the gathered form, and ~1/10 of the
-        saved activations of a train step).
+        dense ``[B, K, H, W, d]`` layout, and the E scores it uses are picked from those.
+        On the two-scene AV2 batch the gathered form saved 334 MB of the 3.4 GB a train step
+        without checkpointing keeps, and one layer's forward + backward took 18.7 vs 13.0 ms.
         """
         xd = self.norm_dst(x)
         m, kk = x.shape[:2]
