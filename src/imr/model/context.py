@@ -45,7 +45,7 @@ class DecoderContext:
         """Scatter ``x`` with M query rows on ``dim`` into ``B, A`` there (``fill`` elsewhere)."""
         shape = list(x.shape)
         shape[dim] = self.num_scenes * self.num_agents
-        out = x.new_full(shape, fill).index_copy(dim, self.rows, x)
+        out = x.new_full(shape, fill).index_copy_(dim, self.rows, x)  # in place: no clone
         return out.unflatten(dim, (self.num_scenes, self.num_agents))
 
 

@@ -203,5 +203,5 @@ class AgentEncoder(nn.Module):
                                            a_valid)
 
             x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)
-        out = x.new_zeros(n, x.shape[-1]).index_copy(0, rows, x)
+        out = x.new_zeros(n, x.shape[-1]).index_copy_(0, rows, x)
         return out.view(b, a, t, -1)

@@ -120,9 +120,10 @@ class Pairs:
             return x
         if self._slots is None:  # flat slot of each valid pair, found once per forward
             self._slots = self.valid.reshape(-1).nonzero().squeeze(1)
-        # index_copy, not masked_scatter: same values, and its backward is a gather (~4x
-        # faster than masked_scatter's masked_select on the encoder's pl2a pairs)
-        out = x.new_zeros(self.valid.numel(), x.shape[-1]).index_copy(0, self._slots, x)
+        # index_copy_, not masked_scatter: same values, and its backward is a gather (~4x
+        # faster than masked_scatter's masked_select on the encoder's pl2a pairs); in place
+        # on fresh zeros, so the dense tensor is not cloned (~40 % of its cost)
+        out = x.new_zeros(self.valid.numel(), x.shape[-1]).index_copy_(0, self._slots, x)
         return out.view(*self.valid.shape, x.shape[-1])
 
 

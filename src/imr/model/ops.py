@@ -68,7 +68,9 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     if x.device.type != "cpu" or p >= 1.0:
         return F.dropout(x, p, True)
     keep, p_eff = keep_mask(x.shape, p, x.device)
-    return x.mul(keep).mul_(1.0 / (1.0 - p_eff))  # autograd saves only the bool mask
+    # where, not x * keep: a CPU binary op first copies a bool operand to float; autograd
+    # saves only the bool mask
+    return torch.where(keep, x, 0.0).mul_(1.0 / (1.0 - p_eff))
 
 
 class Dropout(nn.Module):

@@ -64,7 +64,8 @@ class SceneRows:
 
     def to_dense(self, x: torch.Tensor) -> torch.Tensor:
         """``[M, *C] -> [B, W, *C]``, zeros at slots without a row."""
-        out = x.new_zeros(self.num_scenes * self.width, *x.shape[1:]).index_copy(0, self.index, x)
+        out = x.new_zeros(self.num_scenes * self.width, *x.shape[1:])
+        out.index_copy_(0, self.index, x)  # in place on fresh zeros: no clone
         return out.view(self.num_scenes, self.width, *x.shape[1:])
 
     def from_dense(self, x: torch.Tensor) -> torch.Tensor:
