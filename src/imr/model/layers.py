@@ -279,8 +279,12 @@ class RelationAttention(nn.Module):
         h, d, w = self.num_heads, self.head_dim, rows.width
         q = self.to_q(xd).unflatten(-1, (h, d))  # [M, K, H, d]
         k, v = (t.unflatten(-1, (h, d)) for t in self.kv_senders(x))  # [M, K, H, d]
-        dense = lambda t: rows.to_dense(t).permute(0, 2, 3, 1, 4)  # [M, K, H, C] -> [B, K, H, W, C]
-        rowwise = lambda t: rows.from_dense(t.permute(0, 3, 1, 2, 4))  # the inverse
+        def dense(t: torch.Tensor) -> torch.Tensor:  # [M, K, H, C] -> [B, K, H, W, C]
+            return rows.to_dense(t).permute(0, 2, 3, 1, 4)
+
+        def rowwise(t: torch.Tensor) -> torch.Tensor:  # [B, K, H, W, C] -> [M, K, H, C]
+            return rows.from_dense(t.permute(0, 3, 1, 2, 4))
+
         slot = rows.slot[:, None, None, :].expand(m, kk, h, -1)  # [M, K, H, E]
         sim = rowwise(torch.matmul(dense(q), dense(k).transpose(-1, -2))).gather(-1, slot)
         sim = sim + torch.matmul(q.transpose(1, 2), k_shared.transpose(-1, -2)).transpose(1, 2)
@@ -330,9 +334,8 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs",
-    "gather_senders", "init_weights", "masked_softmax", "masked_zero", "maybe_checkpoint", "relative_features",
-    "self_attention",
+    "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
+    "init_weights", "masked_zero", "maybe_checkpoint", "relative_features", "self_attention",
 ]
 
 

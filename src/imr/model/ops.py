@@ -1,4 +1,4 @@
-"""Two elementwise ops of every attention layer, written for speed on CPU.
+"""Small ops of every attention layer, written for speed on CPU.
 
 - `masked_softmax`: a softmax over the valid entries whose backward needs only its output
   (autograd of the composed form saves ~4 intermediates of the attention-weight size and
@@ -8,6 +8,7 @@
   ``Tensor.random_``), about 4x faster than ``bernoulli_`` (the CPU's dropout mask was
   ~10 % of a paper-config train step, docs/benchmarks.md). On other devices it is
   ``F.dropout`` (fused there).
+- `take_rows`: ``x[idx]`` by ``index_select``, whose backward is cheaper.
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ def keep_mask(shape: torch.Size, p: float, device: torch.device) -> tuple[torch.
 
 
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """Inverted dropout: ``x`` zeroed where dropped, else scaled by ``1 / (1 - p)``; see the module docstring for the CPU path."""
+    """Inverted dropout: ``x`` zeroed where dropped, else scaled by ``1 / (1 - p)`` (the CPU
+    path: see the module docstring)."""
     if not training or p == 0.0:
         return x
     if x.device.type != "cpu" or p >= 1.0:
