@@ -221,6 +221,7 @@ def test_scene_attention_equals_attention_on_gathered_keys(width):
     valid[1] = False
     rows = scene_rows(scene, 3, senders, width=width)
     assert rows.width == (width or 4)
+    assert torch.equal(rows.from_dense(rows.to_dense(senders)), senders)  # round trip
     x = torch.randn(m, kk, 8, generator=g, dtype=torch.float64, requires_grad=True)  # [M, K, D]
     ks, vs = (torch.randn(m, e, 8, generator=g, dtype=torch.float64) for _ in range(2))
     k, v = layer.kv_senders(x)  # [M, K, H*d]
@@ -233,6 +234,18 @@ def test_scene_attention_equals_attention_on_gathered_keys(width):
     for a, b in zip(*grads):
         if a is not None or b is not None:
             torch.testing.assert_close(a, b)
+
+
+def test_scene_rows_of_full_scenes_match_the_general_layout():
+    """Every slot a row (compact_relations=False): the static-shape path gives the layout
+    the general path gives."""
+    scene = torch.tensor([0, 0, 0, 1, 1, 1])
+    senders = torch.tensor([[1, 2], [0, 2], [0, 1], [4, 5], [3, 5], [3, 4]])
+    full = scene_rows(scene, 2, senders, width=3)
+    general = scene_rows(scene, 2, senders)
+    assert full.width == general.width == 3
+    assert torch.equal(full.index, general.index) and torch.equal(full.slot, general.slot)
+    assert torch.equal(full.index, torch.arange(6))
 
 
 def test_dense_self_attention_equals_masked_path_with_all_valid():

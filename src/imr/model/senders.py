@@ -81,9 +81,11 @@ def scene_rows(scene: torch.Tensor, num_scenes: int, senders: torch.Tensor,
     ``width``: W, fixed (e.g. the padded agent count, for static shapes; at least the most
     rows of a scene); None = the most rows of any scene (one host sync)."""
     m = scene.shape[0]
-    counts = torch.bincount(scene, minlength=num_scenes)  # [B]
-    most = int(counts.max()) if m and width is None else 0
-    w = max(width if width is not None else most, 1)
-    first = torch.cumsum(counts, 0) - counts  # [B] first row of each scene
-    pos = torch.arange(m, device=scene.device) - first[scene]  # [M] position within its scene
+    rank = torch.arange(m, device=scene.device)
+    if width is not None and m == num_scenes * width:  # every slot a row: static shapes only
+        w, pos = width, rank % width  # (no bincount, for torch.compile / export)
+    else:
+        counts = torch.bincount(scene, minlength=num_scenes)  # [B]
+        w = max(width if width is not None else (int(counts.max()) if m else 0), 1)
+        pos = rank - (torch.cumsum(counts, 0) - counts)[scene]  # [M] position within its scene
     return SceneRows(index=scene * w + pos, num_scenes=num_scenes, width=w, slot=pos[senders])
