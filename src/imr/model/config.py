@@ -135,7 +135,7 @@ class ModelConfig:
     """With `activation_checkpointing`, also recompute the decoder's interaction blocks. On
     the paper config they hold about a third of a train step's saved activations (~1 GB of
     3.1 at the two-scene AV2 batch) but are most of the recomputation (~70 % of the forward
-    runs in them): False trades that memory for ~20-25 % of the step time (measured in
+    runs in them): False trades that memory for ~20 % of the step time (measured in
     docs/benchmarks.md, "Activation checkpointing")."""
 
     def __post_init__(self) -> None:
@@ -165,6 +165,11 @@ class ModelConfig:
                      "num_segments", "num_layers_per_block", "num_history", "num_future"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ModelConfig: {name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def recompute_decoder_blocks(self) -> bool:
+        """Whether the decoder's interaction blocks are activation-checkpointed."""
+        return self.activation_checkpointing and self.checkpoint_decoder_blocks
 
     @property
     def segment_length(self) -> int:

@@ -60,7 +60,6 @@ class IterativeDecoder(nn.Module):
     def forward(self, ctx: DecoderContext, iterations: int):
         cfg = self.cfg
         f = self.query_init(ctx)  # [M, K, D]
-        recompute_blocks = cfg.activation_checkpointing and cfg.checkpoint_decoder_blocks
         locs, scales = [], []
         prepared = [None] * len(self.blocks)
         f_prev, y = None, None
@@ -75,7 +74,7 @@ class IterativeDecoder(nn.Module):
             h = f
             mus, bs = [], []
             for head in self.heads[i]:
-                h = maybe_checkpoint(recompute_blocks,
+                h = maybe_checkpoint(cfg.recompute_decoder_blocks,
                                      lambda h_, blk=block, p=prepared[bi]: blk(h_, ctx, p), h)
                 mu, sc = head(h)  # [M, K, T_f/S, 2]
                 mus.append(mu)

@@ -37,8 +37,7 @@ class ProposeRefineDecoder(nn.Module):
 
     def _run(self, block: InteractionBlock, h: torch.Tensor, ctx: DecoderContext,
              pre) -> torch.Tensor:
-        cfg = self.cfg
-        return maybe_checkpoint(cfg.activation_checkpointing and cfg.checkpoint_decoder_blocks,
+        return maybe_checkpoint(self.cfg.recompute_decoder_blocks,
                                 lambda h_: block(h_, ctx, pre), h)
 
     def forward(self, ctx: DecoderContext, iterations: int):
