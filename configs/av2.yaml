@@ -54,7 +54,6 @@ model:
   a2m_neighbors: 64
   traj_patch: 3            # re-encoder tokens of 3 steps: a speed deviation (imr.model.config)
   min_scale: 0.1
-  position_scale: 10.0     # metres per unit of the heads (see imr.model.config)
   compact_relations: true
   activation_checkpointing: true   # batch 32 on one 80 GB GPU
   checkpoint_decoder_blocks: false # keep the decoder's activations: ~1/4 less step time

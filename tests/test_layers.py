@@ -319,3 +319,35 @@ def test_grouped_senders_equal_gathered_senders():
     ga, = torch.autograd.grad(ref.square().sum(), src, retain_graph=True)
     gb, = torch.autograd.grad(out.square().sum(), src)
     torch.testing.assert_close(ga, gb)
+
+
+def test_fourier_frequencies_start_small_and_nearby_inputs_embed_nearby():
+    """N(0, 0.02) cycles per unit (QCNet's): 1 m apart at 100 m is a small change of the
+    embedding; with N(0, 1) it was as different as two unrelated inputs."""
+    from imr.model.layers import FREQ_INIT_STD, init_weights
+
+    torch.manual_seed(0)
+    emb = FourierEmbedding(1, 32, 64)
+    emb.apply(init_weights)
+    assert 0.8 * FREQ_INIT_STD < float(emb.freqs.detach().std()) < 1.2 * FREQ_INIT_STD
+    x = torch.tensor([[100.0], [101.0], [-37.0]])
+    e = emb(x)
+    near, far = (e[0] - e[1]).norm(), (e[0] - e[2]).norm()
+    assert near < 0.2 * far, (float(near), float(far))
+
+
+def test_lstm_init_orthogonal_recurrence_and_forget_bias_one():
+    from imr.model.layers import init_weights
+
+    lstm = torch.nn.LSTM(8, 6, batch_first=True)
+    lstm.apply(init_weights)
+    h = 6
+    for g in range(4):
+        w = lstm.weight_hh_l0[g * h:(g + 1) * h]
+        torch.testing.assert_close(w @ w.T, torch.eye(h), atol=1e-5, rtol=0)
+    expected = torch.zeros(4 * h)
+    expected[h:2 * h] = 1.0
+    torch.testing.assert_close(lstm.bias_ih_l0.detach(), expected)
+    torch.testing.assert_close(lstm.bias_hh_l0.detach(), torch.zeros(4 * h))
+    bound = math.sqrt(6.0 / (8 + h))  # Xavier-uniform per gate block
+    assert float(lstm.weight_ih_l0.abs().max()) <= bound

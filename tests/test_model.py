@@ -35,7 +35,7 @@ def model(cfg: ModelConfig, dtype=torch.float32, seed: int = 0) -> IMR:
 
 
 def close(p, q, atol, agents=None, unit: float = 10.0):
-    """Outputs equal to ``atol``; positions and scales in the heads' unit (position_scale m)."""
+    """Outputs equal to ``atol``; positions and scales in units of ``unit`` metres."""
     a = slice(None) if agents is None else slice(0, agents)
     for name in ("loc", "scale", "mode_logits"):
         x, y = getattr(p, name), getattr(q, name)
@@ -63,10 +63,10 @@ def test_moving_and_rotating_the_scene_leaves_agent_frame_outputs_unchanged(kw):
     for theta, shift in [(1.3, (40.0, -25.0)), (-2.9, (-300.0, 120.0))]:
         close(p, m(transform_batch(batch, theta, shift)), atol=1e-8, unit=1.0)
     # float32, as the model runs for real: moving the scene rounds its inputs (~4e-6 m); the
-    # outputs agree to 1e-4 of the heads' unit (position_scale metres: 1 mm at the default)
+    # outputs agree to 1 mm
     m32 = model(cfg)
     b32 = random_batch(t_h=T_H, t_f=T_F)
-    close(m32(b32), m32(transform_batch(b32, 2.1, (35.0, 18.0))), atol=1e-4, unit=cfg.position_scale)
+    close(m32(b32), m32(transform_batch(b32, 2.1, (35.0, 18.0))), atol=1e-3, unit=1.0)
 
 
 @torch.no_grad()
@@ -184,7 +184,7 @@ def test_permuting_agents_permutes_outputs_and_worlds_are_symmetric():
         "agent_category", "agent_mask", "agent_origin", "agent_theta", "target",
         "target_valid", "predict_mask", "score_mask")}
     q = m(dataclasses.replace(batch, **per_agent))
-    u = m.cfg.position_scale  # positions compared in the heads' unit
+    u = 10.0  # positions compared in units of 10 m
     torch.testing.assert_close(q.loc / u, p.loc[:, :, perm] / u, atol=1e-5, rtol=0)
     torch.testing.assert_close(q.world_logits, p.world_logits, atol=1e-5, rtol=0)
     # swapping two world embeddings swaps those worlds everywhere
@@ -300,8 +300,9 @@ def test_degenerate_batches_single_agent_no_queries_no_tokens(compact):
 @torch.no_grad()
 @pytest.mark.parametrize("kind", ["constant_velocity", "kinematic"])
 def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
-    """With an anchor, outputs = the paper-form outputs + the anchor trajectories; moving and
-    rotating the scene still changes nothing."""
+    """With an anchor, the first iteration's outputs = the paper-form outputs + the anchor
+    trajectories; later iterations re-encode the whole trajectory (anchor included), so they
+    differ; moving and rotating the scene still changes nothing."""
     from imr.model.anchors import HYPOTHESES, anchor_trajectories
 
     batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
@@ -313,8 +314,9 @@ def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
     plain = plain_model(batch)
     anchored_model.load_state_dict(plain_model.state_dict())  # same weights, other output form
     anchored = anchored_model(batch)
-    torch.testing.assert_close(anchored.loc - plain.loc, anchor[None].expand_as(plain.loc))
-    torch.testing.assert_close(anchored.scale, plain.scale)
+    torch.testing.assert_close(anchored.loc[0] - plain.loc[0], anchor.expand_as(plain.loc[0]))
+    torch.testing.assert_close(anchored.scale[0], plain.scale[0])
+    assert not torch.allclose(anchored.loc[1] - plain.loc[1], anchor.expand_as(plain.loc[1]))
     # hand check, agent (0, 0): world 0 repeats the last step k times; world 1 at half speed
     b, a = 0, 0
     assert bool(batch.agent_valid[b, a, -1] & batch.agent_valid[b, a, -2])
@@ -332,3 +334,42 @@ def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
         w = HYPOTHESES[2][1] / T_F  # turn per step; a step is the chord of its arc
         assert abs(float(last.norm() / local.norm()) - HYPOTHESES[2][0] * math.sin(w / 2) / (w / 2)) < 1e-9
     close(anchored, anchored_model(transform_batch(batch, 0.7, (-60.0, 9.0))), atol=1e-8, unit=1.0)
+
+
+def test_heads_compute_in_float32_under_bf16_autocast():
+    """Positions of ~100 m from a head under bf16 autocast agree with float32 to 1 mm (bf16
+    alone rounds 100 m to 0.25-0.5 m), and the outputs are float32."""
+    from imr.model.blocks import SegmentHead, accumulate
+
+    torch.manual_seed(0)
+    cfg = tiny()
+    head = SegmentHead(cfg, 20)
+    with torch.no_grad():
+        head.loc.net[-1].bias.fill_(5.0)  # 5 m per step: 100 m after 20 steps
+    h = torch.randn(7, 3, cfg.hidden_dim)
+    ref, ref_s = accumulate(*map(lambda t: [t], head(h)), cfg.min_scale)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loc, scale = accumulate(*map(lambda t: [t], head(h)), cfg.min_scale)
+        assert float(ref[..., -1, 0].abs().min()) > 80.0
+        assert loc.dtype == torch.float32
+    assert float((loc - ref).abs().max()) < 1e-3
+    assert float((scale - ref_s).abs().max()) < 1e-3
+
+
+@torch.no_grad()
+def test_anchored_outputs_under_bf16_autocast_keep_metre_precision():
+    """Untrained anchored model under bf16 autocast: positions of ~100 m equal the float32
+    anchors to 1 mm (the anchor and the accumulation never pass through bf16)."""
+    from imr.model.anchors import anchor_trajectories
+
+    batch = random_batch(t_h=T_H, t_f=T_F)
+    fast = dataclasses.replace(batch, agent_position=batch.agent_position * 40.0)
+    m = model(tiny(anchor="kinematic"))
+    anchor = anchor_trajectories(fast, "kinematic", 3, T_F)
+    assert float(anchor.abs().amax()) > 100.0
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        p = m(fast)
+    assert p.loc.dtype == torch.float32 and p.world_logits.dtype == torch.float32
+    real = fast.agent_valid[:, :, -1] & fast.agent_mask
+    err = (p.loc - anchor[None])[:, real]
+    assert float(err.abs().max()) < 1e-3

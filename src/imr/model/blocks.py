@@ -13,7 +13,7 @@ import torch.nn as nn
 
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.layers import MLP, RelationAttention, self_attention
+from imr.model.layers import MLP, Float32MLP, RelationAttention, self_attention
 from imr.model.ops import take_rows
 
 
@@ -24,6 +24,9 @@ def attention(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
 
 
 Prepared = dict[str, torch.Tensor]
+
+TRAJ_UNIT = 10.0
+"""Metres per unit of the trajectory re-encoder's inputs (futures of tens of metres -> O(1))."""
 
 
 class InteractionLayer(nn.Module):
@@ -79,30 +82,56 @@ class InteractionBlock(nn.Module):
 
 
 class SegmentHead(nn.Module):
-    """Positions and Laplace scales of one segment: ``[B, A, K, D] -> 2 x [B, A, K, T, 2]``."""
+    """Per-step displacements and Laplace-scale increments of one segment, in metres:
+    ``h [..., D] -> (delta, inc)``, each ``[..., T, 2]`` (``inc > 0``), in float32 under any
+    autocast. The decoder turns a whole horizon of them into positions and scales with
+    `accumulate`.
+
+    Why displacements (QCNet's head form) rather than one MLP output per absolute position:
+    a step's position is the sum of the steps before it, so one unit of output moves the
+    far future by up to T_f metres while the near future keeps centimetre resolution, and a
+    trajectory cannot zig-zag unless its displacements do. Absolute positions from one MLP
+    per segment made each step an independent output: at CPU budgets the K worlds collapsed
+    onto one and training on 16 scenes did not get below 20 m (docs/results.md, "Fitting 16
+    scenes"). The positions are still absolute agent-frame positions of this iteration, not
+    offsets from the previous iteration's guess.
+    """
 
     def __init__(self, cfg: ModelConfig, steps: int) -> None:
         super().__init__()
         d = cfg.hidden_dim
-        self.steps, self.min_scale, self.unit = steps, cfg.min_scale, cfg.position_scale
-        self.loc = MLP(d, d, steps * 2)
-        self.scale = MLP(d, d, steps * 2)
+        self.steps = steps
+        self.loc = Float32MLP(d, d, steps * 2)
+        self.scale = Float32MLP(d, d, steps * 2)
 
     def zero_offsets(self) -> None:
-        """Zero the last position layer: with an anchor, an untrained head emits the anchor."""
+        """Zero the last displacement layer: with an anchor, an untrained head emits the anchor."""
         nn.init.zeros_(self.loc.net[-1].weight)
         nn.init.zeros_(self.loc.net[-1].bias)
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc = self.loc(h).unflatten(-1, (self.steps, 2)) * self.unit  # metres
-        scale = nn.functional.elu(self.scale(h).unflatten(-1, (self.steps, 2))) + 1.0
-        return loc, scale * self.unit + self.min_scale
+        delta = self.loc(h).unflatten(-1, (self.steps, 2))  # [..., T, 2] metres per step
+        inc = nn.functional.elu(self.scale(h).unflatten(-1, (self.steps, 2))) + 1.0
+        return delta, inc
+
+
+def accumulate(deltas: list[torch.Tensor], incs: list[torch.Tensor], min_scale: float,
+               base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Segments of `SegmentHead` outputs ``[..., T_j, 2]`` -> positions and Laplace scales
+    ``[..., sum T_j, 2]``: ``loc = base + cumsum(delta)``, ``scale = cumsum(inc) + min_scale``
+    (uncertainty grows along the horizon, as in QCNet). ``base`` (an anchor trajectory,
+    broadcastable) defaults to the agent's position at ``T_h - 1``, the origin."""
+    loc = torch.cumsum(torch.cat(deltas, dim=-2), dim=-2)
+    scale = torch.cumsum(torch.cat(incs, dim=-2), dim=-2) + min_scale
+    return (loc if base is None else loc + base), scale
 
 
 class TrajectoryEncoder(nn.Module):
     """Re-embeds a whole trajectory: positions grouped into tokens of ``traj_patch`` steps,
     per-token MLP + token embedding, temporal self-attention over the T_f / p tokens, then
     an LSTM over them whose final state is the output. ``y [..., T_f, 2] -> [..., D]``."""
+
+    no_weight_decay = ("step_emb",)  # a learned position embedding per token
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -112,11 +141,10 @@ class TrajectoryEncoder(nn.Module):
         self.step_emb = nn.Parameter(torch.empty(cfg.num_future // self.patch, d).normal_(0.0, 0.02))
         self.attn = attention(cfg, has_relation=False)
         self.lstm = nn.LSTM(d, d, batch_first=True)
-        self.unit = cfg.position_scale
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         lead, (t, _) = y.shape[:-2], y.shape[-2:]
-        tokens = y.reshape(-1, t // self.patch, 2 * self.patch) / self.unit  # [N, T_f/p, 2p], O(1)
+        tokens = y.reshape(-1, t // self.patch, 2 * self.patch) / TRAJ_UNIT  # [N, T_f/p, 2p], O(1)
         x = self.step_mlp(tokens) + self.step_emb  # [N, T_f/p, D]
         x = self_attention(self.attn, x)
         _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
@@ -126,12 +154,14 @@ class TrajectoryEncoder(nn.Module):
 class WorldScorer(nn.Module):
     """One virtual token per world attends over that world's agents: ``[B, A, K, D] -> [B, K]``."""
 
+    no_weight_decay = ("token",)  # the learned query token
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         d = cfg.hidden_dim
         self.token = nn.Parameter(torch.empty(d).normal_(0.0, 0.02))
         self.attn = attention(cfg, has_relation=False)
-        self.out = MLP(d, d, 1)
+        self.out = Float32MLP(d, d, 1)
 
     def forward(self, h: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``h [B, A, K, D]``, ``mask [B, A]`` (agents the score reads) -> ``[B, K]``."""

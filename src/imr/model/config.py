@@ -104,7 +104,8 @@ class ModelConfig:
     0.3 s), a speed deviation checked on the small budget in docs/results.md (decoder
     ablation); the other configs keep 1."""
     min_scale: float = 0.1
-    """Floor added to the Laplace scale: b = position_scale * (elu(.) + 1) + min_scale."""
+    """Floor of the Laplace scale, metres: b_t = sum of the head's per-step increments
+    (elu(.) + 1 each) up to t, + min_scale (`imr.model.blocks.accumulate`)."""
     anchor: Literal["none", "constant_velocity", "kinematic"] = "none"
     """What the position heads are relative to. ``none`` (the paper): they emit agent-frame
     positions. ``constant_velocity``: the offset from the agent's constant-velocity
@@ -114,13 +115,6 @@ class ModelConfig:
     for short CPU budgets: in the paper form the K worlds start identical and the first
     thousands of steps go to learning speed and breaking that symmetry (measured in
     docs/results.md); the scales and logits are unchanged. Paper recipe: none."""
-    position_scale: float = 10.0
-    """Metres per unit of the position and scale heads' raw outputs. Deviation from QCNet
-    (which emits metres directly): agent-frame futures reach tens of metres while every other
-    activation is O(1), and AdamW moves a weight by about lr per step, so a head in metres
-    needs thousands of steps just to reach the right magnitude. With 10 m the outputs are O(1)
-    and a CPU-sized run learns in minutes (configs/demo.yaml); 1.0 restores QCNet's form."""
-
     # --- compute and memory ------------------------------------------------------------
     compact_relations: bool = True
     """Embed only the valid (receiver, sender) pairs of each neighbour set (saves most of the
@@ -159,8 +153,6 @@ class ModelConfig:
         if self.anchor == "kinematic" and self.num_modes > NUM_KINEMATIC_ANCHORS:
             raise ValueError(f"ModelConfig: anchor 'kinematic' has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
                              f"num_modes={self.num_modes}: use anchor none or constant_velocity")
-        if not self.position_scale > 0:
-            raise ValueError(f"ModelConfig: position_scale must be > 0 metres, got {self.position_scale}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",
                      "num_segments", "num_layers_per_block", "num_history", "num_future"):
             if getattr(self, name) < 1:

@@ -6,10 +6,12 @@ for i in range(N):
     if i > 0: F = F_prev + traj_encoder(y.detach())
     h = F
     for j in range(S):                 # block_i shared by the S segments of iteration i
-        h = block_i(h); mu_j, b_j = head_ij(h)   # absolute agent-frame positions, scales
-    y = cat(mu_j); F_prev = h           # every iteration's y is an output
+        h = block_i(h); d_j, s_j = head_ij(h)   # per-step displacements, scale increments
+    y = base + cumsum(cat(d_j)); F_prev = h    # agent-frame positions; every y is an output
 world_logits = scorer(F_prev); mode_logits = mode_head(F_prev)
 ```
+``base`` is the origin (the agent at ``T_h - 1``) in the paper form, or the world's kinematic
+anchor (`imr.model.anchors`); the re-encoder sees the whole trajectory ``y`` either way.
 `share_iterations` uses one block for every iteration (heads stay per iteration and
 segment). K-independent keys/values are prepared once per block (once per forward when
 shared) and reused by all its segments.
@@ -20,14 +22,18 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer
+from imr.model.blocks import (
+    InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer, accumulate,
+)
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.layers import MLP, maybe_checkpoint
+from imr.model.layers import Float32MLP, maybe_checkpoint
 
 
 class QueryInit(nn.Module):
     """``F_0 [M, K, D]``: learned world embedding (N(0, 0.02)) + scored/context embedding."""
+
+    no_weight_decay = ("mode_emb",)  # an embedding: decay would pull the K worlds together
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -55,9 +61,10 @@ class IterativeDecoder(nn.Module):
         )
         self.traj_encoder = TrajectoryEncoder(cfg)
         self.scorer = WorldScorer(cfg)
-        self.mode_head = MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
+        self.mode_head = Float32MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
 
-    def forward(self, ctx: DecoderContext, iterations: int):
+    def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None):
+        """``base [M, K, T_f, 2] | None``: what the positions are relative to (None: origin)."""
         cfg = self.cfg
         f = self.query_init(ctx)  # [M, K, D]
         locs, scales = [], []
@@ -72,16 +79,16 @@ class IterativeDecoder(nn.Module):
                 f = f_prev + maybe_checkpoint(cfg.activation_checkpointing, self.traj_encoder,
                                               y.detach())
             h = f
-            mus, bs = [], []
+            deltas, incs = [], []
             for head in self.heads[i]:
                 h = maybe_checkpoint(cfg.recompute_decoder_blocks,
                                      lambda h_, blk=block, p=prepared[bi]: blk(h_, ctx, p), h)
-                mu, sc = head(h)  # [M, K, T_f/S, 2]
-                mus.append(mu)
-                bs.append(sc)
-            y = torch.cat(mus, dim=-2)  # [M, K, T_f, 2]
+                delta, inc = head(h)  # [M, K, T_f/S, 2]
+                deltas.append(delta)
+                incs.append(inc)
+            y, scale = accumulate(deltas, incs, cfg.min_scale, base)  # [M, K, T_f, 2]
             locs.append(y)
-            scales.append(torch.cat(bs, dim=-2))
+            scales.append(scale)
             f_prev = h
         return finish(ctx, locs, scales, f_prev, self.scorer, self.mode_head)
 

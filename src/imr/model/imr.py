@@ -137,9 +137,11 @@ class IMR(nn.Module):
         x_pl = self.map_encoder(batch) if self.map_encoder is not None else None
         x_a = self.agent_encoder(batch, x_pl)  # [B, A, T_h, D]
         ctx = self.relations(batch, x_a, x_pl)
-        loc, scale, world_logits, mode_logits = self.decoder(ctx, n)  # loc [I, B, A, K, T_f, 2]
+        base = None
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
-            loc = loc + anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future)[None]
+            anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future)
+            base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2] (K = 1: constant velocity)
+        loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base)  # [I, B, A, K, T_f, 2]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
                           mode_logits=mode_logits.to(dt))

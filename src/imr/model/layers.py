@@ -23,9 +23,35 @@ from imr.model.ops import Dropout, masked_softmax
 from imr.model.senders import GroupedSenders, SceneRows
 
 
+FREQ_INIT_STD = 0.02
+"""Standard deviation of the initial Fourier frequencies, in cycles per unit (QCNet's)."""
+
+
+def init_lstm(m: nn.LSTM) -> None:
+    """Xavier-uniform input weights and orthogonal recurrent weights per gate block, zero
+    biases except the forget gate's ``bias_ih``, which starts at 1 (Jozefowicz et al., 2015):
+    the cell keeps its state at the start of training instead of forgetting half of it each
+    step, and orthogonal recurrences keep the state's norm over the T_f / p tokens."""
+    h = m.hidden_size
+    for name, p in m.named_parameters():
+        if name.startswith("weight_ih"):
+            for g in range(4):  # gates i, f, g, o, each [H, in]
+                nn.init.xavier_uniform_(p.data[g * h:(g + 1) * h])
+        elif name.startswith("weight_hh"):
+            for g in range(4):
+                nn.init.orthogonal_(p.data[g * h:(g + 1) * h])
+        elif name.startswith("bias"):
+            nn.init.zeros_(p)
+            if name.startswith("bias_ih"):
+                nn.init.ones_(p.data[h:2 * h])  # forget gate
+
+
 def init_weights(m: nn.Module) -> None:
-    """QCNet-like init: Xavier-uniform linears, zero biases, unit LayerNorms."""
-    if isinstance(m, nn.Linear):
+    """QCNet-like init: Xavier-uniform linears, zero biases, unit LayerNorms, N(0, 0.02)
+    embedding tables; LSTMs by `init_lstm`."""
+    if isinstance(m, nn.LSTM):
+        init_lstm(m)
+    elif isinstance(m, nn.Linear):
         nn.init.xavier_uniform_(m.weight)
         if m.bias is not None:
             nn.init.zeros_(m.bias)
@@ -50,6 +76,15 @@ class MLP(nn.Module):
         return self.net(x)
 
 
+class Float32MLP(MLP):
+    """`MLP` that always computes in float32, autocast or not: output heads whose values are
+    metres or logits (bf16 keeps 8 significant bits: 0.1-0.3 m of rounding at 30-80 m)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return self.net(x.to(self.net[0].weight.dtype))  # fp32 weights: fp32 maths
+
+
 class FourierEmbedding(nn.Module):
     """QCNet's Fourier embedding of ``C`` continuous features plus categorical embeddings.
 
@@ -57,12 +92,20 @@ class FourierEmbedding(nn.Module):
     goes through its own MLP to D; the C results and the categorical embeddings are summed,
     then LayerNorm -> ReLU -> Linear. ``forward(x [..., C], cats [..., D] | None) -> [..., D]``.
     With ``input_dim = 0`` only the categorical embeddings are used.
+
+    The frequencies start at N(0, 0.02) cycles per unit of the feature, as QCNet's: over the
+    50-150 m of a relation that is a few cycles, so nearby inputs get nearby features at the
+    start of training (N(0, 1) gives hundreds of radians of phase, a hash of the position);
+    training raises them where finer resolution pays. They are not weight-decayed.
     """
+
+    no_weight_decay = ("freqs",)
 
     def __init__(self, input_dim: int, hidden_dim: int, num_freq_bands: int) -> None:
         super().__init__()
         self.input_dim = input_dim
-        self.freqs = nn.Parameter(torch.randn(input_dim, num_freq_bands)) if input_dim else None
+        self.freqs = (nn.Parameter(torch.empty(input_dim, num_freq_bands).normal_(0.0, FREQ_INIT_STD))
+                      if input_dim else None)
         self.mlps = nn.ModuleList(
             MLP(2 * num_freq_bands + 1, hidden_dim, hidden_dim) for _ in range(input_dim)
         )
@@ -334,7 +377,7 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
+    "MLP", "Float32MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
     "init_weights", "masked_zero", "maybe_checkpoint", "relative_features", "self_attention",
 ]
 

@@ -4,7 +4,7 @@ Proposal: world queries ``F_0`` run through one interaction block ``S`` times (r
 steps, shared weights); each step emits the next ``T_f / S`` displacements, accumulated into
 positions (``cumsum``; scales accumulate too, as in QCNet). Refinement: the detached
 proposal is re-embedded (`TrajectoryEncoder`) as the new query, goes through a second block,
-and a head emits offsets added to the proposal. Returns I = 2 iterations (proposal,
+and a head emits per-step offsets, accumulated and added to the proposal. Returns I = 2 iterations (proposal,
 refinement); ``iterations = 1`` stops after the proposal.
 """
 
@@ -13,11 +13,13 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from imr.model.blocks import InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer
+from imr.model.blocks import (
+    InteractionBlock, SegmentHead, TrajectoryEncoder, WorldScorer, accumulate,
+)
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
 from imr.model.decoder import QueryInit, finish
-from imr.model.layers import MLP, maybe_checkpoint
+from imr.model.layers import Float32MLP, maybe_checkpoint
 
 
 class ProposeRefineDecoder(nn.Module):
@@ -33,30 +35,31 @@ class ProposeRefineDecoder(nn.Module):
         self.refine_block = InteractionBlock(cfg)
         self.refine_head = SegmentHead(cfg, cfg.num_future)
         self.scorer = WorldScorer(cfg)
-        self.mode_head = MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
+        self.mode_head = Float32MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
 
     def _run(self, block: InteractionBlock, h: torch.Tensor, ctx: DecoderContext,
              pre) -> torch.Tensor:
         return maybe_checkpoint(self.cfg.recompute_decoder_blocks,
                                 lambda h_: block(h_, ctx, pre), h)
 
-    def forward(self, ctx: DecoderContext, iterations: int):
+    def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None):
+        """``base [M, K, T_f, 2] | None``: what the proposal is relative to (None: origin)."""
         cfg = self.cfg
         h = self.query_init(ctx)  # [M, K, D]
         pre = self.propose_block.prepare(ctx)
-        steps, scales = [], []
+        steps, incs = [], []
         for _ in range(cfg.num_segments):
             h = self._run(self.propose_block, h, ctx, pre)
-            d, s = self.propose_head(h)  # [M, K, T_f/S, 2]
+            d, inc = self.propose_head(h)  # [M, K, T_f/S, 2]
             steps.append(d)
-            scales.append(s - cfg.min_scale)
-        loc0 = torch.cumsum(torch.cat(steps, dim=-2), dim=-2)  # [M, K, T_f, 2]
-        scale0 = torch.cumsum(torch.cat(scales, dim=-2), dim=-2) + cfg.min_scale
+            incs.append(inc)
+        loc0, scale0 = accumulate(steps, incs, cfg.min_scale, base)  # [M, K, T_f, 2]
         locs, out_scales = [loc0], [scale0]
         if iterations > 1:
             h = self.traj_encoder(loc0.detach())  # [M, K, D]
             h = self._run(self.refine_block, h, ctx, self.refine_block.prepare(ctx))
-            off, scale1 = self.refine_head(h)
+            off, inc = self.refine_head(h)
+            off, scale1 = accumulate([off], [inc], cfg.min_scale)
             locs.append(loc0.detach() + off)
             out_scales.append(scale1)
         return finish(ctx, locs, out_scales, h, self.scorer, self.mode_head)
