@@ -64,6 +64,9 @@ def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
 
 # --- optimiser groups and schedule -----------------------------------------------------------
 class _Toy(nn.Module):
+    no_weight_decay = ("mode_embedding", "freqs", "gate")
+    weight_decay_params = ("mix",)
+
     def __init__(self):
         super().__init__()
         self.lin = nn.Linear(4, 4)
@@ -79,7 +82,7 @@ class _Toy(nn.Module):
         self.alias = self.lin  # shared module: its params must appear once
 
 
-def test_param_groups_by_type_and_name():
+def test_param_groups_by_owning_module():
     m = _Toy()
     decay, no_decay = param_groups(m, 0.1)
     assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
@@ -87,27 +90,49 @@ def test_param_groups_by_type_and_name():
         "lin.weight", "lstm.weight_ih_l0", "lstm.weight_hh_l0", "attn.in_proj_weight",
         "attn.out_proj.weight", "mix",
     }
-    assert {"lin.bias", "norm.weight", "norm.bias", "table.weight", "lstm.bias_ih_l0",
-            "mode_embedding", "freqs", "gate", "attn.in_proj_bias"} <= set(no_decay["names"])
+    assert set(no_decay["names"]) == {
+        "lin.bias", "norm.weight", "norm.bias", "table.weight", "lstm.bias_ih_l0",
+        "lstm.bias_hh_l0", "mode_embedding", "freqs", "gate", "attn.in_proj_bias",
+        "attn.out_proj.bias"}
     ids = [id(p) for g in (decay, no_decay) for p in g["params"]]
     trainable = [p for p in m.parameters() if p.requires_grad]
     assert len(ids) == len(set(ids)) == len(trainable)
 
 
-def test_param_groups_on_imr_cover_every_parameter_once():
-    from imr.model.config import ModelConfig
-    from imr.model.imr import IMR
+def test_an_undeclared_bare_parameter_is_an_error_that_names_it():
+    from imr.optim import UndeclaredParameterError
 
-    model = IMR(ModelConfig(**TINY_MODEL))
-    groups = param_groups(model, 0.1)
-    ids = [id(p) for g in groups for p in g["params"]]
-    assert len(ids) == len(set(ids)) == sum(1 for p in model.parameters() if p.requires_grad)
+    class Custom(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.query_embedding = nn.Parameter(torch.zeros(3, 4))  # a name is not a rule
+
+    with pytest.raises(UndeclaredParameterError, match=r"Custom\.query_embedding.*no_weight_decay"):
+        param_groups(Custom(), 0.1)
+
+
+def test_param_groups_of_the_real_model_at_the_paper_config():
+    """Every parameter of `IMR` at configs/av2.yaml, listed: nothing embedding-like decays
+    (mode / step embeddings, scorer token, Fourier frequencies, embedding tables, norms,
+    biases), every weight matrix of a Linear or the LSTM does."""
+    from imr.model.imr import IMR
+    from imr.train_config import load_run_config
+
+    cfg = load_run_config(Path(__file__).parents[1] / "configs" / "av2.yaml")
+    model = IMR(cfg.model)
+    decay, no_decay = param_groups(model, 0.1)
     owner = dict(model.named_modules())
-    for name in groups[0]["names"]:  # nothing decayed may be a bias, a norm or an embedding table
-        module = owner[name.rpartition(".")[0]]
-        assert "bias" not in name.rpartition(".")[2]
-        assert not isinstance(module, (nn.LayerNorm, nn.Embedding)), name
-    assert groups[0]["params"] and groups[1]["params"]
+    spared = set(no_decay["names"])
+    for name, p in model.named_parameters():
+        module, attr = owner[name.rpartition(".")[0]], name.rpartition(".")[2]
+        matrix = isinstance(module, (nn.Linear, nn.LSTM)) and "weight" in attr
+        assert (name in spared) != matrix, name
+    for must in ("decoder.query_init.mode_emb", "decoder.traj_encoder.step_emb",
+                 "decoder.scorer.token", "agent_encoder.x_emb.freqs",
+                 "decoder.query_init.role_emb.weight", "decoder.traj_encoder.lstm.bias_ih_l0"):
+        assert must in spared, must
+    assert "decoder.traj_encoder.lstm.weight_hh_l0" in decay["names"]
+    assert len(decay["names"]) + len(spared) == sum(1 for _ in model.parameters())
 
 
 def test_warmup_cosine_hand_values():
@@ -176,7 +201,7 @@ def test_overfits_one_scene(cache, tmp_path, one_torch_thread):
     least two thirds (measured: 24.1 -> 5.0 m on one thread, -> 6.2 m on two, whose float
     reductions differ) and its loss by at least half (30.3 -> 11.1). The
     error is the scale-free check: the Laplace NLL has no zero and its starting value depends
-    on the heads' unit (model.position_scale), so a fixed "% of the loss" means little alone."""
+    on the scales the heads start from, so a fixed "% of the loss" means little alone."""
     from imr.checkpoint import load_model
     from imr.model.imr import IMR
 

@@ -1,17 +1,17 @@
 """AdamW parameter groups and the learning-rate schedule (the one place they are decided).
 
-Weight decay goes on the weight matrices of linear-like layers only. No decay on:
+Weight decay is decided by the module that owns a parameter, never by its name:
 
-- every parameter of a normalisation layer (LayerNorm, BatchNorm, GroupNorm, RMSNorm, ...);
-- every parameter of an ``nn.Embedding`` (type / category tables);
-- every bias (any parameter whose own name contains ``bias``, e.g. LSTM ``bias_ih_l0``);
-- learned embeddings held as bare ``nn.Parameter`` on a custom module (mode embeddings,
-  Fourier frequencies, learned query tokens): decided by name (``embed``, ``freq``, ``token``,
-  ``query``, ``pos``), or by being a 0-/1-D parameter (a scale or a gate).
-
-Decay on: weights of ``nn.Linear``, convolutions, ``nn.MultiheadAttention`` (``in_proj_weight``),
-recurrent layers (``weight_ih_l0`` / ``weight_hh_l0``), and any other >= 2-D bare parameter
-whose name does not say it is an embedding.
+- ``nn.Linear``, convolutions, ``nn.Bilinear``, ``nn.MultiheadAttention``, recurrent layers:
+  their weight matrices decay (``weight``, ``in_proj_weight``, ``weight_ih_l0``, ...), their
+  biases do not;
+- normalisation layers (LayerNorm, BatchNorm, GroupNorm, RMSNorm, ...) and ``nn.Embedding``
+  tables: nothing decays;
+- any other module that holds a bare ``nn.Parameter`` declares it, in the class attribute
+  ``no_weight_decay`` (learned embeddings, frequencies, tokens: e.g. the decoder's mode
+  embedding) or ``weight_decay_params`` (a bare weight matrix that should decay). An
+  undeclared bare parameter is an error that names it, so a new parameter is never decayed
+  or spared by accident.
 """
 
 from __future__ import annotations
@@ -37,21 +37,31 @@ _WEIGHT_TYPES: tuple[type[nn.Module], ...] = (
     nn.MultiheadAttention,
     nn.RNNBase,  # LSTM, GRU, RNN
 )
-_EMBEDDING_NAME_HINTS = ("embed", "freq", "token", "query", "pos")
+
+
+class UndeclaredParameterError(ValueError):
+    """A bare parameter on a custom module that declares no weight-decay rule for it."""
 
 
 def decays(module: nn.Module, name: str, param: nn.Parameter) -> bool:
-    """Whether ``param``, registered on ``module`` under its own (undotted) ``name``, decays."""
+    """Whether ``param``, registered on ``module`` under its own (undotted) ``name``, decays.
+
+    Raises `UndeclaredParameterError` for a bare parameter of a custom module that lists it
+    in neither ``no_weight_decay`` nor ``weight_decay_params``.
+    """
     if isinstance(module, _NORM_TYPES + _EMBEDDING_TYPES):
         return False
-    if "bias" in name:
-        return False
     if isinstance(module, _WEIGHT_TYPES):
-        return True
-    lowered = name.lower()
-    if any(h in lowered for h in _EMBEDDING_NAME_HINTS):
+        return "weight" in name  # weight / in_proj_weight / weight_ih_l0; never a bias
+    if name in getattr(module, "no_weight_decay", ()):
         return False
-    return param.ndim >= 2
+    if name in getattr(module, "weight_decay_params", ()):
+        return True
+    raise UndeclaredParameterError(
+        f"{type(module).__name__}.{name} (shape {tuple(param.shape)}) is a bare parameter "
+        "with no weight-decay rule: list it in the class attribute `no_weight_decay` "
+        "(embeddings, tokens, frequencies, scales) or `weight_decay_params` (weight matrices)"
+    )
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
