@@ -1,6 +1,6 @@
 # The IMR paper recipe on Argoverse 2 (motion forecasting, multi-agent and single-agent).
 # This file is the one place the paper's hyperparameters are written out for a run; every
-# key mirrors a field of imr.train_config.RunConfig (unknown keys are errors).
+# key mirrors a field of imr.training.run_config.RunConfig (unknown keys are errors).
 #
 #   imr prep --source av2 --raw <AV2>/train --out data/av2/cache/train --workers 16
 #   imr prep --source av2 --raw <AV2>/val   --out data/av2/cache/val   --workers 16

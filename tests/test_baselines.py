@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from imr.baselines import MULTI_HYPOTHESES, Baseline, constant_velocity, constant_velocity_multi, turn_rollout
+from imr.geometry import turn_rollout
+from imr.inference.baselines import MULTI_HYPOTHESES, Baseline, constant_velocity, constant_velocity_multi
 from imr.constants import AV2_NUM_FUTURE, AV2_NUM_HISTORY, TrackCategory
 from imr.data.dataset import collate
 from imr.data.scene import Agents, MapFeatures, Scene
-from imr.evaluate import evaluate
-from imr.predictions import from_model_output
+from imr.evaluation.evaluate import evaluate
+from imr.inference.predictions import from_model_output
 
 DT = 0.1
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from imr.checkpoint import (UnsafeCheckpointError, atomic_torch_save, export_weights, load_model,
+from imr.inference.checkpoint import (UnsafeCheckpointError, atomic_torch_save, export_weights, load_model,
                             safe_torch_load)
 from imr.config import to_dict
 from imr.model.config import ModelConfig

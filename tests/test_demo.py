@@ -15,8 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from imr.demo import QUICK, DemoError, read_marker, run_demo, synth_split
-from imr.demo_report import metric_value, metrics_table, pick_gallery, verdict
+from imr.demo.config import QUICK, DemoError
+from imr.demo.run import run_demo
+from imr.pipeline.markers import read_marker
+from imr.pipeline.stages import synth_split
+from imr.demo.report import metric_value, metrics_table, verdict
+from imr.pipeline.gallery import pick_gallery
 
 CMD = [sys.executable, "-m", "imr.cli", "demo", "--quick", "--no-progress"]
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from imr.ensemble import default_feature_steps, ensemble
-from imr.predictions import PredictionFormatError, PredictionSet, ScenePrediction
+from imr.inference.ensemble import default_feature_steps, ensemble
+from imr.inference.predictions import PredictionFormatError, PredictionSet, ScenePrediction
 
 T = 60
 

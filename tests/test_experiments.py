@@ -173,7 +173,7 @@ def test_eth_ucy_k20_rows(tiny_runs):
 
 
 def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):
-    import imr.train
+    import imr.training.train
     from imr.experiments import run_experiment
 
     out, _ = tiny_runs
@@ -182,7 +182,7 @@ def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")
 
-    monkeypatch.setattr(imr.train, "train", no_training)
+    monkeypatch.setattr(imr.training.train, "train", no_training)
     t0 = time.perf_counter()
     run_experiment("loss_ablation", out, "tiny", log=open(out / "again.log", "w"))
     assert time.perf_counter() - t0 < 30

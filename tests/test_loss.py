@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from batch_factory import stub_batch, stub_prediction
-from imr.loss import (
+from imr.training.loss import (
     LossConfig,
     compute_loss,
     displacement_cost,

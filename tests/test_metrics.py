@@ -1,11 +1,11 @@
-"""Parity of imr.metrics with the official av2 metric functions, plus hand-made cases."""
+"""Parity of imr.evaluation.metrics with the official av2 metric functions, plus hand-made cases."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from imr.metrics import (
+from imr.evaluation.metrics import (
     aggregate_world_errors,
     collisions,
     displacement_errors,
@@ -139,8 +139,8 @@ def test_hand_computed_values():
 from types import SimpleNamespace  # noqa: E402
 
 from imr.data.scene import Agents, MapFeatures, Scene  # noqa: E402
-from imr.evaluate import EvaluationError, evaluate, load_ground_truth  # noqa: E402
-from imr.predictions import PredictionSet, ScenePrediction  # noqa: E402
+from imr.evaluation.evaluate import EvaluationError, evaluate, load_ground_truth  # noqa: E402
+from imr.inference.predictions import PredictionSet, ScenePrediction  # noqa: E402
 
 H = 50
 

@@ -8,7 +8,7 @@ from av2.datasets.motion_forecasting.eval import metrics as av2m
 from batch_factory import stub_batch, stub_prediction
 from imr.batch import Batch, Prediction
 from imr.geometry import to_global
-from imr.metrics_torch import ForecastMetrics
+from imr.evaluation.metrics_torch import ForecastMetrics
 
 
 SCENE_ORIGIN = 1000.0  # metrics subtract the scene origin: keep it away from 0

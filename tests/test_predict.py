@@ -1,4 +1,4 @@
-"""`imr.predict`: batching, early exit, per-iteration files, data sources, the CLI with weights."""
+"""`imr.inference.predict`: batching, early exit, per-iteration files, data sources, the CLI with weights."""
 
 from __future__ import annotations
 
@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from imr.baselines import Baseline
+from imr.inference.baselines import Baseline
 from imr.cli import main
 from imr.config import to_dict
 from imr.constants import AV2_NUM_HISTORY, TrackCategory
 from imr.data.scene import Agents, MapFeatures, Scene
 from imr.model.config import ModelConfig
 from imr.model.imr import IMR
-from imr.predict import PredictError, iteration_path, open_scenes, predict
-from imr.predictions import read_predictions
+from imr.inference.predict import PredictError, iteration_path, open_scenes, predict
+from imr.inference.predictions import read_predictions
 
 T_F = 12  # a short horizon keeps the tiny model fast
 

@@ -12,7 +12,7 @@ import torch
 from batch_factory import stub_batch
 
 from imr.batch import Prediction
-from imr.predictions import (
+from imr.inference.predictions import (
     PredictionFormatError,
     PredictionSet,
     ScenePrediction,
@@ -42,7 +42,7 @@ def random_pset(rng: np.random.Generator, num_scenes=4, K=6, T=60) -> Prediction
 
 
 def test_round_trip_is_exact(tmp_path, monkeypatch):
-    monkeypatch.setattr("imr.predictions._SCENES_PER_ROW_GROUP", 3)  # several row groups
+    monkeypatch.setattr("imr.inference.predictions._SCENES_PER_ROW_GROUP", 3)  # several row groups
     pset = random_pset(np.random.default_rng(0), num_scenes=7)
     path = write_predictions(pset, tmp_path / "p.parquet")
     back = read_predictions(path)

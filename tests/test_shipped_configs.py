@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from imr.config import ConfigError, load_yaml
-from imr.train import train
-from imr.train_config import RunConfig, load_run_config
+from imr.training.train import train
+from imr.training.run_config import RunConfig, load_run_config
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_train import Recorder  # noqa: E402

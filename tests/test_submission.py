@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from imr.data.scene import Agents, MapFeatures, Scene
-from imr.predictions import PredictionSet, ScenePrediction
-from imr.submission import SubmissionError, check_with_av2, required_tracks, write_submission
+from imr.inference.predictions import PredictionSet, ScenePrediction
+from imr.inference.submission import SubmissionError, check_with_av2, required_tracks, write_submission
 
 pytest.importorskip("av2.datasets.motion_forecasting.eval.submission")
 

@@ -14,13 +14,13 @@ import torch
 import yaml
 from torch import nn
 
-import imr.module
-from imr.checkpoint import safe_torch_load
+import imr.training.module
+from imr.inference.checkpoint import safe_torch_load
 from imr.config import to_dict
-from imr.datamodule import EpochSampler, MissingCacheError
-from imr.module import NonFiniteLossError
-from imr.optim import param_groups, warmup_cosine
-from imr.train import train
+from imr.training.datamodule import EpochSampler, MissingCacheError
+from imr.training.module import NonFiniteLossError
+from imr.training.optim import param_groups, warmup_cosine
+from imr.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import TINY_MODEL, synth_cache, tiny_config  # noqa: E402
@@ -177,7 +177,7 @@ def test_overfits_one_scene(cache, tmp_path, one_torch_thread):
     reductions differ) and its loss by at least half (30.3 -> 11.1). The
     error is the scale-free check: the Laplace NLL has no zero and its starting value depends
     on the heads' unit (model.position_scale), so a fixed "% of the loss" means little alone."""
-    from imr.checkpoint import load_model
+    from imr.inference.checkpoint import load_model
     from imr.model.imr import IMR
 
     rec = Recorder()
@@ -215,7 +215,7 @@ def test_killed_mid_epoch_resumes_to_identical_weights(cache, tmp_path):
 
 def _nan_after(monkeypatch, bad_steps: set[int]):
     """Make the loss NaN on the training calls numbered in ``bad_steps`` (0-based)."""
-    real, calls = imr.module.compute_loss, {"n": 0}
+    real, calls = imr.training.module.compute_loss, {"n": 0}
 
     def patched(pred, batch, cfg):
         out = real(pred, batch, cfg)
@@ -225,7 +225,7 @@ def _nan_after(monkeypatch, bad_steps: set[int]):
             calls["n"] += 1
         return out
 
-    monkeypatch.setattr(imr.module, "compute_loss", patched)
+    monkeypatch.setattr(imr.training.module, "compute_loss", patched)
 
 
 def test_nan_loss_error_names_the_scenarios(cache, tmp_path, monkeypatch):
@@ -270,7 +270,7 @@ def test_ddp_two_cpu_processes(cache, tmp_path):
 def test_trainer_keeps_lightning_info_but_drops_the_litlogger_tip(tmp_path, capfd):
     import logging
 
-    from imr.train import build_trainer
+    from imr.training.train import build_trainer
 
     log = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     handler = logging.StreamHandler()  # what a user's console shows, whatever Lightning set up
@@ -288,7 +288,7 @@ def test_trainer_silences_lightnings_leafspec_deprecation_only(tmp_path):
 
     from lightning.pytorch.utilities._pytree import _tree_flatten
 
-    from imr.train import build_trainer
+    from imr.training.train import build_trainer
 
     build_trainer(tiny_config(tmp_path / "cache", tmp_path / "runs"), tmp_path / "run")
     with warnings.catch_warnings(record=True) as seen:  # entering re-arms shown warnings

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from imr.baselines import Baseline
+from imr.inference.baselines import Baseline
 from imr.cli import main
 from imr.constants import PointSide, PolygonType, TrackCategory
 from imr.data.av2 import read_scenario
 from imr.data.dataset import collate
-from imr.predictions import from_model_output
-from imr.viz import VizError, check_prediction, crop_box, draw_scene, iterations_figure, save_figure, scene_figure
-from imr.viz_map import crosswalk_outline, polylines
+from imr.inference.predictions import from_model_output
+from imr.viz.scene import VizError, check_prediction, crop_box, draw_scene, iterations_figure, save_figure, scene_figure
+from imr.viz.map import crosswalk_outline, polylines
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -121,8 +121,8 @@ def test_viz_cli_single_scene_and_gallery(av2_dirs, tmp_path):
 
 def test_synthetic_scene_draws_its_route_alternatives(tmp_path):
     from imr.data.synth import generate_dataset, read_sidecar
-    from imr.predict import open_scenes
-    from imr.viz import ROUTE
+    from imr.inference.predict import open_scenes
+    from imr.viz.scene import ROUTE
 
     (sid,) = generate_dataset(tmp_path / "syn", 1, seed=3, progress=False)
     scene = open_scenes(tmp_path / "syn")[0]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from imr.config import apply_overrides, from_dict, load_yaml
-from imr.train_config import RunConfig
+from imr.training.run_config import RunConfig
 
 # A model small enough for a CPU step in well under a second.
 TINY_MODEL = {

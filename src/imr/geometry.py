@@ -75,3 +75,26 @@ def relative_pose(
     azimuth = wrap_angle(atan2(d[..., 1], d[..., 0]) - head_i)
     rel_heading = wrap_angle(head_j - head_i)
     return dist, azimuth, rel_heading
+
+
+_SMALL_YAW_RATE = 1e-6  # rad/s below which the straight-line limit of M is used
+
+
+def turn_rollout(v: torch.Tensor, speed_scale: torch.Tensor, yaw_rate: torch.Tensor, num_future: int, dt: float) -> torch.Tensor:
+    """Positions of constant-yaw-rate motion from the origin.
+
+    ``v [B, A, 2]`` initial velocity, ``speed_scale [K]``, ``yaw_rate [K]`` (rad/s) ->
+    ``[B, A, K, T_f, 2]`` float64 positions at ``t = dt, 2 dt, ..., T_f dt``.
+    """
+    t = torch.arange(1, num_future + 1, dtype=torch.float64, device=v.device) * dt  # [T_f]
+    w = yaw_rate.double().to(v.device)[:, None]  # [K, 1]
+    wt = w * t  # [K, T_f]
+    straight = w.abs() < _SMALL_YAW_RATE  # [K, 1]
+    w_safe = torch.where(straight, torch.ones_like(w), w)
+    a = torch.where(straight, t.expand_as(wt), torch.sin(wt) / w_safe)  # [K, T_f] M[0, 0] = M[1, 1]
+    b = torch.where(straight, torch.zeros_like(wt), (1.0 - torch.cos(wt)) / w_safe)  # [K, T_f] M[1, 0] = -M[0, 1]
+    vx, vy = v.double()[..., 0, None, None], v.double()[..., 1, None, None]  # [B, A, 1, 1]
+    s = speed_scale.double().to(v.device)[:, None]  # [K, 1]
+    x = s * (a * vx - b * vy)  # [B, A, K, T_f]
+    y = s * (b * vx + a * vy)
+    return torch.stack([x, y], -1)

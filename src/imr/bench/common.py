@@ -35,7 +35,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 def model_config(path: Path | None, overrides: list[str]) -> tuple[ModelConfig, str]:
     """``(ModelConfig, where it came from)``; a missing file falls back to the defaults."""
-    from imr.train_config import RunConfig, load_run_config
+    from imr.training.run_config import RunConfig, load_run_config
 
     if path is not None and Path(path).is_file():
         return load_run_config(path, overrides).model, str(path)

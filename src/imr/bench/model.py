@@ -5,7 +5,7 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
   multiply-add = 2 FLOPs; matmuls, convolutions, attention kernels only: elementwise ops,
   gathers and softmaxes are not counted) for inference and for one train step (fwd + bwd);
 - inference ms: eval mode, ``no_grad``, median of ``--repeat`` after ``--warmup`` calls;
-- train-step ms: forward + `imr.loss.compute_loss` + backward + AdamW step, median;
+- train-step ms: forward + `imr.training.loss.compute_loss` + backward + AdamW step, median;
 - with each, the median process CPU time per call (all threads), a load-robust estimate on
   a shared machine (see `median_times`);
 - peak memory: on CPU the process's peak RSS (``ru_maxrss``, monotone, so the train-step
@@ -37,9 +37,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from imr.batch import Batch
 from imr.bench.common import add_config_arguments, model_config, read_scenes, write_json
 from imr.data.dataset import collate
-from imr.loss import LossConfig, compute_loss
+from imr.training.loss import LossConfig, compute_loss
 from imr.model import IMR
-from imr.optim import build_optimizer
+from imr.training.optim import build_optimizer
 from imr.paths import shared_data_dir
 
 MATMUL_SIZE = 2048

@@ -1,6 +1,6 @@
 """``imr demo [--out DIR] [--quick]``: synth -> prep -> train -> predict -> evaluate -> gallery -> report.
 
-A second run into the same ``--out`` reuses every finished stage (see `imr.demo`).
+A second run into the same ``--out`` reuses every finished stage (see `imr.demo.run`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.demo import DemoError, demo_config, run_demo
+    # lazy: the demo pulls in torch, lightning and matplotlib; `imr --help` stays fast
+    from imr.demo.config import DemoError, demo_config
+    from imr.demo.run import run_demo
 
     try:
         cfg = demo_config(args.quick, config=args.config, overrides=tuple(args.overrides),

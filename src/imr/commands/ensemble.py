@@ -19,8 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.ensemble import ensemble
-    from imr.predictions import PredictionFormatError, read_predictions, write_predictions
+    from imr.inference.ensemble import ensemble
+    from imr.inference.predictions import PredictionFormatError, read_predictions, write_predictions
 
     try:
         if args.num_worlds < 1:

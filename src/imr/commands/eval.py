@@ -31,7 +31,7 @@ def write_json(obj: dict, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.evaluate import evaluate_paths, format_results
+    from imr.evaluation.evaluate import evaluate_paths, format_results
 
     try:
         results = evaluate_paths(args.pred, args.data, args.benchmark, ade_of=args.ade_of,

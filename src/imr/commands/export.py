@@ -13,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.checkpoint import UnsafeCheckpointError, export_weights, sidecar_path
+    from imr.inference.checkpoint import UnsafeCheckpointError, export_weights, sidecar_path
 
     try:
         out = export_weights(args.ckpt, args.out)

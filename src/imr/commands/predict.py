@@ -31,19 +31,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from imr.constants import AV2_NUM_FUTURE
-    from imr.predict import num_future_of, open_scenes, predict, resolve_device
+    from imr.inference.predict import num_future_of, open_scenes, predict, resolve_device
 
     errors: tuple[type[BaseException], ...] = USER_ERRORS
     try:
         scenes = open_scenes(args.data)
         if args.baseline:
-            from imr.baselines import Baseline
+            from imr.inference.baselines import Baseline
 
             t_f, dt = num_future_of(scenes, AV2_NUM_FUTURE)
             model = Baseline(args.baseline, args.num_future or t_f, args.num_modes, dt)
             source = repr(model)
         else:
-            from imr.checkpoint import UnsafeCheckpointError, load_model  # torch, only when a model is used
+            from imr.inference.checkpoint import UnsafeCheckpointError, load_model  # torch, only when a model is used
 
             errors = (*USER_ERRORS, UnsafeCheckpointError)
             model = load_model(args.ckpt, map_location=resolve_device(args.device))

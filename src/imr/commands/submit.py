@@ -19,14 +19,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.predictions import read_predictions
-    from imr.submission import check_with_av2, required_tracks, write_submission
+    from imr.inference.predictions import read_predictions
+    from imr.inference.submission import check_with_av2, required_tracks, write_submission
 
     try:
         pset = read_predictions(args.pred)
         required = None
         if args.data is not None:
-            from imr.predict import open_scenes
+            from imr.inference.predict import open_scenes
 
             required = required_tracks(iter(open_scenes(args.data)), args.benchmark)
         out = write_submission(pset, args.benchmark, args.out, required=required)

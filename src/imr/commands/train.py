@@ -19,9 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from imr.config import ConfigError
-    from imr.datamodule import MissingCacheError
-    from imr.train import CONFIG_NAME, train
-    from imr.train_config import load_run_config
+    from imr.training.datamodule import MissingCacheError
+    from imr.training.train import CONFIG_NAME, train
+    from imr.training.run_config import load_run_config
 
     config = args.config
     if config is None and args.resume is not None:

@@ -32,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _iteration_sets(pred: Path):
     """The per-iteration prediction sets beside ``pred``, in iteration order."""
-    from imr.predict import iteration_path
-    from imr.predictions import read_predictions
+    from imr.inference.predict import iteration_path
+    from imr.inference.predictions import read_predictions
 
     sets, i = [], 0
     while iteration_path(pred, i).is_file():
@@ -47,7 +47,7 @@ def _iteration_sets(pred: Path):
 
 def _routes(scenes, sid: str):
     """The synthetic route sidecar of scenario ``sid`` when the data are scenario folders that have one."""
-    from imr.predict import ScenarioFolders
+    from imr.inference.predict import ScenarioFolders
 
     if not isinstance(scenes, ScenarioFolders):
         return None
@@ -60,7 +60,7 @@ def _routes(scenes, sid: str):
 
 
 def _draw(scenes, sid, pset, iter_sets, args):
-    from imr.viz import iterations_figure, scene_figure
+    from imr.viz.scene import iterations_figure, scene_figure
 
     scene = scenes[scenes.index_of(sid)]
     routes = None if args.no_routes else _routes(scenes, sid)
@@ -73,9 +73,9 @@ def _draw(scenes, sid, pset, iter_sets, args):
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.predict import open_scenes
-    from imr.predictions import read_predictions
-    from imr.viz import save_figure
+    from imr.inference.predict import open_scenes
+    from imr.inference.predictions import read_predictions
+    from imr.viz.scene import save_figure
 
     try:
         if args.iterations and args.pred is None:

@@ -24,7 +24,7 @@ from imr.data.cache_format import (
     status_path,
     write_json,
 )
-from imr.data.cache_prep import PrepError, PrepSummary, _Lock, build_index, finished_status, prep
+from imr.data.cache_prep import PrepError, PrepSummary, CacheLock, build_index, finished_status, prep
 from imr.data.scene import Scene
 
 __all__ = ["SceneCache", "prep", "merge_caches", "PrepSummary", "PrepError", "CacheError"]
@@ -181,7 +181,7 @@ def merge_caches(parts: list[Path], out: Path) -> PrepSummary:
         raise CacheError(f"merge: chunks {missing[:10]}{'...' if len(missing) > 10 else ''} are in no part; "
                          "run the missing `imr prep --shard I/N` parts first")
     out.mkdir(parents=True, exist_ok=True)
-    with _Lock(out):
+    with CacheLock(out):
         for c, (p, st) in sorted(found.items()):
             if st["shard"] is not None:
                 _copy_into(p / st["shard"], out / st["shard"])

@@ -211,13 +211,13 @@ def build_index(meta: dict, statuses: list[dict]) -> dict:
     }
 
 
-class _Lock:
+class CacheLock:
     """An exclusive lock on ``out/.lock`` so two runs never write one cache at once."""
 
     def __init__(self, out: Path) -> None:
         self.path = out / ".lock"
 
-    def __enter__(self) -> "_Lock":
+    def __enter__(self) -> "CacheLock":
         self._f = open(self.path, "a+b")
         try:
             import fcntl
@@ -297,7 +297,7 @@ def prep(
     chunks = chunk_inputs(inputs, shard_size)
     mine = [c for c in range(len(chunks)) if shard is None or c % shard[1] == shard[0]]
     out.mkdir(parents=True, exist_ok=True)
-    with _Lock(out):
+    with CacheLock(out):
         statuses = {}
         for c in mine:
             st = finished_status(out, c, source, chunks[c])

@@ -7,11 +7,11 @@ For each scene of the budget: ``imr prep --source eth_ucy`` of ``<scene>/{train,
 predictions of ``last.ckpt`` on ``test/`` (decision: no checkpoint selection at all, so nothing
 is tuned on test; val/ is only logged during training).
 
-Metric (decision): ETH/UCY has no focal track, so `imr.evaluate.evaluate` reports no
+Metric (decision): ETH/UCY has no focal track, so `imr.evaluation.evaluate.evaluate` reports no
 single-agent numbers for it (its single-agent benchmark is the focal track) and its multi-agent
 numbers are *joint* (one world shared by all pedestrians of a window). The published protocol is
 per pedestrian: best of 20 of its own samples. So every pedestrian of every test window is a
-single-agent case here, scored with `imr.metrics.single_agent_errors` (minADE20 at the
+single-agent case here, scored with `imr.evaluation.metrics.single_agent_errors` (minADE20 at the
 minFDE20 mode, the AV2 convention; ``ade_of="own"``, the usual ETH/UCY one, is reported too), and
 pooled over pedestrians. Joint numbers from `evaluate` are kept in the JSON.
 
@@ -27,8 +27,19 @@ from pathlib import Path
 
 import numpy as np
 
+from imr.config import apply_overrides, from_dict, load_yaml
+from imr.constants import ETH_UCY_FREQ_HZ, TrackCategory
+from imr.data.cache import SceneCache, prep
+from imr.evaluation.evaluate import evaluate
+from imr.evaluation.metrics import single_agent_errors
+from imr.experiments.plots import eth_bar_plot
 from imr.experiments.runner import CPU_TRAINER, REPO_ROOT, Workspace
 from imr.experiments.specs import ExperimentResult
+from imr.inference.baselines import Baseline
+from imr.inference.checkpoint import load_model
+from imr.paths import shared_data_dir
+from imr.pipeline.markers import done, stage_key, write_marker
+from imr.training.run_config import RunConfig
 
 ETH_CONFIG = REPO_ROOT / "configs" / "eth_ucy.yaml"
 # The protocol (8 -> 12 steps, K = 20, no map, selection on val/minFDE20) is configs/eth_ucy.yaml;
@@ -39,8 +50,6 @@ ETH_FIXED = ("data.source=eth_ucy", "model.num_modes=20", "model.use_map=false")
 def eth_raw(ws: Workspace, scene: str, split: str) -> Path:
     """The raw folder of ``scene/split``: the shared data itself, or (``eth_max_rows``) copies of
     the first rows of every file under the workspace (never inside the repository)."""
-    from imr.paths import shared_data_dir
-
     src = shared_data_dir() / "eth_ucy" / scene / split
     if not src.is_dir():
         raise FileNotFoundError(f"{src}: ETH/UCY split not found; set IMR_SHARED_DATA to the shared data folder")
@@ -62,32 +71,25 @@ def eth_cache(ws: Workspace, scene: str, split: str) -> tuple[Path, dict]:
     """``imr prep --source eth_ucy`` of ``scene/split`` into the workspace: (cache, marker)."""
     import shutil
 
-    from imr.data.cache import prep
-    from imr.demo import _done, _key, _write_marker
-
     raw = eth_raw(ws, scene, split)
     files = [(f.name, f.stat().st_size) for f in sorted(raw.glob("*.txt"))]
-    key = _key("eth_prep", scene, split, ws.budget.eth_max_rows, files)
+    key = stage_key("eth_prep", scene, split, ws.budget.eth_max_rows, files)
     out = ws.root / "eth_ucy" / "cache" / scene / split
-    if (m := _done(out, key)) is not None and (out / "index.json").is_file():
+    if (m := done(out, key)) is not None and (out / "index.json").is_file():
         return out, m
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    _write_marker(out, {"key": key, "done": False})
+    write_marker(out, {"key": key, "done": False})
     summary = prep("eth_ucy", raw, out, workers=ws.budget.workers, progress=False)
     if summary.num_failed:
         path, reason = summary.failures[0]
         raise RuntimeError(f"{raw}: {summary.num_failed} ETH/UCY files could not be cached (first: {path}: {reason})")
-    return out, _write_marker(out, {"key": key, "done": True, "num_scenes": summary.num_scenes})
+    return out, write_marker(out, {"key": key, "done": True, "num_scenes": summary.num_scenes})
 
 
 def eth_config(ws: Workspace, scene: str, caches: dict[str, Path]):
     """The RunConfig of the ``scene`` leave-one-out run."""
-    from imr.config import apply_overrides, from_dict, load_yaml
-    from imr.data.cache import SceneCache
-    from imr.train_config import RunConfig
-
     b = ws.budget
     n_batches = max(1, math.ceil(len(SceneCache(caches["train"])) / b.eth_batch_size))
     fixed = [
@@ -104,9 +106,6 @@ def eth_config(ws: Workspace, scene: str, caches: dict[str, Path]):
 
 def pedestrian_metrics(pset, scenes) -> dict:
     """Per-pedestrian best-of-K metrics over every scored agent with a full future (pooled)."""
-    from imr.constants import TrackCategory
-    from imr.metrics import single_agent_errors
-
     T = pset.num_future
     traj, gt, prob = [], [], []
     for scene in scenes:
@@ -147,14 +146,6 @@ def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:
 
 def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
     """Leave-one-out training and K = 20 test metrics per scene (``seeds`` unused: one run per scene)."""
-    from imr.baselines import Baseline
-    from imr.checkpoint import load_model
-    from imr.constants import ETH_UCY_FREQ_HZ
-    from imr.data.cache import SceneCache
-    from imr.demo import _key
-    from imr.evaluate import evaluate
-    from imr.paths import shared_data_dir
-
     res = ExperimentResult("eth_ucy")
     per_scene = {}
     for scene in ws.budget.eth_scenes:
@@ -168,11 +159,11 @@ def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResul
         ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
         model = load_model(ckpt)
         t0 = time.perf_counter()
-        pset, path = ws.predict(model, test, _key("predict", run.marker, markers["test"], ckpt.name), f"imr:{ckpt}")
+        pset, path = ws.predict(model, test, stage_key("predict", run.marker, markers["test"], ckpt.name), f"imr:{ckpt}")
         imr = ws.metrics(path, lambda: pedestrian_metrics(pset, test) | {
             "joint": evaluate(pset, test, "multi")["multi"], "predict_seconds": time.perf_counter() - t0})
         base = Baseline("constant_velocity", 12, 20, 1.0 / ETH_UCY_FREQ_HZ)
-        bset, bpath = ws.predict(base, test, _key("predict", repr(base), markers["test"]))
+        bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
         cv = ws.metrics(bpath, lambda: pedestrian_metrics(bset, test))
         per_scene[scene] = {"imr": imr, "constant_velocity": cv, "checkpoint": ckpt.name,
                             "train_seconds": run.marker["train_seconds"], "steps": run.marker["global_step"],
@@ -200,7 +191,6 @@ def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResul
                     f"{p['train_seconds']:.0f} | {p['checkpoint']} | {p['imr']['minADE20_own']:.3f} |")
     res.sections.append("Per scene: data, training and the ETH/UCY-style minADE20 (argmin of ADE):\n\n" + "\n".join(info))
     res.data = {"per_scene": per_scene, "published": published, "ours": ours}
-    from imr.experiments.plots import eth_bar_plot
 
     bars = {name: {s: row[s][1] for s in scenes} for name, row in {**published, **ours}.items()}
     res.figures.append(eth_bar_plot(out / "eth_ucy_minfde20.png", bars, scenes, "ETH/UCY leave-one-out, minFDE20"))

@@ -7,13 +7,13 @@ from typing import Mapping, Sequence
 
 from matplotlib.figure import Figure
 
+from imr.viz.scene import crop_box, draw_scene, save_figure
+
 
 def loss_figure(path: Path, truth: Sequence, indices: Sequence[int], preds: Mapping[str, object],
                 title: str) -> Path:
     """Figure-3 analogue: one row per val scene ``truth[i] = (Scene, routes)``, one panel per
     ``preds`` label (a `PredictionSet` each), same crop in a row; route alternatives in purple."""
-    from imr.viz import crop_box, draw_scene, save_figure
-
     labels = list(preds)
     n = len(indices)
     fig = Figure(figsize=(5.0 * len(labels), 5.0 * n + 0.5), layout="constrained")
@@ -33,8 +33,6 @@ def loss_figure(path: Path, truth: Sequence, indices: Sequence[int], preds: Mapp
 def iterations_plot(path: Path, rows: Sequence[Mapping], metrics: Sequence[str], title: str) -> Path:
     """Accuracy (``metrics`` of each row, left axis) and latency (``latency_ms``, right axis)
     against the number of decoder iterations run at inference (``rows[i]["iterations"]``)."""
-    from imr.viz import save_figure
-
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
     n = [r["iterations"] for r in rows]
@@ -58,8 +56,6 @@ def iterations_plot(path: Path, rows: Sequence[Mapping], metrics: Sequence[str],
 def eth_bar_plot(path: Path, table: Mapping[str, Mapping[str, float]], scenes: Sequence[str], title: str) -> Path:
     """minFDE20 per ETH/UCY scene: one bar group per scene, one bar per method of ``table``."""
     import numpy as np
-
-    from imr.viz import save_figure
 
     fig = Figure(figsize=(8.0, 4.0), layout="constrained")
     ax = fig.add_subplot()

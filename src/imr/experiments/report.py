@@ -12,13 +12,13 @@ from pathlib import Path
 from typing import Callable, Sequence, TextIO
 
 from imr.experiments.budgets import get_budget
+from imr.experiments.eth import eth_ucy
 from imr.experiments.runner import Workspace, write_json, write_text
+from imr.experiments.specs import SYNTH_EXPERIMENTS
+from imr.pipeline.machine import machine_info
 
 
 def _experiments() -> dict[str, Callable]:
-    from imr.experiments.eth import eth_ucy
-    from imr.experiments.specs import SYNTH_EXPERIMENTS
-
     return {**SYNTH_EXPERIMENTS, "eth_ucy": eth_ucy}
 
 
@@ -41,8 +41,6 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
     the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members);
     ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out scenes."""
-    from imr.demo_report import machine_info
-
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")

@@ -2,15 +2,15 @@
 
 Layout under ``DIR/work/<budget>/``::
 
-    synth/{train,val}/        synthetic AV2 scenarios (`imr.demo.synth_split`)
-    cache/{train,val}/        their scene caches (`imr.demo.prep_split`)
-    train/<key>/              one training run per distinct RunConfig (`imr.demo.train_stage`)
+    synth/{train,val}/        synthetic AV2 scenarios (`imr.pipeline.stages.synth_split`)
+    cache/{train,val}/        their scene caches (`imr.pipeline.stages.prep_split`)
+    train/<key>/              one training run per distinct RunConfig (`imr.pipeline.stages.train_stage`)
     predictions/<key>.parquet predictions of one model / baseline on one split
-    predictions/<key>.metrics.json   its metrics (`imr.evaluate.evaluate` or ETH/UCY's)
+    predictions/<key>.metrics.json   its metrics (`imr.evaluation.evaluate.evaluate` or ETH/UCY's)
     eth_ucy/<scene>/...       ETH/UCY caches and runs (`imr.experiments.eth`)
 
 Reuse (decision, the demo's): every sub-run output carries a marker whose key hashes its
-parameters and the markers of its inputs (`imr.demo`); a sub-run whose key matches is not
+parameters and the markers of its inputs (`imr.pipeline.stages`); a sub-run whose key matches is not
 redone. The key of a training run is its whole resolved RunConfig, so experiments that train
 the same configuration (the mode_world seeds of the loss ablation, the decoder ablation and the
 ensemble) share one run. A second ``imr experiment`` only re-reads metrics and rewrites tables.
@@ -28,7 +28,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from imr.constants import AV2_NUM_FUTURE
+from imr.evaluation.evaluate import evaluate
 from imr.experiments.budgets import Budget
+from imr.inference.baselines import Baseline
+from imr.inference.checkpoint import load_model
+from imr.inference.predict import num_future_of, open_scenes, predict
+from imr.inference.predictions import read_predictions
+from imr.pipeline.markers import done, read_marker, stage_key, write_marker
+from imr.pipeline.stages import load_val_truth, predict_stage, prep_split, synth_split, train_stage
+from imr.training.run_config import load_run_config
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 SYNTH_CONFIG = REPO_ROOT / "configs" / "experiments" / "synth.yaml"
@@ -99,7 +108,6 @@ class Workspace:
         """``{"raw": {split: Path}, "cache": {split: Path}, "marker": {split: dict}}``, built once."""
         if self._synth is not None:
             return self._synth
-        from imr.demo import prep_split, synth_split
 
         b, out = self.budget, self.root
         raw = {s: out / "synth" / s for s in ("train", "val")}
@@ -116,15 +124,11 @@ class Workspace:
     def truth(self) -> list:
         """``[(Scene, routes)]`` of the synthetic val split (scenario folders with their sidecars)."""
         if self._truth is None:
-            from imr.demo import load_val_truth
-
             self._truth = load_val_truth(self.synth()["raw"]["val"])
         return self._truth
 
     def synth_config(self, overrides: tuple[str, ...], seed: int):
         """The RunConfig of one synthetic run: configs/experiments/synth.yaml + budget + ``overrides``."""
-        from imr.train_config import load_run_config
-
         b, d = self.budget, self.synth()
         fixed = [
             "data.source=synth", f"data.train_cache={d['cache']['train'].resolve()}",
@@ -145,8 +149,6 @@ class Workspace:
         """Train ``run_cfg`` into ``run_root/<key>`` (resuming a killed run) unless it is finished."""
         import torch
 
-        from imr.demo import train_stage
-
         self.say(f"train {label}: start")
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)
@@ -164,8 +166,6 @@ class Workspace:
         """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key)."""
         import torch
 
-        from imr.demo import predict_stage
-
         path = self.root / "predictions" / f"{key}.parquet"
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)
@@ -179,21 +179,15 @@ class Workspace:
         return pset, path
 
     def _predict_iterations(self, model, scenes, path: Path, key: str, iterations: int, source: str):
-        from imr.demo import _done, _write_marker
-        from imr.predict import predict
-        from imr.predictions import read_predictions
-
-        if _done(path, key) is not None and path.is_file():
+        if done(path, key) is not None and path.is_file():
             return read_predictions(path)
         pset = predict(model, scenes, path, batch_size=self.budget.predict_batch_size, iterations=iterations,
                        progress=False, source=source)
-        _write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
+        write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
         return pset
 
     def metrics(self, pred_path: Path, compute) -> dict:
         """``compute()`` cached in ``<pred>.metrics.json`` under the predictions' marker key."""
-        from imr.demo import read_marker
-
         key = (read_marker(pred_path) or {}).get("key")
         out = pred_path.with_name(pred_path.stem + ".metrics.json")
         if key is not None and out.is_file():
@@ -205,29 +199,18 @@ class Workspace:
         return result
 
     def model_metrics(self, run: TrainedRun, iterations: int | None = None) -> tuple[dict, Any, Path]:
-        """Val-split predictions and `imr.evaluate.evaluate` metrics of ``run``'s last.ckpt."""
-        from imr.checkpoint import load_model
-        from imr.demo import _key
-        from imr.evaluate import evaluate
-        from imr.predict import open_scenes
-
+        """Val-split predictions and `imr.evaluation.evaluate.evaluate` metrics of ``run``'s last.ckpt."""
         d = self.synth()
         ckpt = run.checkpoint("last")
-        key = _key("predict", run.marker, d["marker"]["val"], iterations)
+        key = stage_key("predict", run.marker, d["marker"]["val"], iterations)
         pset, path = self.predict(load_model(ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}", iterations)
         return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset, path
 
     def baseline_metrics(self, name: str) -> tuple[dict, Any]:
         """Val-split metrics of the baseline ``name`` (constant_velocity or cv_multi, K=6)."""
-        from imr.baselines import Baseline
-        from imr.constants import AV2_NUM_FUTURE
-        from imr.demo import _key
-        from imr.evaluate import evaluate
-        from imr.predict import num_future_of, open_scenes
-
         d = self.synth()
         scenes = open_scenes(d["cache"]["val"])
         t_f, dt = num_future_of(scenes, AV2_NUM_FUTURE)
         base = Baseline(name, t_f, 6, dt)
-        pset, path = self.predict(base, scenes, _key("predict", repr(base), d["marker"]["val"]))
+        pset, path = self.predict(base, scenes, stage_key("predict", repr(base), d["marker"]["val"]))
         return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset

@@ -2,7 +2,7 @@
 ``anchor_ablation``.
 
 Each one trains (or reuses) its runs in a `Workspace`, scores them on the synthetic val split
-with `imr.evaluate.evaluate` and returns an `ExperimentResult` (markdown sections, the JSON of
+with `imr.evaluation.evaluate.evaluate` and returns an `ExperimentResult` (markdown sections, the JSON of
 every number, and the figures it drew). Shared choices:
 
 - every run of one budget sees the same data, steps and model size; only the switch under
@@ -10,7 +10,7 @@ every number, and the figures it drew). Shared choices:
 - the IMR default (``loss.regression=mode_world``, iterative decoder) is spelled the same way
   everywhere, so its seeds are trained once and shared by all three experiments;
 - baselines: constant velocity (K = 1) and the 6-hypothesis constant turn rate (K = 6) of
-  `imr.baselines`, through the same predict / evaluate path.
+  `imr.inference.baselines`, through the same predict / evaluate path.
 """
 
 from __future__ import annotations
@@ -21,15 +21,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from imr.data.dataset import collate
+from imr.evaluation.evaluate import evaluate
+from imr.experiments.plots import iterations_plot, loss_figure
 from imr.experiments.runner import Workspace
 from imr.experiments.tables import (
-    EXTRA_COLUMNS,
-    MULTI_COLUMNS,
-    SINGLE_COLUMNS,
-    aggregate,
-    markdown_table,
-    single,
+    EXTRA_COLUMNS, MULTI_COLUMNS, SINGLE_COLUMNS, aggregate, flatten, markdown_table, single,
 )
+from imr.inference.checkpoint import load_model
+from imr.inference.ensemble import ensemble
+from imr.inference.predict import open_scenes
+from imr.inference.predictions import read_predictions, write_predictions
+from imr.pipeline.gallery import pick_gallery
+from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 
 LOSSES = ("mode", "world", "mode_world")
 IMR_DEFAULT = ("loss.regression=mode_world",)  # the shared spelling of the default run
@@ -78,9 +82,6 @@ def metric_tables(rows: dict[str, dict], with_run: bool = True) -> list[str]:
 
 def loss_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
     """loss.regression in {mode, world, mode_world}, iterative decoder, ``seeds`` each."""
-    from imr.demo_report import pick_gallery
-    from imr.experiments.plots import loss_figure
-
     res = ExperimentResult("loss_ablation")
     per_loss, first_pset = {}, {}
     for loss in LOSSES:
@@ -114,8 +115,6 @@ def forward_latency(model, scenes, batch_size: int, num_batches: int, iterations
     ``num_batches`` batches of ``scenes`` (collated once; one untimed warm-up pass)."""
     import torch
 
-    from imr.data.dataset import collate
-
     n = min(len(scenes), batch_size * num_batches)
     batches = [collate([scenes[j] for j in range(i, min(i + batch_size, n))]) for i in range(0, n, batch_size)]
     model.eval()
@@ -136,10 +135,6 @@ def decoder_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experi
     plus accuracy and latency vs the number of inference iterations of the seed-``seeds[0]``
     model of each."""
     import torch
-
-    from imr.checkpoint import load_model
-    from imr.experiments.plots import iterations_plot
-    from imr.predict import open_scenes
 
     res = ExperimentResult("decoder_ablation")
     variants = {"iterative": (IMR_DEFAULT, "IMR, iterative decoder"),
@@ -190,8 +185,6 @@ def decoder_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experi
 
 
 def _flat(m: dict) -> dict:
-    from imr.experiments.tables import flatten
-
     return flatten(m)
 
 
@@ -200,11 +193,6 @@ def _flat(m: dict) -> dict:
 
 def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
     """Weighted k-means ensemble of the mode_world ``seeds`` vs their mean and the best member."""
-    from imr.demo import _done, _key, _write_marker, read_marker
-    from imr.ensemble import ensemble
-    from imr.evaluate import evaluate
-    from imr.predictions import read_predictions, write_predictions
-
     res = ExperimentResult("ensemble")
     members, psets, keys = [], [], []
     for s in seeds:
@@ -215,15 +203,15 @@ def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Exp
         keys.append(read_marker(path)["key"])
     rows = {}
     for mode in ("multi", "single"):
-        key = _key("ensemble", mode, keys)
+        key = stage_key("ensemble", mode, keys)
         path = ws.root / "predictions" / f"ensemble_{mode}_{key}.parquet"
-        if _done(path, key) is None or not path.is_file():
+        if done(path, key) is None or not path.is_file():
             from threadpoolctl import threadpool_limits
 
             t0 = time.perf_counter()
             with threadpool_limits(1):  # k-means on a busy CPU: one OpenMP thread is ~15x faster here
                 write_predictions(ensemble(psets, mode=mode), path)
-            _write_marker(path, {"key": key, "done": True, "seconds": time.perf_counter() - t0})
+            write_marker(path, {"key": key, "done": True, "seconds": time.perf_counter() - t0})
         ens = read_predictions(path)
         m = ws.metrics(path, lambda: evaluate(ens, ws.truth(), "both"))
         rows[f"ensemble of {len(seeds)} ({mode}: k-means over {'worlds' if mode == 'multi' else 'each agent’s modes'})"] = single(m)

@@ -1,6 +1,6 @@
 """Seed aggregation and markdown tables of experiment metrics.
 
-Metrics are the nested dicts `imr.evaluate.evaluate` returns (``{"multi": {...}, "single":
+Metrics are the nested dicts `imr.evaluation.evaluate.evaluate` returns (``{"multi": {...}, "single":
 {...}, "synthetic": {...}}``); `flatten` names them ``group/metric``. Over seeds a cell is
 ``mean ± std`` with the *sample* standard deviation (``ddof = 1``, the spread one would expect
 between two seeds); with one seed the std is undefined and the cell shows the mean only.

@@ -4,10 +4,10 @@ Each agent's motion at ``T_h - 1`` is its last observed step (``p[T_h-1] - p[T_h
 own frame), so no step length is needed and the anchors work at any frequency (AV2 10 Hz,
 ETH/UCY 2.5 Hz). A hypothesis ``(speed scale s, turn phi)`` rolls that step out at constant
 speed ``s * |step|`` while the heading turns at a constant rate, by ``phi`` radians over the
-whole horizon (`imr.baselines.turn_rollout`, the exact integral of constant-turn-rate motion).
+whole horizon (`imr.geometry.turn_rollout`, the exact integral of constant-turn-rate motion).
 
 `HYPOTHESES` lists them in world order; the first six are the constant-turn-rate baseline's
-(`imr.baselines.MULTI_HYPOTHESES`, whose yaw rates over AV2's 6 s give the turns here) so that
+(`imr.inference.baselines.MULTI_HYPOTHESES`, whose yaw rates over AV2's 6 s give the turns here) so that
 ``anchor: kinematic`` starts where the ``cv_multi`` baseline is. Up to 20 worlds (ETH/UCY's K).
 """
 
@@ -15,10 +15,9 @@ from __future__ import annotations
 
 import torch
 
-from imr.baselines import turn_rollout
 from imr.batch import Batch
 from imr.constants import NUM_KINEMATIC_ANCHORS
-from imr.geometry import rotate
+from imr.geometry import rotate, turn_rollout
 
 # (speed scale, turn over the horizon [rad]) per world
 HYPOTHESES: tuple[tuple[float, float], ...] = (

@@ -30,7 +30,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 from imr.constants import TrackCategory
-from imr.predictions import PredictionFormatError, PredictionSet, ScenePrediction
+from imr.inference.predictions import PredictionFormatError, PredictionSet, ScenePrediction
 
 SCORED_CATEGORIES = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
 

@@ -1,4 +1,4 @@
-"""Drawing the vector map of a `Scene` on a matplotlib axis (used by `imr.viz`).
+"""Drawing the vector map of a `Scene` on a matplotlib axis (used by `imr.viz.scene`).
 
 Layers, bottom to top: drivable areas (light grey fill), pedestrian crossings (hatched),
 centrelines (faint dotted), lane boundaries styled by their AV2 mark type: yellow marks in

@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from imr.data.dataset import SceneDataset, collate
 from imr.data.scene import Scene
-from imr.train_config import DataConfig
+from imr.training.run_config import DataConfig
 
 
 class MissingCacheError(FileNotFoundError):

@@ -1,9 +1,9 @@
-"""Score a `PredictionSet` against ground-truth scenes with the AV2 metrics (`imr.metrics`).
+"""Score a `PredictionSet` against ground-truth scenes with the AV2 metrics (`imr.evaluation.metrics`).
 
 Which agents count:
 - multi-agent: every SCORED or FOCAL track whose whole future (``T_f`` steps) is observed;
   worlds are shared by all of them. A scene without such tracks is skipped.
-- single-agent: the focal track (its valid future steps; see `imr.metrics`). Scenes without a
+- single-agent: the focal track (its valid future steps; see `imr.evaluation.metrics`). Scenes without a
   focal track (ETH/UCY) are skipped.
 Both need these tracks in the predictions; a missing one is an error, not a silent skip.
 
@@ -28,7 +28,7 @@ import numpy as np
 
 from imr.constants import AV2_MISS_THRESHOLD_M, TrackCategory
 from imr.data.scene import Scene
-from imr.metrics import (
+from imr.evaluation.metrics import (
     AdeOf,
     Pooling,
     aggregate_world_errors,
@@ -36,7 +36,7 @@ from imr.metrics import (
     single_agent_errors,
     world_errors,
 )
-from imr.predictions import PredictionSet, ScenePrediction
+from imr.inference.predictions import PredictionSet, ScenePrediction
 
 Benchmark = Literal["multi", "single", "both"]
 SCORED_CATEGORIES = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
@@ -255,7 +255,7 @@ def evaluate_paths(
     predictions: str | os.PathLike, data: str | os.PathLike, benchmark: Benchmark = "both", **kwargs
 ) -> dict:
     """`evaluate` of a prediction file on a data folder or cache (what ``imr eval`` calls)."""
-    from imr.predictions import read_predictions
+    from imr.inference.predictions import read_predictions
 
     return evaluate(read_predictions(predictions), load_ground_truth(data), benchmark, **kwargs)
 

@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Literal
 
 from imr.config import ConfigError, load_config
-from imr.loss import LossConfig
+from imr.training.loss import LossConfig
 from imr.model.config import ModelConfig
 
 # Validation metrics (lower is better) a run can pick best.ckpt by: "val/<name><K>" with K
-# the model's num_modes or 1, as logged by imr.metrics_torch.ForecastMetrics.
+# the model's num_modes or 1, as logged by imr.evaluation.metrics_torch.ForecastMetrics.
 MONITOR_NAMES = ("avgBrierMinFDE", "avgMinFDE", "avgMinADE", "actorMR", "brierMinFDE", "minFDE", "minADE", "MR")
 _MONITOR_RE = re.compile(r"val/(" + "|".join(MONITOR_NAMES) + r")(\d+)")
 
@@ -130,7 +130,7 @@ class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     """model sizes and switches (imr.model.config)"""
     loss: LossConfig = field(default_factory=LossConfig)
-    """loss weights (imr.loss)"""
+    """loss weights (imr.training.loss)"""
     optim: OptimConfig = field(default_factory=OptimConfig)
     """AdamW and the learning-rate schedule"""
     trainer: TrainerConfig = field(default_factory=TrainerConfig)

@@ -134,7 +134,7 @@ def scene_agent_weights(batch: Batch) -> torch.Tensor:
 
 
 def _check(pred: Prediction, batch: Batch, cfg: LossConfig) -> None:
-    where = "imr.loss.compute_loss"
+    where = "imr.training.loss.compute_loss"
     if pred.loc.dim() != 6 or pred.loc.shape[-1] != 2:
         raise ValueError(
             f"{where}: pred.loc must be [I, B, A, K, T_f, 2], got {tuple(pred.loc.shape)}"

@@ -35,6 +35,7 @@ import math
 import torch
 
 from imr import geometry
+from imr.geometry import turn_rollout
 from imr.batch import Batch, Prediction
 from imr.constants import AV2_FREQ_HZ
 
@@ -48,7 +49,6 @@ MULTI_HYPOTHESES: tuple[tuple[float, float, float], ...] = (
     (0.0, 0.0, 0.10),
 )
 BASELINES = ("constant_velocity", "cv_multi")
-_SMALL_YAW_RATE = 1e-6  # rad/s below which the straight-line limit of M is used
 
 
 def last_velocity_local(batch: Batch) -> torch.Tensor:
@@ -57,26 +57,6 @@ def last_velocity_local(batch: Batch) -> torch.Tensor:
     now = batch.agent_valid[:, :, -1] & batch.agent_mask  # [B, A]
     v_local = geometry.rotate(v, -batch.agent_theta.double())  # [B, A, 2]
     return torch.where(now[..., None], v_local, torch.zeros_like(v_local))
-
-
-def turn_rollout(v: torch.Tensor, speed_scale: torch.Tensor, yaw_rate: torch.Tensor, num_future: int, dt: float) -> torch.Tensor:
-    """Positions of constant-yaw-rate motion from the origin.
-
-    ``v [B, A, 2]`` initial velocity, ``speed_scale [K]``, ``yaw_rate [K]`` (rad/s) ->
-    ``[B, A, K, T_f, 2]`` float64 positions at ``t = dt, 2 dt, ..., T_f dt``.
-    """
-    t = torch.arange(1, num_future + 1, dtype=torch.float64, device=v.device) * dt  # [T_f]
-    w = yaw_rate.double().to(v.device)[:, None]  # [K, 1]
-    wt = w * t  # [K, T_f]
-    straight = w.abs() < _SMALL_YAW_RATE  # [K, 1]
-    w_safe = torch.where(straight, torch.ones_like(w), w)
-    a = torch.where(straight, t.expand_as(wt), torch.sin(wt) / w_safe)  # [K, T_f] M[0, 0] = M[1, 1]
-    b = torch.where(straight, torch.zeros_like(wt), (1.0 - torch.cos(wt)) / w_safe)  # [K, T_f] M[1, 0] = -M[0, 1]
-    vx, vy = v.double()[..., 0, None, None], v.double()[..., 1, None, None]  # [B, A, 1, 1]
-    s = speed_scale.double().to(v.device)[:, None]  # [K, 1]
-    x = s * (a * vx - b * vy)  # [B, A, K, T_f]
-    y = s * (b * vx + a * vy)
-    return torch.stack([x, y], -1)
 
 
 def _prediction(loc: torch.Tensor, prob: torch.Tensor, batch: Batch) -> Prediction:

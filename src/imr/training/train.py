@@ -10,10 +10,10 @@ A run folder holds::
     tensorboard/                TensorBoard events
     csv/metrics.csv             the same scalars as CSV
 
-Checkpoints are written atomically (`imr.checkpoint.AtomicCheckpointIO`) and hold only plain
+Checkpoints are written atomically (`imr.inference.checkpoint.AtomicCheckpointIO`) and hold only plain
 data, so they load with ``weights_only=True``. ``resume`` continues a run from its
-``last.ckpt`` (mid-epoch too: data order and RNG continue exactly, see `imr.datamodule` and
-`imr.module`).
+``last.ckpt`` (mid-epoch too: data order and RNG continue exactly, see `imr.training.datamodule` and
+`imr.training.module`).
 
 The same call runs on many devices: ``trainer.devices`` / ``num_nodes`` / ``strategy``
 (e.g. ``ddp``) go to Lightning, whose launcher re-runs the same command once per extra local
@@ -37,11 +37,11 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 
-from imr.checkpoint import AtomicCheckpointIO
+from imr.inference.checkpoint import AtomicCheckpointIO
 from imr.config import to_dict
-from imr.datamodule import SceneDataModule
-from imr.module import IMRModule
-from imr.train_config import RunConfig
+from imr.training.datamodule import SceneDataModule
+from imr.training.module import IMRModule
+from imr.training.run_config import RunConfig
 
 RUN_DIR_ENV = "IMR_RUN_DIR"
 CONFIG_NAME = "config.yaml"

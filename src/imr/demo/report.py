@@ -8,14 +8,23 @@ mode coverage. The best value of each row is bold.
 
 from __future__ import annotations
 
+import csv
 import os
-import platform
 import shlex
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
+
+from imr.demo.config import DemoConfig, describe
+from imr.inference.predict import iteration_path, predict
+from imr.inference.predictions import read_predictions
+from imr.pipeline.gallery import pick_gallery
+from imr.pipeline.machine import machine_info
+from imr.pipeline.markers import done, write_marker
+from imr.training.run_config import RunConfig
+from imr.viz.scene import crop_box, draw_scene, iterations_figure, save_figure
 
 # (group, metric name without K, K of the row or None, higher is better, meaning)
 ROWS: tuple[tuple[str, str, int | None, bool, str], ...] = (
@@ -85,30 +94,10 @@ def verdict(metrics: dict[str, dict], model: str = "IMR", baseline: str = "const
 # --- gallery ------------------------------------------------------------------------------
 
 
-def pick_gallery(truth: list, n: int) -> list[int]:
-    """Indices of ``n`` val scenes, multimodal ones first: the focal agent has >= 2 possible routes."""
-    def n_routes(scene, routes) -> int:
-        if not routes or scene.focal_index < 0:
-            return 0
-        alt = routes.get(str(scene.agents.track_id[scene.focal_index]))
-        return 0 if alt is None else int((np.asarray(alt.probabilities) > 0).sum())
-
-    counts = [n_routes(s, r) for s, r in truth]
-    order = sorted(range(len(truth)), key=lambda i: (counts[i] < 2, i))
-    return order[:n]
-
-
 def draw_gallery(fig_dir: Path, truth: list, preds: dict, model, n: int, key: str) -> tuple[list[Path], bool]:
     """``n`` PNGs, panels IMR | constant velocity on the same crop, plus one decoder-refinement
     figure; reused when their marker matches ``key``. Returns (paths, reused)."""
-    from matplotlib.figure import Figure
-
-    from imr.demo import _done, _write_marker
-    from imr.predict import iteration_path, predict
-    from imr.predictions import read_predictions
-    from imr.viz import crop_box, draw_scene, iterations_figure, save_figure
-
-    m = _done(fig_dir, key)
+    m = done(fig_dir, key)
     if m is not None and all(Path(fig_dir / f).is_file() for f in m["figures"]):
         return [fig_dir / f for f in m["figures"]], True
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -140,7 +129,7 @@ def draw_gallery(fig_dir: Path, truth: list, preds: dict, model, n: int, key: st
             path = fig_dir / f"refinement_{scene.scenario_id}.png"
             save_figure(fig, path)
             paths.append(path)
-    _write_marker(fig_dir, {"key": key, "done": True, "figures": [p.name for p in paths]})
+    write_marker(fig_dir, {"key": key, "done": True, "figures": [p.name for p in paths]})
     return paths, False
 
 
@@ -149,11 +138,6 @@ def training_curves(run_dir: Path, path: Path) -> Path | None:
 
     Returns ``path`` (a PNG), or None when the run logged nothing.
     """
-    import csv
-
-    from matplotlib.figure import Figure
-
-    from imr.viz import save_figure
 
     file = run_dir / "csv" / "metrics.csv"
     if not file.is_file():
@@ -186,33 +170,14 @@ def training_curves(run_dir: Path, path: Path) -> Path | None:
 # --- machine and report -------------------------------------------------------------------
 
 
-def machine_info() -> dict[str, Any]:
-    """nproc, CPU model, OS, Python / torch versions, torch threads, GPU (if any)."""
-    import torch
-
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
-    return {"nproc": usable, "cpu_count": os.cpu_count(), "cpu": cpu, "os": platform.platform(),
-            "python": platform.python_version(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(), "gpu": gpu}
-
-
 @dataclass
 class DemoResult:
     """Everything the report shows."""
 
-    cfg: Any  # DemoConfig
+    cfg: DemoConfig
     out: Path
     run_dir: Path
-    run_cfg: Any  # RunConfig
+    run_cfg: RunConfig
     train: dict  # the training stage marker
     metrics: dict[str, dict]
     figures: list[Path]
@@ -254,8 +219,6 @@ def commands(r: DemoResult) -> str:
 
 def write_report(r: DemoResult) -> Path:
     """Write ``out/report.md`` atomically; returns its path."""
-    from imr.demo import describe
-
     m, t = machine_info(), r.train
     first = next(iter(r.metrics.values()))
     quick = " (`--quick`: a tiny model trained for a few steps; the numbers only show that the pipeline runs)" \
@@ -273,14 +236,14 @@ def write_report(r: DemoResult) -> Path:
 Validation: {r.cfg.num_val} synthetic scenarios (seed {r.cfg.seed}, indices from {r.cfg.val_offset}),
 {first.get('multi', {}).get('num_actors', '?')} scored actors, {first.get('single', {}).get('num_agents', '?')} focal agents,
 {first.get('synthetic', {}).get('num_alternatives', '?')} ground-truth route alternatives; training: {r.cfg.num_train} scenarios.
-Every predictor goes through the same `imr predict` → predictions file → `imr.evaluate` path.
+Every predictor goes through the same `imr predict` → predictions file → `imr.evaluation.evaluate` path.
 
 ## Metrics
 
 {metrics_table(r.metrics)}
 
 Constant velocity has a single world, so its K=6 rows are its single-world values. Constant
-turn rate (`cv_multi`) is the hand-set 6-hypothesis baseline of `imr.baselines`. Ground-truth
+turn rate (`cv_multi`) is the hand-set 6-hypothesis baseline of `imr.inference.baselines`. Ground-truth
 collision rate (reference): {first.get('multi', {}).get('gt_collision_rate', float('nan')):.3f}.
 All numbers: `metrics.json`.
 
@@ -331,5 +294,4 @@ Demo parameters: `{describe(r.cfg)}`
     return path
 
 
-__all__ = ["DemoResult", "ROWS", "draw_gallery", "machine_info", "metric_value", "metrics_table",
-           "pick_gallery", "verdict", "write_report"]
+__all__ = ["DemoResult", "ROWS", "draw_gallery", "metric_value", "metrics_table", "verdict", "write_report"]

@@ -3,7 +3,7 @@
 One step function (`IMRModule.step`) serves train, val and test: forward, loss, logs, and
 (val/test) metric updates. Choices:
 
-- **Schedule**: AdamW over `imr.optim.param_groups`; cosine annealing to ``eta_min`` either
+- **Schedule**: AdamW over `imr.training.optim.param_groups`; cosine annealing to ``eta_min`` either
   per optimiser step over the whole run (``optim.interval = "step"``, the default; total steps
   = ``trainer.estimated_stepping_batches``) or per epoch over ``max_epochs`` (QCNet's way).
   Gradient clipping is done by the Trainer (``gradient_clip_val``).
@@ -16,7 +16,7 @@ One step function (`IMRModule.step`) serves train, val and test: forward, loss, 
   ``val/avgMinFDE6``, ``val/avgBrierMinFDE6`` (plus whatever else it computes).
 - **Exact resume**: the torch RNG states are saved in every checkpoint and restored right
   before the first training batch after a resume, so dropout masks continue as in an
-  uninterrupted run (the data order is resumed by `imr.datamodule`).
+  uninterrupted run (the data order is resumed by `imr.training.datamodule`).
 """
 
 from __future__ import annotations
@@ -27,13 +27,13 @@ import lightning.pytorch as pl
 import torch
 
 from imr.batch import Batch, Prediction
-from imr.checkpoint import CONFIG_KEY
+from imr.inference.checkpoint import CONFIG_KEY
 from imr.config import from_dict, to_dict
-from imr.loss import compute_loss
-from imr.metrics_torch import ForecastMetrics
+from imr.training.loss import compute_loss
+from imr.evaluation.metrics_torch import ForecastMetrics
 from imr.model.imr import IMR
-from imr.optim import build_optimizer, warmup_cosine
-from imr.train_config import RunConfig
+from imr.training.optim import build_optimizer, warmup_cosine
+from imr.training.run_config import RunConfig
 
 _RNG_KEY = "imr_rng"
 _SKIPPED_KEY = "imr_skipped_batches"

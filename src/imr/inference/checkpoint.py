@@ -107,13 +107,13 @@ def _atomic_checkpoint_io_class() -> type[TorchCheckpointIO]:
         ) -> dict[str, Any]:
             return safe_torch_load(path, map_location=map_location)
 
-    # found, pickled and shown as imr.checkpoint.AtomicCheckpointIO (see __getattr__ below)
+    # found, pickled and shown as imr.inference.checkpoint.AtomicCheckpointIO (see __getattr__ below)
     AtomicCheckpointIO.__module__, AtomicCheckpointIO.__qualname__ = __name__, LAZY_CHECKPOINT_IO
     return AtomicCheckpointIO
 
 
 def __getattr__(name: str) -> Any:
-    """``imr.checkpoint.AtomicCheckpointIO``: imports Lightning on first access only."""
+    """``imr.inference.checkpoint.AtomicCheckpointIO``: imports Lightning on first access only."""
     if name == LAZY_CHECKPOINT_IO:
         cls = _atomic_checkpoint_io_class()
         globals()[name] = cls  # later lookups skip this hook

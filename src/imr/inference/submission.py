@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, TrackCategory
 from imr.data.scene import Scene
 from imr.paths import atomic_output
-from imr.predictions import PredictionSet, ScenePrediction
+from imr.inference.predictions import PredictionSet, ScenePrediction
 
 SUM_TOLERANCE = 1e-3  # |sum(p) - 1| above this is refused; below it p is renormalised
 TIE_EPS = 1e-9  # step used to break exact probability ties

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, Subset
 from imr.batch import Prediction
 from imr.data.dataset import SceneDataset, collate
 from imr.data.scene import Scene
-from imr.predictions import PredictionSet, concatenate, from_model_output, write_predictions
+from imr.inference.predictions import PredictionSet, concatenate, from_model_output, write_predictions
 
 Model = Callable[..., Prediction]  # model(batch, iterations=n) -> Prediction
 
@@ -133,7 +133,7 @@ def predict(
 ) -> PredictionSet:
     """Predictions of ``model`` for every scene of ``data`` (global frame), written to ``out``.
 
-    ``model(batch, iterations=n) -> Prediction`` (an `IMR` or a `imr.baselines.Baseline`);
+    ``model(batch, iterations=n) -> Prediction`` (an `IMR` or a `imr.inference.baselines.Baseline`);
     ``iterations`` = decoder iterations to run (early exit; None: the model's default); the
     file holds the last one run (its index is recorded). ``all_iterations``: also write every
     iteration to ``iteration_path(out, i)``. ``limit``: only the first ``limit`` scenes.

@@ -1,6 +1,6 @@
 """Pictures of a scene and its predicted worlds (matplotlib, Agg backend; no display needed).
 
-`draw_scene(ax, scene, pred)` draws, bottom to top: the map (`imr.viz_map`), the predicted
+`draw_scene(ax, scene, pred)` draws, bottom to top: the map (`imr.viz.map`), the predicted
 worlds in blue (opacity and width grow with the world's probability; the focal agent's
 endpoints carry the probabilities), the ground-truth future in orange, the observed history in
 green (scored agents bold, other moving agents faint), the agents' boxes at ``t = T_h - 1``
@@ -30,8 +30,8 @@ from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
 from imr.constants import DYNAMIC_OBJECT_TYPES, ObjectType, TrackCategory
 from imr.data.scene import Scene
-from imr.predictions import ScenePrediction
-from imr.viz_map import draw_map
+from imr.inference.predictions import ScenePrediction
+from imr.viz.map import draw_map
 
 HISTORY, FUTURE, PREDICTED, FOCAL, EGO, OTHER = "#2ca02c", "#ff7f0e", "#1f5fbf", "#d62728", "#444444", "#8fbf8f"
 ROUTE = "#8e44ad"  # synthetic route alternatives (purple: amber dashes are lane marks)

@@ -1,0 +1,1 @@
+"""`imr demo`: the whole pipeline on the synthetic AV2 world, and its report."""

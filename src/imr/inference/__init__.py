@@ -1,0 +1,1 @@
+"""Inference: checkpoints, `predict` into prediction files, baselines, ensembles, AV2 submissions."""

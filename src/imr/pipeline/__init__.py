@@ -1,0 +1,1 @@
+"""Pipeline stages the demo and the experiments compose: synth, prep, train, predict, score, with done-markers."""

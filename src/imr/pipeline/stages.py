@@ -1,0 +1,141 @@
+"""The pipeline's stages, each reusable by its done-marker (`imr.pipeline.markers`).
+
+`synth_split` (synthetic scenarios) -> `prep_split` (scene cache) -> `train_stage` (a
+training run folder, resumed when killed) -> `predict_stage` (a predictions file) ->
+`load_val_truth` (what `imr.evaluation.evaluate.evaluate` scores against). `imr demo` and the
+experiments compose them.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+from imr.config import to_dict
+from imr.data.cache import SceneCache, prep
+from imr.data.synth import generate_dataset, scenario_id
+from imr.evaluation.evaluate import load_ground_truth
+from imr.inference.checkpoint import safe_torch_load
+from imr.inference.predict import predict
+from imr.inference.predictions import read_predictions
+from imr.pipeline.markers import done, read_marker, stage_key, write_marker
+from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+
+
+def resolve_config_path(config: str | os.PathLike) -> Path:
+    """``config`` as given if it exists, else relative to the repository; error if neither."""
+    path = Path(config)
+    for cand in (path, REPO_ROOT / path):
+        if cand.is_file():
+            return cand.resolve()
+    raise FileNotFoundError(f"{config}: training config not found (looked in {Path.cwd()} and {REPO_ROOT}); "
+                            "give an existing RunConfig YAML with --config")
+
+
+# --- stages -------------------------------------------------------------------------------
+
+
+def synth_split(out: Path, num: int, seed: int, offset: int, workers: int, progress: bool) -> tuple[dict, bool]:
+    """Synthetic scenarios ``offset .. offset + num - 1`` of dataset ``seed`` in ``out``: (marker, reused).
+
+    A killed run continues from its first missing scenario.
+    """
+    key = stage_key("synth", num, seed, offset)
+    if (m := done(out, key)) is not None:
+        return m, True
+    m = read_marker(out)
+    if out.exists() and (m is None or m.get("key") != key):
+        shutil.rmtree(out)  # another split's scenarios (or unknown content): start over
+    out.mkdir(parents=True, exist_ok=True)
+    write_marker(out, {"key": key, "done": False})
+    for tmp in out.glob(".*"):  # temp folders of scenarios that a kill interrupted
+        if tmp.is_dir():
+            shutil.rmtree(tmp)
+    ids = [scenario_id(seed, offset + k) for k in range(num)]
+    have = lambda sid: (out / sid / f"scenario_{sid}.parquet").is_file()  # noqa: E731
+    first = next((k for k, sid in enumerate(ids) if not have(sid)), num)
+    if first < num:
+        generate_dataset(out, num - first, seed, workers=workers, index_offset=offset + first, progress=progress)
+    missing = [sid for sid in ids if not have(sid)]
+    if missing:
+        raise RuntimeError(f"{out}: {len(missing)} scenarios missing after generation (first: {missing[0]})")
+    info = {"key": key, "done": True, "num_scenes": num, "seed": seed, "index_offset": offset, "created": time.time()}
+    return write_marker(out, info), False
+
+
+def prep_split(raw: Path, raw_marker: dict, out: Path, workers: int, progress: bool) -> tuple[dict, bool]:
+    """Scene cache of the synthetic folder ``raw`` at ``out``: (marker, reused)."""
+    key = stage_key("prep", raw_marker)
+    if (m := done(out, key)) is not None and (out / "index.json").is_file():
+        return m, True
+    m = read_marker(out)
+    if out.exists() and (m is None or m.get("key") != key):
+        shutil.rmtree(out)  # built from other scenarios
+    out.mkdir(parents=True, exist_ok=True)
+    write_marker(out, {"key": key, "done": False})
+    summary = prep("synth", raw, out, workers=workers, progress=progress)
+    if summary.num_failed:
+        path, reason = summary.failures[0]
+        raise RuntimeError(f"{summary.num_failed} scenarios could not be cached (first: {path}: {reason})")
+    if summary.num_scenes != raw_marker["num_scenes"]:
+        raise RuntimeError(f"{out}: {summary.num_scenes} scenes cached, {raw_marker['num_scenes']} expected")
+    info = {"key": key, "done": True, "num_scenes": summary.num_scenes, "created": time.time()}
+    return write_marker(out, info), False
+
+
+def check_cache(path: Path, marker: dict) -> None:
+    """The cache at ``path`` opens and holds the number of scenes its marker says."""
+    n = len(SceneCache(path))
+    if n != marker["num_scenes"]:
+        raise RuntimeError(f"{path}: {n} scenes, {marker['num_scenes']} expected; delete it and rerun the demo")
+
+
+def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tuple[Path, dict, bool]:
+    """Train ``run_cfg`` into ``out/train/<key>`` (resume a killed run): (run folder, marker, reused)."""
+    for split, marker in (("train", train_marker), ("val", val_marker)):
+        check_cache(Path(getattr(run_cfg.data, f"{split}_cache")), marker)
+    settings = to_dict(run_cfg)
+    settings["trainer"].pop("enable_progress_bar", None)  # how it looks does not change what it learns
+    key = stage_key("train", settings, train_marker, val_marker)
+    run_dir = (out / "train" / key).resolve()
+    last = run_dir / CHECKPOINT_DIR / LAST_CKPT
+    if (m := done(run_dir, key)) is not None and last.is_file():
+        return run_dir, m, True
+    resume = last.is_file()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_marker(run_dir, {"key": key, "done": False})
+    t0 = time.perf_counter()
+    train(run_cfg, run_dir=None if resume else run_dir, resume=run_dir if resume else None)
+    seconds = time.perf_counter() - t0
+    if not last.is_file():
+        raise RuntimeError(f"training ended without {last}; see the Lightning output above")
+    ckpt = safe_torch_load(last)
+    info = {"key": key, "done": True, "train_seconds": seconds, "resumed": resume,
+            "global_step": int(ckpt.get("global_step", -1)), "epoch": int(ckpt.get("epoch", -1)),
+            "checkpoint": str(last), "created": time.time()}
+    return run_dir, write_marker(run_dir, info), False
+
+
+def predict_stage(model, scenes, out_file: Path, key: str, batch_size: int, progress: bool,
+                  source: str = ""):
+    """Predictions of ``model`` on ``scenes`` in ``out_file`` (reused if its marker matches ``key``).
+
+    Returns ``(PredictionSet, reused)``.
+    """
+    if done(out_file, key) is not None and out_file.is_file():
+        return read_predictions(out_file), True
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    pset = predict(model, scenes, out_file, batch_size=batch_size, progress=progress, source=source)
+    write_marker(out_file, {"key": key, "done": True, "num_scenes": len(pset), "created": time.time()})
+    return pset, False
+
+
+def load_val_truth(val_raw: Path) -> list:
+    """``[(Scene, routes)]`` of every synthetic val scenario (read once, scored three times)."""
+    return list(load_ground_truth(val_raw))
+
+

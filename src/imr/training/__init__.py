@@ -1,0 +1,1 @@
+"""Training: the run config, the loss, the optimiser, the LightningModule and DataModule, `train`."""
