@@ -1,4 +1,4 @@
-"""`imr.paths.atomic_output`: all-or-nothing writes with normal permissions."""
+"""`imr.io.atomic_output`: all-or-nothing writes with normal permissions."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from imr.paths import atomic_output
+from imr.io import atomic_output
 
 
 def test_success_replaces_with_umask_permissions(tmp_path):
@@ -31,3 +31,12 @@ def test_failure_keeps_the_previous_file_and_leaves_no_temporary(tmp_path):
             raise RuntimeError("killed")
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_concurrent_atomic_writes_of_one_file_use_distinct_temp_names(tmp_path):
+    path = tmp_path / "out.json"
+    with atomic_output(path) as a, atomic_output(path) as b:
+        assert a != b
+        a.write_text("a")
+        b.write_text("b")
+    assert path.read_text() == "a" and sorted  # the last to finish wins; no temp file is left(p.name for p in tmp_path.iterdir()) == ["out.json"]

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 from pathlib import Path
-from typing import Iterator
 
 SHARED_DATA_ENV = "IMR_SHARED_DATA"
 
@@ -20,23 +17,3 @@ def shared_data_dir() -> Path:
     if repo_relative.is_dir():  # editable install: src/imr/paths.py -> <repo>/../shared/data
         return repo_relative
     return Path.cwd().parent / "shared" / "data"
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically (with
-    the usual umask permissions, not mkstemp's 0600), on any error it is removed and ``path``
-    keeps its previous content. Creates the parent folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        yield tmp
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 from pathlib import Path
 
+from imr import io
 from imr.config import ConfigError, apply_overrides, from_dict
 from imr.data.av2 import read_scenario
 from imr.data.scene import Scene
@@ -78,8 +78,4 @@ def synth_scenes(num: int, seed: int = 0) -> list[Scene]:
 
 def write_json(path: Path, obj: dict) -> None:
     """Write ``obj`` as indented JSON, atomically (temp file in the same folder, then replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    io.write_text(path, json.dumps(obj, indent=2))

@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def write_json(obj: dict, path: Path) -> None:
     """``obj`` as indented JSON at ``path``, atomically."""
-    from imr.paths import atomic_output
+    from imr.io import atomic_output
 
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")

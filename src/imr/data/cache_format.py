@@ -13,15 +13,14 @@ A cache folder holds, for each chunk ``c`` of the sorted inputs (input ``i`` is 
   inputs, scenario ids, failures, shard size. A chunk without scenes has no shard file.
 - ``index.json``: built from the statuses at the end of a run; what `SceneCache` opens.
 
-Every file is written atomically (temp file in the same folder, fsync, ``os.replace``).
+Every file is written atomically (`imr.io.atomic_output` with fsync).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import orjson
@@ -30,11 +29,11 @@ from safetensors.numpy import save as save_safetensors
 from safetensors.numpy import save_file as save_safetensors_file
 
 from imr.data.scene import Agents, MapFeatures, Scene
+from imr.io import atomic_output, write_bytes
 
 FORMAT_NAME = "imr-scene-cache"
 FORMAT_VERSION = 1
 INDEX_NAME = "index.json"
-TMP_SUFFIX = ".tmp"
 
 # Scene fields that are dataclasses of arrays, by the class expected there.
 _PARTS: dict[str, type] = {"agents": Agents, "map": MapFeatures}
@@ -52,27 +51,8 @@ def status_path(out: Path, chunk: int) -> Path:
     return out / f"shard-{chunk:06d}.json"
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Run ``write(tmp)`` on a temp file beside ``path``, fsync it, then ``os.replace`` it onto ``path``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
-    try:
-        write(tmp)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    atomic_write(path, lambda tmp: tmp.write_bytes(data))
-
-
 def write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, orjson.dumps(obj, option=orjson.OPT_INDENT_2 | orjson.OPT_SORT_KEYS))
+    write_bytes(path, fsync=True, data=orjson.dumps(obj, option=orjson.OPT_INDENT_2 | orjson.OPT_SORT_KEYS))
 
 
 def read_json(path: Path) -> Any:
@@ -211,7 +191,8 @@ class ShardWriter:
     def write(self, path: Path) -> int:
         """Write the shard atomically to ``path`` (no extra copy in memory); return its size in bytes."""
         tensors, metadata = self._contents()
-        atomic_write(path, lambda tmp: save_safetensors_file(tensors, str(tmp), metadata=metadata))
+        with atomic_output(path, fsync=True) as tmp:
+            save_safetensors_file(tensors, str(tmp), metadata=metadata)
         return path.stat().st_size
 
 

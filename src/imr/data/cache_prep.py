@@ -27,7 +27,6 @@ from imr.data.cache_format import (
     FORMAT_NAME,
     FORMAT_VERSION,
     INDEX_NAME,
-    TMP_SUFFIX,
     CacheError,
     ShardReader,
     ShardWriter,
@@ -37,6 +36,7 @@ from imr.data.cache_format import (
     write_json,
 )
 from imr.data.scene import Scene, SceneError
+from imr.io import TMP_SUFFIX
 
 # source -> "module:function" reading one input into a Scene or a list of Scenes.
 READERS: dict[str, str] = {

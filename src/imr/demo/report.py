@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from imr.io import write_text
 from imr.demo.config import DemoConfig, describe
 from imr.inference.predict import iteration_path, predict
 from imr.inference.predictions import read_predictions
@@ -288,10 +289,7 @@ Machine: {m['nproc']} usable CPU cores (nproc; {m['cpu_count']} in the machine),
 Demo parameters: `{describe(r.cfg)}`
 """
     path = r.out / "report.md"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_text(path, text)
 
 
 __all__ = ["DemoResult", "ROWS", "draw_gallery", "metric_value", "metrics_table", "verdict", "write_report"]

@@ -37,6 +37,7 @@ from typing import Any, Iterator
 
 import torch
 
+from imr.io import write_text
 from imr.constants import AV2_NUM_FUTURE
 from imr.demo.config import DemoConfig, DemoError
 from imr.demo.report import DemoResult, draw_gallery, write_report
@@ -166,6 +167,4 @@ def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=float))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data, indent=1, sort_keys=True, default=float))

@@ -13,7 +13,8 @@ from typing import Callable, Sequence, TextIO
 
 from imr.experiments.budgets import get_budget
 from imr.experiments.eth import eth_ucy
-from imr.experiments.runner import Workspace, write_json, write_text
+from imr.experiments.runner import Workspace, write_json
+from imr.io import write_text
 from imr.experiments.specs import SYNTH_EXPERIMENTS
 from imr.pipeline.machine import machine_info
 

@@ -21,7 +21,6 @@ Models are scored from ``last.ckpt`` on the synthetic val split (no checkpoint s
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from imr.constants import AV2_NUM_FUTURE
 from imr.evaluation.evaluate import evaluate
 from imr.experiments.budgets import Budget
 from imr.inference.baselines import Baseline
+from imr.io import write_text
 from imr.inference.checkpoint import load_model
 from imr.inference.predict import num_future_of, open_scenes, predict
 from imr.inference.predictions import read_predictions
@@ -50,18 +50,7 @@ CPU_TRAINER = (
 
 def write_json(path: Path, data: Any) -> None:
     """``data`` as JSON at ``path``, atomically (NaN written as null)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(_nan_to_none(data), indent=1, sort_keys=True, default=float))
-    os.replace(tmp, path)
-
-
-def write_text(path: Path, text: str) -> None:
-    """``text`` at ``path``, atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text(path, json.dumps(_nan_to_none(data), indent=1, sort_keys=True, default=float))
 
 
 def _nan_to_none(x: Any) -> Any:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import pickle
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +30,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from imr.config import from_dict, to_dict
+from imr.io import atomic_output, write_text
 from imr.model.config import ModelConfig
 
 if TYPE_CHECKING:
@@ -46,26 +46,12 @@ class UnsafeCheckpointError(RuntimeError):
     """A checkpoint that cannot be loaded with ``weights_only=True``."""
 
 
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def _replace_atomically(tmp: Path, path: Path) -> None:
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to a temp file beside ``path``, fsync, then ``os.replace``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
-    try:
+    with atomic_output(path, fsync=True) as tmp:
         torch.save(obj, tmp)
-        _replace_atomically(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def safe_torch_load(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
@@ -166,18 +152,9 @@ def export_weights(ckpt_path: str | Path, out: str | Path) -> Path:
     text = json.dumps(meta, indent=2, sort_keys=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().clone().contiguous() for k, v in state.items()}  # no shared storage
-    tmp = _tmp_path(out)
-    try:
+    with atomic_output(out, fsync=True) as tmp:
         save_file(tensors, str(tmp), metadata={"imr_model_config": json.dumps(to_dict(model_cfg))})
-        _replace_atomically(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    side, side_tmp = sidecar_path(out), _tmp_path(sidecar_path(out))
-    try:
-        side_tmp.write_text(text + "\n")
-        _replace_atomically(side_tmp, side)
-    finally:
-        side_tmp.unlink(missing_ok=True)
+    write_text(sidecar_path(out), text + "\n", fsync=True)
     return out
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from imr.paths import atomic_output
+from imr.io import atomic_output
 
 if TYPE_CHECKING:  # pragma: no cover
     from imr.batch import Batch, Prediction

@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 
 from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, TrackCategory
 from imr.data.scene import Scene
-from imr.paths import atomic_output
+from imr.io import atomic_output
 from imr.inference.predictions import PredictionSet, ScenePrediction
 
 SUM_TOLERANCE = 1e-3  # |sum(p) - 1| above this is refused; below it p is renormalised

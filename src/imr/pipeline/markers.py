@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
+
+from imr.io import write_text
 
 MARKER = ".demo-done.json"
 
@@ -36,10 +37,7 @@ def read_marker(path: Path) -> dict | None:
 def write_marker(path: Path, info: dict) -> dict:
     """Write ``info`` as the marker of ``path`` (atomically); returns ``info``."""
     marker = marker_path(path)
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    tmp = marker.with_name(f".{marker.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(info, indent=1, sort_keys=True))
-    os.replace(tmp, marker)
+    write_text(marker, json.dumps(info, indent=1, sort_keys=True))
     return info
 
 

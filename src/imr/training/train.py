@@ -37,6 +37,7 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 
+from imr.io import write_text
 from imr.inference.checkpoint import AtomicCheckpointIO
 from imr.config import to_dict
 from imr.training.datamodule import SceneDataModule
@@ -76,9 +77,7 @@ def new_run_dir(cfg: RunConfig) -> Path:
 def write_config(cfg: RunConfig, path: Path) -> None:
     """The resolved config as YAML, atomically."""
     text = yaml.safe_dump(to_dict(cfg), sort_keys=False)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text(path, text)
 
 
 def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint]:

@@ -270,7 +270,7 @@ def iterations_figure(scene: Scene, preds: Sequence[ScenePrediction], iterations
 
 def save_figure(fig: Figure, path, dpi: int = 130) -> None:
     """Write ``fig`` as PNG at ``path`` atomically (temp file in the same folder, then replace)."""
-    from imr.paths import atomic_output
+    from imr.io import atomic_output
 
     with atomic_output(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
