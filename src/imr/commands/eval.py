@@ -24,14 +24,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def write_json(obj: dict, path: Path) -> None:
     """``obj`` as indented JSON at ``path``, atomically."""
-    from imr.paths import atomic_output
+    from imr.io import atomic_output
 
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.evaluate import evaluate_paths, format_results
+    from imr.evaluation.evaluate import evaluate_paths, format_results
 
     try:
         results = evaluate_paths(args.pred, args.data, args.benchmark, ade_of=args.ade_of,
