@@ -12,8 +12,12 @@ from imr.constants import ETH_UCY_NUM_HISTORY, ObjectType, TrackCategory
 from imr.data import eth_ucy
 from imr.data.scene import SceneError
 
-# README of shared/data/eth_ucy: pedestrian trajectories in the kept test windows.
-TEST_TRAJECTORIES = {"eth": 181, "hotel": 1053, "univ": 24334, "zara1": 2253, "zara2": 5833}
+# README of shared/data/eth_ucy and issue 11: pedestrian trajectories scored on each test split,
+# per protocol (Social-GAN's: windows with >= 2 pedestrians; the peers': every pedestrian).
+TEST_TRAJECTORIES = {
+    "sgan": {"eth": 181, "hotel": 1053, "univ": 24334, "zara1": 2253, "zara2": 5833},
+    "peers": {"eth": 364, "hotel": 1197, "univ": 24334, "zara1": 2356, "zara2": 5910},
+}
 
 
 @pytest.fixture(scope="module")
@@ -24,18 +28,41 @@ def root(shared_data: Path) -> Path:
     return d
 
 
-@pytest.mark.parametrize("scene", sorted(TEST_TRAJECTORIES))
-def test_test_split_counts_match_protocol(root: Path, scene: str):
-    scenes = eth_ucy.read_split(root, scene, "test")
-    n_traj = sum(s.agents.num_agents for s in scenes)
-    assert n_traj == TEST_TRAJECTORIES[scene]
-    assert eth_ucy.count_windows(root, scene, "test") == (len(scenes), n_traj)
-    assert all(s.agents.num_agents > 1 for s in scenes)
-    assert len({s.scenario_id for s in scenes}) == len(scenes)
+@pytest.mark.parametrize("scene", eth_ucy.ETH_UCY_SCENES)
+def test_test_split_counts_match_both_protocols(root: Path, scene: str):
+    by = {p: eth_ucy.read_split(root, scene, "test", protocol=p) for p in eth_ucy.PROTOCOLS}
+    for protocol, scenes in by.items():
+        n_traj = sum(s.agents.num_agents for s in scenes)
+        assert n_traj == TEST_TRAJECTORIES[protocol][scene], protocol
+        assert eth_ucy.count_windows(root, scene, "test", protocol) == (len(scenes), n_traj)
+        assert len({s.scenario_id for s in scenes}) == len(scenes)
+    assert all(s.agents.num_agents > 1 for s in by["sgan"])
+    # sgan's windows are exactly the peers' windows with >= 2 pedestrians (one cache serves both)
+    sub = [s for s in by["peers"] if eth_ucy.keep_window(s.agents.num_agents, "sgan")]
+    assert [s.scenario_id for s in sub] == [s.scenario_id for s in by["sgan"]]
+    assert all(np.array_equal(a.agents.position, b.agents.position) for a, b in zip(sub, by["sgan"]))
 
 
-def _brute_force_windows(path: Path) -> dict[int, set[int]]:
-    """Social-GAN's rule written the slow, obvious way: start frame -> pedestrians."""
+def test_default_protocol_is_the_peers_and_unknown_is_named(root: Path):
+    assert eth_ucy.DEFAULT_PROTOCOL == "peers"
+    assert eth_ucy.count_windows(root, "eth", "test") == eth_ucy.count_windows(root, "eth", "test", "peers")
+    with pytest.raises(ValueError, match="unknown ETH/UCY protocol 'trajnet'"):
+        eth_ucy.count_windows(root, "eth", "test", "trajnet")
+    assert eth_ucy.keep_window(1, "peers") and not eth_ucy.keep_window(1, "sgan")
+
+
+def test_every_track_is_contiguous_so_frame_and_annotation_windows_agree(root: Path):
+    """The peers index time by frame id, this reader by annotated frame: equal iff no track has a gap."""
+    for f in sorted(root.glob("*/*/*.txt")):  # all 15 splits
+        rows = np.loadtxt(f)
+        order = np.lexsort((rows[:, 0], rows[:, 1]))
+        ped, frame = rows[order, 1], rows[order, 0]
+        same = ped[1:] == ped[:-1]
+        assert np.all(np.diff(frame)[same] == eth_ucy.ETH_UCY_FRAME_STEP), f
+
+
+def _brute_force_windows(path: Path, min_peds: int) -> dict[int, set[int]]:
+    """Both rules written the slow, obvious way: start frame -> pedestrians."""
     rows = np.loadtxt(path)
     frames = sorted({int(round(f)) for f in rows[:, 0]})
     by_frame: dict[int, set[int]] = {}
@@ -44,15 +71,16 @@ def _brute_force_windows(path: Path) -> dict[int, set[int]]:
     out = {}
     for i in range(len(frames) - 19):
         peds = set.intersection(*(by_frame[f] for f in frames[i : i + 20]))
-        if len(peds) > 1:
+        if len(peds) >= min_peds:
             out[frames[i]] = peds
     return out
 
 
-def test_windows_equal_brute_force(root: Path):
+@pytest.mark.parametrize("protocol", eth_ucy.PROTOCOLS)
+def test_windows_equal_brute_force(root: Path, protocol: str):
     path = root / "eth" / "test" / "biwi_eth.txt"
-    expected = _brute_force_windows(path)
-    scenes = eth_ucy.read_file(path)
+    expected = _brute_force_windows(path, {"sgan": 2, "peers": 1}[protocol])
+    scenes = eth_ucy.read_file(path, protocol=protocol)
     got = {int(s.scenario_id.rsplit("_", 1)[1]): {int(t) for t in s.agents.track_id} for s in scenes}
     assert got == expected
 

@@ -1,19 +1,28 @@
-"""ETH/UCY pedestrian files -> Scenes, with the standard (Social-GAN) windowing.
+"""ETH/UCY pedestrian files -> Scenes, with the two windowing protocols in use.
 
 Files are tab-separated ``frame_id  ped_id  x  y`` (metres); frame ids step by
-``ETH_UCY_FRAME_STEP`` per 0.4 s. The protocol (README of ``shared/data/eth_ucy``, the
-windowing rule of Social-GAN's ``TrajectoryDataset`` that Trajectron++, AgentFormer, MID and
-EqMotion evaluate on):
+``ETH_UCY_FRAME_STEP`` per 0.4 s. The protocol (README of ``shared/data/eth_ucy``):
 
 - a *window* is 20 consecutive **annotated** frames (the sorted unique frame ids of one
   file; stride one frame): 8 observed + 12 predicted steps at 2.5 Hz;
 - a pedestrian belongs to a window only if it is annotated in all 20 of its frames;
-- a window is kept only if it has more than one such pedestrian.
+- which windows are kept is the *protocol* (`PROTOCOLS`, `MIN_PEDESTRIANS`):
+  ``"peers"`` (the default, the headline: AgentFormer, EqMotion, Trajectron++ and MID score
+  every pedestrian with 8 observed and 12 future frames) keeps every window with at least one
+  such pedestrian; ``"sgan"`` (Social-GAN's ``TrajectoryDataset``) keeps a window only if it
+  has more than one.
 
-Each kept window is one `Scene`. The numbers the README quotes for the test splits (181
-eth, 1053 hotel, 24334 univ, 2253 zara1, 5833 zara2) are the number of *pedestrian
-trajectories* in the kept windows, i.e. ``sum(scene.agents.num_agents)``; the windows
-themselves number 70, 301, 947, 602 and 921. `count_windows` returns both.
+The peers index time by frame id (``frame - i * skip`` must be annotated), this reader by
+annotated frames; the two agree on these files because every track is contiguous (each
+pedestrian's frame ids step by exactly ``ETH_UCY_FRAME_STEP``, checked on all 15 splits), so no
+pedestrian can be in a window that spans a gap of the annotation. The ``sgan`` windows are
+exactly the ``peers`` windows with two or more pedestrians (`keep_window`), which is how
+`imr.experiments.eth` scores both protocols from one cache and one set of predictions.
+
+Each kept window is one `Scene`. Pedestrian trajectories of the test splits,
+``sum(scene.agents.num_agents)``, sgan vs peers: eth 181 vs 364, hotel 1053 vs 1197, univ
+24334 vs 24334, zara1 2253 vs 2356, zara2 5833 vs 5910 (windows 70 vs 253, 301 vs 445, 947 vs
+947, 602 vs 705, 921 vs 998); `count_windows` returns both numbers.
 
 Scene conventions: every agent is a PEDESTRIAN with category SCORED (all of them are
 evaluated); there is no focal track (``focal_index = -1``) and no ego (``av_index = -1``),
@@ -49,8 +58,23 @@ from imr.data.scene import Agents, MapFeatures, Scene, SceneError
 ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 ETH_UCY_SPLITS = ("train", "val", "test")
 WINDOW_STEPS = ETH_UCY_NUM_HISTORY + ETH_UCY_NUM_FUTURE  # 20
-MIN_PEDESTRIANS = 2  # "more than one" pedestrian per kept window
+PROTOCOLS = ("peers", "sgan")
+DEFAULT_PROTOCOL = "peers"
+# pedestrians (in all 20 frames) a window needs to be kept, per protocol
+MIN_PEDESTRIANS: dict[str, int] = {"peers": 1, "sgan": 2}
 REST_SPEED_MPS = 0.1  # below this a pedestrian is standing; its heading is held
+
+
+def check_protocol(protocol: str) -> str:
+    """``protocol`` if it is one of `PROTOCOLS`, else a ValueError listing them."""
+    if protocol not in MIN_PEDESTRIANS:
+        raise ValueError(f"unknown ETH/UCY protocol {protocol!r}; expected one of {PROTOCOLS}")
+    return protocol
+
+
+def keep_window(num_pedestrians: int, protocol: str = DEFAULT_PROTOCOL) -> bool:
+    """Whether a window of ``num_pedestrians`` full-length pedestrians is scored under ``protocol``."""
+    return num_pedestrians >= MIN_PEDESTRIANS[check_protocol(protocol)]
 
 
 def load_table(path: Path) -> np.ndarray:
@@ -113,13 +137,15 @@ def motion(position: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.nda
     return vel, heading
 
 
-def read_file(path: Path, city: str | None = None) -> list[Scene]:
-    """Every kept window of one ETH/UCY file as a `Scene` (``T = 20``, ``num_history = 8``).
+def read_file(path: Path, city: str | None = None, protocol: str = DEFAULT_PROTOCOL) -> list[Scene]:
+    """Every window of one ETH/UCY file kept by ``protocol`` as a `Scene` (``T = 20``,
+    ``num_history = 8``).
 
     ``city`` defaults to the scene folder name for the layout ``<scene>/<split>/<file>.txt``,
     else to the file stem.
     """
     path = Path(path)
+    min_peds = MIN_PEDESTRIANS[check_protocol(protocol)]
     if city is None:
         city = path.parent.parent.name if path.parent.name in ETH_UCY_SPLITS else path.stem
     rows = load_table(path)
@@ -129,7 +155,7 @@ def read_file(path: Path, city: str | None = None) -> list[Scene]:
     if frames.size < WINDOW_STEPS:
         return []
     full = _windows(present)  # [W, N]
-    keep = np.flatnonzero(full.sum(1) >= MIN_PEDESTRIANS)  # [W'] window starts
+    keep = np.flatnonzero(full.sum(1) >= min_peds)  # [W'] window starts
     win, ped = np.nonzero(full[keep])  # pairs, grouped by window
     start = keep[win]  # [M] first frame index of each pair's window
     t_idx = start[:, None] + np.arange(WINDOW_STEPS)  # [M, T]
@@ -179,16 +205,17 @@ def split_files(root: Path, scene: str, split: str) -> list[Path]:
     return files
 
 
-def read_split(root: Path, scene: str, split: str) -> list[Scene]:
-    """Every kept window of ``root/<scene>/<split>/*.txt`` (root = ``shared_data_dir() / 'eth_ucy'``).
+def read_split(root: Path, scene: str, split: str, protocol: str = DEFAULT_PROTOCOL) -> list[Scene]:
+    """Every window (kept by ``protocol``) of ``root/<scene>/<split>/*.txt`` (root = ``shared_data_dir() / 'eth_ucy'``).
 
     ``city`` of every Scene is ``scene``, the held-out scene of the leave-one-out split.
     """
-    return [s for f in split_files(root, scene, split) for s in read_file(f, city=scene)]
+    return [s for f in split_files(root, scene, split) for s in read_file(f, city=scene, protocol=protocol)]
 
 
-def count_windows(root: Path, scene: str, split: str) -> tuple[int, int]:
-    """``(windows, pedestrian trajectories)`` of a split without building Scenes."""
+def count_windows(root: Path, scene: str, split: str, protocol: str = DEFAULT_PROTOCOL) -> tuple[int, int]:
+    """``(windows, pedestrian trajectories)`` of a split under ``protocol``, without building Scenes."""
+    min_peds = MIN_PEDESTRIANS[check_protocol(protocol)]
     n_win = n_ped = 0
     for f in split_files(root, scene, split):
         rows = load_table(f)
@@ -198,6 +225,6 @@ def count_windows(root: Path, scene: str, split: str) -> tuple[int, int]:
         if present.shape[0] < WINDOW_STEPS:
             continue
         per = _windows(present).sum(1)
-        n_win += int((per >= MIN_PEDESTRIANS).sum())
-        n_ped += int(per[per >= MIN_PEDESTRIANS].sum())
+        n_win += int((per >= min_peds).sum())
+        n_ped += int(per[per >= min_peds].sum())
     return n_win, n_ped
