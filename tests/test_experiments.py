@@ -52,32 +52,77 @@ def test_markdown_table_rows_columns_and_missing_cells():
 
 
 def _fake_eth(offset: float):
-    """One window, two pedestrians walking along x; worlds: exact, and shifted by ``offset`` in y."""
+    """Two windows: w0 has two pedestrians walking along x, w1 one pedestrian (the peers score it,
+    Social-GAN does not). Worlds: world 0 shifted by ``offset`` in y (p0 only in w0), world 1 exact
+    for w0 and shifted by 2 * offset for w1."""
     from imr.constants import TrackCategory
 
     T_h, T = 8, 12
     t = np.arange(T_h + T, dtype=np.float64)
-    pos = np.stack([np.stack([t, np.zeros_like(t)], -1), np.stack([t, np.full_like(t, 5.0)], -1)])  # [2, 20, 2]
-    agents = SimpleNamespace(position=pos, valid=np.ones((2, T_h + T), bool), track_id=np.array(["p0", "p1"], object),
-                             category=np.full(2, int(TrackCategory.SCORED_TRACK)))
-    scene = SimpleNamespace(scenario_id="w0", num_history=T_h, agents=agents)
-    fut = pos[:, T_h:]  # [2, 12, 2]
-    traj = np.stack([fut + [0.0, offset], fut], 1)  # [2, K=2, 12, 2]: world 1 is exact
-    pred = SimpleNamespace(trajectory=traj, mode_probability=np.array([[0.75, 0.25], [0.75, 0.25]]),
-                           agent_index=lambda ids: np.array([0 if i == "p0" else 1 for i in ids]))
-    pset = SimpleNamespace(num_future=T, scene=lambda sid: pred)
-    return pset, [scene]
+    scenes, preds = [], {}
+    for sid, ys, shifts in (("w0", (0.0, 5.0), ((offset, 0.0), (0.0, 0.0))), ("w1", (9.0,), ((0.0, 2 * offset),))):
+        pos = np.stack([np.stack([t, np.full_like(t, y)], -1) for y in ys])  # [A, 20, 2]
+        ids = np.array([f"{sid}p{i}" for i in range(len(ys))], object)
+        agents = SimpleNamespace(position=pos, valid=np.ones((len(ys), T_h + T), bool), track_id=ids,
+                                 category=np.full(len(ys), int(TrackCategory.SCORED_TRACK)))
+        scenes.append(SimpleNamespace(scenario_id=sid, num_history=T_h, agents=agents))
+        fut = pos[:, T_h:]  # [A, 12, 2]
+        dy = np.array(shifts)  # [A, K=2] y shift of each world
+        traj = fut[:, None] + np.stack([np.zeros_like(dy), dy], -1)[:, :, None]  # [A, 2, 12, 2]
+        lookup = {i: n for n, i in enumerate(ids)}
+        preds[sid] = SimpleNamespace(trajectory=traj, mode_probability=np.tile([0.75, 0.25], (len(ys), 1)),
+                                     agent_index=lambda q, lookup=lookup: np.array([lookup[i] for i in q]))
+    pset = SimpleNamespace(num_future=T, scene=lambda sid: preds[sid])
+    return pset, scenes
 
 
-def test_pedestrian_metrics_by_hand():
-    from imr.experiments.eth import pedestrian_metrics
+def test_eth_metrics_by_hand_per_protocol():
+    from imr.experiments.eth_metrics import protocol_metrics
 
     pset, scenes = _fake_eth(offset=3.0)
-    m = pedestrian_metrics(pset, scenes)
-    assert m["num_pedestrians"] == 2 and m["num_worlds"] == 2
-    assert m["minADE2"] == pytest.approx(0.0) and m["minFDE2"] == pytest.approx(0.0)
-    assert m["minFDE1"] == pytest.approx(3.0)  # the most likely world is the shifted one
-    assert m["brier-minFDE2"] == pytest.approx((1 - 0.25) ** 2)
+    m = protocol_metrics(pset, scenes, num_bootstrap=20)
+    peers, sgan = m["peers"], m["sgan"]
+    assert (peers["num_pedestrians"], peers["num_windows"]) == (3, 2)
+    assert (sgan["num_pedestrians"], sgan["num_windows"]) == (2, 1)  # the one-pedestrian window is dropped
+    # per pedestrian: p0 of w0 is exact in world 1, p1 in both, w1's walker in world 0
+    assert peers["minADE2"] == pytest.approx(0.0) and peers["minFDE2"] == pytest.approx(0.0)
+    # most likely world (0): only p0 is off by 3 m
+    assert peers["minFDE1"] == pytest.approx(3.0 / 3) and sgan["minFDE1"] == pytest.approx(3.0 / 2)
+    # joint: w0's best world is 1 (sum 0), w1's is 0 (0 m): 0; Social-GAN's set likewise
+    assert peers["jointFDE2"] == pytest.approx(0.0) and sgan["jointADE2"] == pytest.approx(0.0)
+    lo, hi = peers["minFDE1_ci"]
+    assert 0.0 <= lo <= peers["minFDE1"] <= hi <= 3.0
+    assert m["peers"]["num_worlds"] == 2
+
+
+def test_eth_metrics_own_ade_av2_ade_and_joint_differ_as_defined():
+    from imr.experiments.eth_metrics import errors
+
+    gt = np.zeros((2, 3, 2))  # two pedestrians standing at the origin, 3 steps
+    # world 0: near at first, far at the end; world 1: far at first, exact at the end
+    w0 = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 0.0]])
+    w1 = np.array([[2.0, 0.0], [2.0, 0.0], [0.0, 0.0]])
+    traj = np.stack([np.stack([w0, w1]), np.stack([w1 + [0.0, 1.0], w0])])  # [N=2, K=2, T=3, 2]
+    e = errors(traj, gt, np.full((2, 2), 0.5), np.array([0, 0]))
+    np.testing.assert_allclose(e["minADE2"], [1.0, 1.0])  # own argmin: world 0 (ped 0), world 1 (ped 1)
+    np.testing.assert_allclose(e["minADE2_av2"], [4 / 3, (2 * np.sqrt(5) + 1) / 3])  # ADE at the lowest-FDE world
+    np.testing.assert_allclose(e["minFDE2"], [0.0, 1.0])
+    # one window: world sums of ADE are 1 + 4/3... world 0: 1 + (2 sqrt5 + 1)/3, world 1: 4/3 + 1 -> world 1
+    assert e["jointADE2"].sum() == pytest.approx(4 / 3 + 1.0)
+    assert e["jointFDE2"].sum() == pytest.approx(min(3.0 + 1.0, 0.0 + 3.0))
+
+
+def test_bootstrap_interval_covers_the_mean_and_shrinks_with_n():
+    from imr.experiments.eth_metrics import bootstrap_interval
+
+    rng = np.random.default_rng(1)
+    small, big = rng.exponential(size=50), rng.exponential(size=5000)
+    lo, hi = bootstrap_interval(small, 200)
+    assert lo < small.mean() < hi
+    blo, bhi = bootstrap_interval(big, 200)
+    assert bhi - blo < (hi - lo) / 4  # ~ 1 / sqrt(n)
+    assert bootstrap_interval(small, 200, seed=3) == bootstrap_interval(small, 200, seed=3)
+    assert all(math.isnan(x) for x in bootstrap_interval(np.array([]), 10))
 
 
 def test_published_rows_parse_the_shared_readme(shared_data):
@@ -164,12 +209,64 @@ def test_eth_ucy_k20_rows(tiny_runs):
     out, reports = tiny_runs
     r = _results(out, "eth_ucy")
     (scene,) = r["per_scene"]
-    imr = r["per_scene"][scene]["imr"]
-    assert imr["num_worlds"] == 20 and "minADE20" in imr and "minFDE20" in imr
-    # best of 20 never loses to the most likely one (ADE: at its own argmin; minADE20 is read at the minFDE mode)
-    assert imr["minADE20_own"] <= imr["minADE1"] + 1e-9 and imr["minFDE20"] <= imr["minFDE1"] + 1e-9
+    (run,) = r["per_scene"][scene]["runs"]
+    assert run["checkpoint"] == "best.ckpt" and r["headline"] == "peers"
+    for proto in ("peers", "sgan"):
+        imr = run["metrics"][proto]
+        assert imr["num_worlds"] == 20
+        # own-argmin ADE <= ADE at the lowest-FDE mode; best of 20 never loses to the most likely one
+        assert imr["minADE20"] <= imr["minADE20_av2"] + 1e-9 and imr["minFDE20"] <= imr["minFDE1"] + 1e-9
+        # the joint best of 20 picks one world per window: never better than per pedestrian
+        assert imr["jointFDE20"] >= imr["minFDE20"] - 1e-9 and imr["jointADE20"] >= imr["minADE20"] - 1e-9
+        lo, hi = imr["minFDE20_ci"]
+        assert lo <= imr["minFDE20"] <= hi
+        assert r["per_scene"][scene]["constant_velocity"][proto]["num_worlds"] == 1
+    assert [c["step"] for c in run["curve"]] == [1, 2]  # validated after every batch (tiny)
     md = reports["eth_ucy"].read_text()
     assert "| IMR (this project, K=20) |" in md and "EqMotion" in md and "train s" in md
+    assert md.index("protocol **peers**") < md.index("protocol **sgan**")
+    assert (out / "eth_ucy" / "eth_ucy_learning_curve.png").is_file()
+
+
+def test_eth_ucy_seeds_protocol_and_reuse(tiny_runs, monkeypatch):
+    """A second seed trains one run (seed 0 is reused), --protocol sgan heads the tables, and a
+    third invocation trains nothing (resumable across sessions)."""
+    import imr.train
+    from imr.experiments import run_experiment
+
+    out, _ = tiny_runs
+    first = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
+    md = run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], protocol="sgan", log=open(out / "eth2.log", "w")).read_text()
+    r = _results(out, "eth_ucy")
+    runs = r["per_scene"]["zara1"]["runs"]
+    assert [x["seed"] for x in runs] == [0, 1] and runs[0]["run_dir"] == first["run_dir"]
+    assert runs[0]["metrics"] == first["metrics"] and runs[1]["run_dir"] != first["run_dir"]
+    assert r["headline"] == "sgan" and md.index("protocol **sgan**") < md.index("protocol **peers**")
+    assert " ± " in md and "--protocol sgan" in md
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(imr.train, "train", no_training)
+    run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], log=open(out / "eth3.log", "w"))
+
+
+def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
+    import dataclasses
+
+    from imr.experiments.budgets import CONVERGED, TINY
+    from imr.experiments.eth import batches_per_epoch, eth_cache, eth_config
+    from imr.experiments.runner import Workspace
+
+    out, _ = tiny_runs
+    ws = Workspace(out / "work" / "tiny", dataclasses.replace(TINY, eth_epochs=3, eth_val_batches=None), open(out / "e.log", "w"))
+    caches = {s: eth_cache(ws, "zara1", s)[0] for s in ("train", "val", "test")}
+    cfg = eth_config(ws, "zara1", caches, seed=2)
+    n = batches_per_epoch(ws, caches["train"])
+    assert cfg.trainer.max_steps == 3 * n and cfg.seed == 2 and cfg.trainer.limit_val_batches == 1.0
+    assert CONVERGED.eth_seeds == (0, 1, 2) and CONVERGED.eth_epochs and CONVERGED.eth_val_batches is None
+    with pytest.raises(ValueError, match="eth_protocol"):
+        dataclasses.replace(TINY, eth_protocol="trajnet")
 
 
 def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):
@@ -205,3 +302,5 @@ def test_eth_scene_subset_is_checked(tmp_path):
         run_experiment("eth_ucy", tmp_path, "tiny", scenes=["atlantis"])
     with pytest.raises(ValueError, match="eth_ucy"):
         run_experiment("loss_ablation", tmp_path, "tiny", scenes=["zara1"])
+    with pytest.raises(ValueError, match="--protocol is for eth_ucy"):
+        run_experiment("loss_ablation", tmp_path, "tiny", protocol="sgan")

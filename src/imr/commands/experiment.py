@@ -1,4 +1,4 @@
-"""``imr experiment NAME --out DIR [--budget tiny|small|full] [--seeds ...]``: one results experiment
+"""``imr experiment NAME --out DIR [--budget tiny|small|full|converged] [--seeds ...] [--protocol peers|sgan]``: one results experiment
 end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
 
 A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
@@ -17,19 +17,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=NAMES, help="which experiment")
     parser.add_argument("--out", type=Path, default=Path("runs/experiments"),
                         help="output folder; sub-runs live in OUT/work/<budget> (default runs/experiments)")
-    parser.add_argument("--budget", choices=("tiny", "small", "full"), default="small",
-                        help="data size, steps and model size (imr.experiments.budgets; default small)")
+    parser.add_argument("--budget", choices=("tiny", "small", "full", "converged"), default="small",
+                        help="data size, steps and model size (imr.experiments.budgets; default small; "
+                             "converged: the ETH/UCY training plan, hours of CPU)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="training seeds (default: the budget's; for ensemble: the members)")
     parser.add_argument("--scenes", nargs="+", default=None,
                         help="eth_ucy only: a subset of the leave-one-out scenes (default: all five)")
+    parser.add_argument("--protocol", choices=("peers", "sgan"), default=None,
+                        help="eth_ucy only: test set of the main table, peers (every pedestrian, the default) "
+                             "or sgan (windows of >= 2 pedestrians); both are always scored")
 
 
 def run(args: argparse.Namespace) -> int:
     from imr.experiments import run_experiment
 
     try:
-        report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes)
+        report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes,
+                                protocol=args.protocol)
     except (ValueError, FileNotFoundError) as e:
         print(f"imr experiment: error: {e}", file=sys.stderr)
         return 2

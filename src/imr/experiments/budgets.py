@@ -11,6 +11,11 @@ a table is always "this budget", never a mix:
   synthetic scenes). Far from the paper's recipe: compare rows with each other, not with the paper.
 - ``full``: ~10 min a run on a free multi-core CPU or any GPU (64-wide model, N = 6, 600 steps
   of 8 scenes on 2000 scenes).
+- ``converged``: the ETH/UCY training plan of issue 11 (synthetic sizes as ``full``): every
+  scene trained for ``CONVERGED_EPOCHS`` epochs of the peers' training windows, validated on
+  the whole val/ split every epoch (the learning curve, and best.ckpt selected on it), three
+  seeds, a bootstrap interval over test pedestrians. Hours of CPU: run it scene by scene
+  (``--scenes``); every finished run is reused by the next invocation.
 
 Every run trains on one torch thread by default: on a machine whose cores are busy, two
 threads were ~10x slower per step than one here (thread oversubscription).
@@ -64,6 +69,17 @@ class Budget:
     """validate (and update best.ckpt, selected on val/) every this many training batches"""
     eth_model: tuple[str, ...]
     """``model.*`` overrides of the ETH/UCY runs"""
+    eth_epochs: int | None = None
+    """if set, each ETH/UCY run trains this many epochs of its training windows (replaces
+    ``eth_max_steps``, which then only names the budget)"""
+    eth_seeds: tuple[int, ...] = (0,)
+    """training seeds per ETH/UCY scene (``--seeds`` replaces them); tables give mean ± std"""
+    eth_val_batches: int | None = None
+    """val batches per validation (of ``predict_batch_size`` windows; None = the whole val/ split)"""
+    eth_protocol: str = "peers"
+    """test set of the main table (`imr.data.eth_ucy.PROTOCOLS`; both are always scored)"""
+    eth_bootstrap: int = 1000
+    """resamples of the test pedestrians for the 95 % interval (0 = none)"""
     # --- machine --------------------------------------------------------------------------
     threads: int = 1
     """torch intra-op threads while the experiment runs"""
@@ -75,8 +91,10 @@ class Budget:
     def __post_init__(self) -> None:
         if min(self.num_train, self.num_val, self.max_steps, self.batch_size, self.eth_max_steps) < 1:
             raise ValueError(f"budget {self.name}: sizes and steps must be >= 1")
-        if not self.seeds or len(self.ensemble_seeds) < 2:
-            raise ValueError(f"budget {self.name}: needs >= 1 seed and >= 2 ensemble seeds")
+        if not self.seeds or len(self.ensemble_seeds) < 2 or not self.eth_seeds:
+            raise ValueError(f"budget {self.name}: needs >= 1 seed, >= 1 ETH/UCY seed and >= 2 ensemble seeds")
+        if self.eth_protocol not in ("peers", "sgan"):  # imr.data.eth_ucy.PROTOCOLS, not imported here
+            raise ValueError(f"budget {self.name}: eth_protocol must be 'peers' or 'sgan', got {self.eth_protocol!r}")
 
 
 SMALL_NEIGHBOURS = ("model.pl2pl_neighbors=32", "model.pl2a_neighbors=16", "model.a2a_neighbors=8",
@@ -92,8 +110,8 @@ TINY = Budget(
     name="tiny", num_train=8, num_val=4, max_steps=2, batch_size=2,
     model=TINY_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=2",), lr=1e-3,
     seeds=(0,), ensemble_seeds=(0, 1), val_batches=1, num_figure_scenes=1, latency_repeats=1, latency_batches=1,
-    eth_scenes=("zara1",), eth_max_rows=400, eth_max_steps=2, eth_batch_size=2, eth_val_every=2,
-    eth_model=TINY_WIDTH + ("model.num_iterations=2",), predict_batch_size=4,
+    eth_scenes=("zara1",), eth_max_rows=400, eth_max_steps=2, eth_batch_size=2, eth_val_every=1,
+    eth_model=TINY_WIDTH + ("model.num_iterations=2",), predict_batch_size=4, eth_val_batches=2, eth_bootstrap=50,
 )
 SMALL = Budget(
     name="small", num_train=800, num_val=200, max_steps=120, batch_size=8,
@@ -101,7 +119,7 @@ SMALL = Budget(
     seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=2, num_figure_scenes=3,
     latency_repeats=3, latency_batches=4,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=300,
-    eth_batch_size=8, eth_val_every=100, eth_model=SMALL_WIDTH + ("model.num_iterations=3",),
+    eth_batch_size=8, eth_val_every=100, eth_model=SMALL_WIDTH + ("model.num_iterations=3",), eth_val_batches=20,
 )
 FULL = Budget(
     name="full", num_train=2000, num_val=400, max_steps=600, batch_size=8,
@@ -109,9 +127,22 @@ FULL = Budget(
     seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=10, num_figure_scenes=4,
     latency_repeats=5, latency_batches=8,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=2000,
-    eth_batch_size=16, eth_val_every=250, eth_model=FULL_WIDTH + ("model.num_iterations=6",),
+    eth_batch_size=16, eth_val_every=250, eth_model=FULL_WIDTH + ("model.num_iterations=6",), eth_val_batches=100,
 )
-BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, FULL)}
+# ETH/UCY converged plan: an epoch is ~150-200 batches of 16 training windows per scene;
+# ``eth_val_every`` larger than an epoch is capped to one epoch by the runner (one val per epoch).
+CONVERGED_EPOCHS = 30
+CONVERGED = Budget(
+    name="converged", num_train=2000, num_val=400, max_steps=600, batch_size=8,
+    model=FULL_WIDTH + ("model.num_iterations=6",), lr=1e-3,
+    seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=10, num_figure_scenes=4,
+    latency_repeats=5, latency_batches=8,
+    eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None,
+    eth_max_steps=CONVERGED_EPOCHS * 200, eth_epochs=CONVERGED_EPOCHS, eth_batch_size=16,
+    eth_val_every=10**9, eth_model=SMALL_WIDTH + ("model.num_iterations=3",),
+    eth_seeds=(0, 1, 2), eth_val_batches=None, predict_batch_size=16,
+)
+BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, FULL, CONVERGED)}
 
 
 def get_budget(name: str) -> Budget:

@@ -1,19 +1,27 @@
-"""``eth_ucy``: the standard ETH/UCY leave-one-out protocol, K = 20.
+"""``eth_ucy``: the ETH/UCY leave-one-out benchmark, K = 20, both test protocols.
 
 For each scene of the budget: ``imr prep --source eth_ucy`` of ``<scene>/{train,val,test}``
-(shared data, `imr.paths.shared_data_dir`), one training run of ``configs/eth_ucy.yaml``
-(the dataclass defaults where that file does not exist) with the ETH/UCY essentials fixed
-(8 observed / 12 predicted steps, K = 20, no map) and the budget's steps and model size on top,
-predictions of ``last.ckpt`` on ``test/`` (decision: no checkpoint selection at all, so nothing
-is tuned on test; val/ is only logged during training).
+(shared data, `imr.paths.shared_data_dir`; the peers' windows, `imr.data.eth_ucy`), one
+training run per seed of ``configs/eth_ucy.yaml`` with the ETH/UCY essentials fixed (8
+observed / 12 predicted steps, K = 20, no map) and the budget's steps, model size and
+validation on top, predictions of ``best.ckpt`` on ``test/``. **Checkpoint selection
+(decision): on val/ only** — ``best.ckpt`` is the checkpoint of the lowest val/minFDE20
+(``trainer.monitor`` of the config) over the run's periodic validations of the held-out
+scene's ``val/`` split; ``test/`` is read once, after training, and never chooses anything.
 
-Metric (decision): ETH/UCY has no focal track, so `imr.evaluate.evaluate` reports no
-single-agent numbers for it (its single-agent benchmark is the focal track) and its multi-agent
-numbers are *joint* (one world shared by all pedestrians of a window). The published protocol is
-per pedestrian: best of 20 of its own samples. So every pedestrian of every test window is a
-single-agent case here, scored with `imr.metrics.single_agent_errors` (minADE20 at the
-minFDE20 mode, the AV2 convention; ``ade_of="own"``, the usual ETH/UCY one, is reported too), and
-pooled over pedestrians. Joint numbers from `evaluate` are kept in the JSON.
+Scores (`imr.experiments.eth_metrics`): per pedestrian, pooled over the test pedestrians of
+the protocol. Main table: ``minADE20`` at its own argmin (the peers' definition) / minFDE20;
+second column the AV2-convention ADE (of the lowest-FDE mode); third the joint per-window
+best-of-20 (Social-GAN's evaluation). Both protocols come from one test cache and one set of
+predictions: the peers' (every pedestrian) and Social-GAN's (windows of >= 2 pedestrians);
+``Budget.eth_protocol`` (``--protocol``) picks the headline table. The constant-velocity row
+(K = 1, the reader's causal velocity) is scored on both.
+
+Seeds (``Budget.eth_seeds`` or ``--seeds``): one run each; tables give the mean over seeds
+(± the std with two or more) and the 95 % bootstrap interval over pedestrians (mean over
+seeds of its endpoints). Learning curves: the val/minADE20 and val/minFDE20 the runs logged
+(``csv/metrics.csv``) against epochs. Every sub-run (cache, training, predictions, metrics) is
+reused by the next invocation with the same budget and ``--out``.
 
 The published rows are read from the shared data README (not copied into the code).
 """
@@ -82,54 +90,33 @@ def eth_cache(ws: Workspace, scene: str, split: str) -> tuple[Path, dict]:
     return out, _write_marker(out, {"key": key, "done": True, "num_scenes": summary.num_scenes})
 
 
-def eth_config(ws: Workspace, scene: str, caches: dict[str, Path]):
-    """The RunConfig of the ``scene`` leave-one-out run."""
-    from imr.config import apply_overrides, from_dict, load_yaml
+def batches_per_epoch(ws: Workspace, train_cache: Path) -> int:
+    """Training batches in one epoch of ``train_cache`` at the budget's batch size."""
     from imr.data.cache import SceneCache
+
+    return max(1, math.ceil(len(SceneCache(train_cache)) / ws.budget.eth_batch_size))
+
+
+def eth_config(ws: Workspace, scene: str, caches: dict[str, Path], seed: int = 0):
+    """The RunConfig of the ``scene`` leave-one-out run with ``seed``."""
+    from imr.config import apply_overrides, from_dict, load_yaml
     from imr.train_config import RunConfig
 
     b = ws.budget
-    n_batches = max(1, math.ceil(len(SceneCache(caches["train"])) / b.eth_batch_size))
+    n_batches = batches_per_epoch(ws, caches["train"])
+    steps = b.eth_max_steps if b.eth_epochs is None else b.eth_epochs * n_batches
+    val_batches = "1.0" if b.eth_val_batches is None else str(b.eth_val_batches)
     fixed = [
         *ETH_FIXED, f"data.train_cache={caches['train'].resolve()}", f"data.val_cache={caches['val'].resolve()}",
         f"run_root={(ws.root / 'eth_ucy' / 'train').resolve()}", f"name=eth_ucy_{scene}", *CPU_TRAINER,
-        "trainer.max_epochs=-1", f"trainer.max_steps={b.eth_max_steps}",
+        "trainer.max_epochs=-1", f"trainer.max_steps={steps}",
         f"trainer.val_check_interval={min(b.eth_val_every, n_batches)}", "trainer.check_val_every_n_epoch=1",
-        f"trainer.checkpoint_every_n_steps={b.eth_max_steps}", f"trainer.limit_val_batches={10 * b.val_batches}", f"data.batch_size={b.eth_batch_size}",
-        f"data.val_batch_size={b.predict_batch_size}", f"optim.lr={b.lr}", *b.eth_model, "seed=0",
+        f"trainer.checkpoint_every_n_steps={steps}", f"trainer.limit_val_batches={val_batches}",
+        f"data.batch_size={b.eth_batch_size}", f"data.val_batch_size={b.predict_batch_size}", f"optim.lr={b.lr}",
+        *b.eth_model, f"seed={seed}",
     ]
     base = load_yaml(ETH_CONFIG)
     return from_dict(RunConfig, apply_overrides(base, fixed))
-
-
-def pedestrian_metrics(pset, scenes) -> dict:
-    """Per-pedestrian best-of-K metrics over every scored agent with a full future (pooled)."""
-    from imr.constants import TrackCategory
-    from imr.metrics import single_agent_errors
-
-    T = pset.num_future
-    traj, gt, prob = [], [], []
-    for scene in scenes:
-        H = scene.num_history
-        fut, valid = scene.agents.position[:, H : H + T], scene.agents.valid[:, H : H + T]
-        sel = np.isin(scene.agents.category, (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK)))
-        sel &= valid.all(-1) & (valid.shape[1] == T)
-        if not sel.any():
-            continue
-        pred = pset.scene(scene.scenario_id)
-        idx = pred.agent_index(scene.agents.track_id[sel])
-        traj.append(pred.trajectory[idx])
-        gt.append(fut[sel])
-        prob.append(pred.mode_probability[idx])
-    traj, gt, prob = np.concatenate(traj), np.concatenate(gt), np.concatenate(prob)
-    K = traj.shape[1]
-    own = single_agent_errors(traj, gt, prob, ade_of="own")
-    errs = single_agent_errors(traj, gt, prob)
-    out = {k: float(v.mean()) for k, v in errs.items()}
-    out[f"minADE{K}_own"] = float(own[f"minADE{K}"].mean())
-    out["num_pedestrians"] = int(len(gt))
-    out["num_worlds"] = K
-    return out
 
 
 def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:
@@ -145,63 +132,64 @@ def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:
     return rows
 
 
-def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
-    """Leave-one-out training and K = 20 test metrics per scene (``seeds`` unused: one run per scene)."""
+def learning_curve(run_dir: Path, steps_per_epoch: int) -> list[dict[str, float]]:
+    """``[{"epoch", "step", "minADE20", "minFDE20"}]``: the validations ``run_dir/csv/metrics.csv`` logged."""
+    import csv
+
+    path = run_dir / "csv" / "metrics.csv"
+    if not path.is_file():
+        return []
+    rows = []
+    with path.open() as f:
+        for r in csv.DictReader(f):
+            ade, fde = r.get("val/minADE20") or "", r.get("val/minFDE20") or ""
+            if ade and fde and r.get("step"):
+                step = int(float(r["step"])) + 1  # Lightning logs the 0-based step of the last batch
+                rows.append({"epoch": step / steps_per_epoch, "step": step, "minADE20": float(ade), "minFDE20": float(fde)})
+    return rows
+
+
+def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
+    """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``."""
     from imr.baselines import Baseline
     from imr.checkpoint import load_model
-    from imr.constants import ETH_UCY_FREQ_HZ
+    from imr.constants import ETH_UCY_FREQ_HZ, ETH_UCY_NUM_FUTURE
     from imr.data.cache import SceneCache
     from imr.demo import _key
-    from imr.evaluate import evaluate
+    from imr.experiments.eth_metrics import protocol_metrics
+
+    b = ws.budget
+    caches, markers = {}, {}
+    for split in ("train", "val", "test"):
+        caches[split], markers[split] = eth_cache(ws, scene, split)
+    ws.say(f"eth_ucy {scene}: windows " + ", ".join(f"{s}={markers[s]['num_scenes']}" for s in caches))
+    test = SceneCache(caches["test"])
+    per_epoch = batches_per_epoch(ws, caches["train"])
+    runs = []
+    for seed in seeds:
+        run = ws.train(eth_config(ws, scene, caches, seed), markers["train"], markers["val"], f"eth_ucy {scene} seed {seed}")
+        ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
+        t0 = time.perf_counter()
+        pset, path = ws.predict(load_model(ckpt), test, _key("predict", run.marker, markers["test"], ckpt.name),
+                                f"imr:{ckpt}")
+        metrics = ws.metrics(path, lambda: protocol_metrics(pset, test, b.eth_bootstrap)
+                             | {"predict_seconds": time.perf_counter() - t0})
+        runs.append({"seed": seed, "metrics": metrics, "checkpoint": ckpt.name, "run_dir": str(run.run_dir),
+                     "train_seconds": run.marker["train_seconds"], "steps": run.marker["global_step"],
+                     "curve": learning_curve(run.run_dir, per_epoch)})
+    base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
+    bset, bpath = ws.predict(base, test, _key("predict", repr(base), markers["test"]))
+    cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))
+    return {"runs": runs, "constant_velocity": cv, "steps_per_epoch": per_epoch,
+            "windows": {s: markers[s]["num_scenes"] for s in caches}}
+
+
+def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
+    """Leave-one-out training (one run per seed) and K = 20 test metrics per scene, both protocols."""
+    from imr.experiments.eth_report import add_sections
     from imr.paths import shared_data_dir
 
     res = ExperimentResult("eth_ucy")
-    per_scene = {}
-    for scene in ws.budget.eth_scenes:
-        caches, markers = {}, {}
-        for split in ("train", "val", "test"):
-            caches[split], markers[split] = eth_cache(ws, scene, split)
-        counts = ", ".join(f"{s}={markers[s]['num_scenes']}" for s in caches)
-        ws.say(f"eth_ucy {scene}: windows {counts}")
-        run = ws.train(eth_config(ws, scene, caches), markers["train"], markers["val"], f"eth_ucy {scene}")
-        test = SceneCache(caches["test"])
-        ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
-        model = load_model(ckpt)
-        t0 = time.perf_counter()
-        pset, path = ws.predict(model, test, _key("predict", run.marker, markers["test"], ckpt.name), f"imr:{ckpt}")
-        imr = ws.metrics(path, lambda: pedestrian_metrics(pset, test) | {
-            "joint": evaluate(pset, test, "multi")["multi"], "predict_seconds": time.perf_counter() - t0})
-        base = Baseline("constant_velocity", 12, 20, 1.0 / ETH_UCY_FREQ_HZ)
-        bset, bpath = ws.predict(base, test, _key("predict", repr(base), markers["test"]))
-        cv = ws.metrics(bpath, lambda: pedestrian_metrics(bset, test))
-        per_scene[scene] = {"imr": imr, "constant_velocity": cv, "checkpoint": ckpt.name,
-                            "train_seconds": run.marker["train_seconds"], "steps": run.marker["global_step"],
-                            "windows": {s: markers[s]["num_scenes"] for s in caches}}
-    scenes = list(ws.budget.eth_scenes)
-    ours = {"IMR (this project, K=20)": {s: (per_scene[s]["imr"]["minADE20"], per_scene[s]["imr"]["minFDE20"]) for s in scenes},
-            "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"]["minADE1"],
-                                                         per_scene[s]["constant_velocity"]["minFDE1"]) for s in scenes}}
-    for row in ours.values():
-        if len(scenes) == 5:
-            row["avg"] = tuple(float(np.mean([row[s][i] for s in scenes])) for i in (0, 1))
-    published = published_rows(shared_data_dir() / "README.md")
-    cols = scenes + (["avg"] if len(scenes) == 5 else [])
-    lines = ["| method | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    for name, row in {**published, **ours}.items():
-        lines.append(f"| {name} | " + " | ".join(f"{row[c][0]:.2f}/{row[c][1]:.2f}" if c in row else "—" for c in cols) + " |")
-    res.sections.append("minADE20 / minFDE20 (m) on the test scene of each leave-one-out split "
-                        "(published rows: shared data README):\n\n" + "\n".join(lines))
-    info = ["| scene | train/val/test windows | test pedestrians | steps | train s | checkpoint | minADE20 (own argmin) |",
-            "|---|---|---|---|---|---|---|"]
-    for s in scenes:
-        p = per_scene[s]
-        w = p["windows"]
-        info.append(f"| {s} | {w['train']}/{w['val']}/{w['test']} | {p['imr']['num_pedestrians']} | {p['steps']} | "
-                    f"{p['train_seconds']:.0f} | {p['checkpoint']} | {p['imr']['minADE20_own']:.3f} |")
-    res.sections.append("Per scene: data, training and the ETH/UCY-style minADE20 (argmin of ADE):\n\n" + "\n".join(info))
-    res.data = {"per_scene": per_scene, "published": published, "ours": ours}
-    from imr.experiments.plots import eth_bar_plot
-
-    bars = {name: {s: row[s][1] for s in scenes} for name, row in {**published, **ours}.items()}
-    res.figures.append(eth_bar_plot(out / "eth_ucy_minfde20.png", bars, scenes, "ETH/UCY leave-one-out, minFDE20"))
+    per_scene = {scene: scene_runs(ws, scene, tuple(seeds)) for scene in ws.budget.eth_scenes}
+    add_sections(res, out, per_scene, published_rows(shared_data_dir() / "README.md"), ws.budget.eth_protocol)
     return res

@@ -74,3 +74,23 @@ def eth_bar_plot(path: Path, table: Mapping[str, Mapping[str, float]], scenes: S
     ax.set_title(title, fontsize=10)
     save_figure(fig, path)
     return path
+
+
+def eth_curve_plot(path: Path, curves: Mapping[str, Sequence[Mapping[str, float]]], title: str) -> Path:
+    """Val minADE20 (dashed) and minFDE20 (solid) against epochs, one colour per ETH/UCY scene."""
+    from imr.viz import save_figure
+
+    fig = Figure(figsize=(6.0, 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    for i, (scene, rows) in enumerate(curves.items()):
+        if not rows:
+            continue
+        ep = [r["epoch"] for r in rows]
+        ax.plot(ep, [r["minFDE20"] for r in rows], "-o", ms=3, color=f"C{i}", label=f"{scene} minFDE20")
+        ax.plot(ep, [r["minADE20"] for r in rows], "--", color=f"C{i}", label=f"{scene} minADE20")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("val error (m)")
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=10)
+    save_figure(fig, path)
+    return path

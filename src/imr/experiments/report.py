@@ -26,21 +26,25 @@ EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation
 
 
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
-                 scenes: Sequence[str] | None = None) -> str:
+                 scenes: Sequence[str] | None = None, protocol: str | None = None) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
         cmd += ["--seeds", *map(str, seeds)]
     if scenes:
         cmd += ["--scenes", *scenes]
+    if protocol:
+        cmd += ["--protocol", protocol]
     return shlex.join(cmd)
 
 
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
-                   log: TextIO | None = None, scenes: Sequence[str] | None = None) -> Path:
+                   log: TextIO | None = None, scenes: Sequence[str] | None = None,
+                   protocol: str | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
-    the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members);
-    ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out scenes."""
+    the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
+    eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
+    scenes; ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of the main table."""
     from imr.demo_report import machine_info
 
     table = _experiments()
@@ -52,10 +56,15 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
         if name != "eth_ucy" or unknown:
             raise ValueError(f"--scenes is for eth_ucy, a subset of {list(b.eth_scenes)}; got {list(scenes)}")
         b = dataclasses.replace(b, eth_scenes=tuple(s for s in b.eth_scenes if s in scenes))
+    if protocol is not None:
+        if name != "eth_ucy":
+            raise ValueError(f"--protocol is for eth_ucy only; got it for {name}")
+        b = dataclasses.replace(b, eth_protocol=protocol)  # Budget checks the name
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
-    use_seeds = tuple(seeds) if seeds else (b.ensemble_seeds if name == "ensemble" else b.seeds)
+    default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds}.get(name, b.seeds)
+    use_seeds = tuple(seeds) if seeds else default_seeds
     ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log)
     exp_dir = out / name
     exp_dir.mkdir(parents=True, exist_ok=True)
@@ -63,7 +72,7 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds, scenes)
+    cmd = command_line(name, out, b.name, seeds, scenes, protocol)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",

@@ -1,0 +1,113 @@
+"""ETH/UCY scores of one prediction set: per pedestrian, per protocol, with a bootstrap interval.
+
+Definitions (``K`` = worlds of the predictions, 20 for the model, 1 for constant velocity):
+
+- ``minADE{K}`` — the peers' (AgentFormer, EqMotion, Trajectron++, MID) and the main table's:
+  each pedestrian's ADE minimised over its K samples *on its own*;
+- ``minADE{K}_av2`` — the AV2 convention: ADE of the pedestrian's lowest-FDE mode (>= the above);
+- ``minFDE{K}`` — each pedestrian's FDE minimised over its K samples;
+- ``jointADE{K}`` / ``jointFDE{K}`` — per window best-of-K (Social-GAN's own evaluation): for each
+  window, the world whose *summed* ADE (FDE) over the window's pedestrians is lowest, summed
+  over windows and divided by the number of pedestrians; ADE and FDE take their argmins apart;
+- ``minADE1`` / ``minFDE1`` — the most probable world.
+
+Each protocol (`imr.data.eth_ucy.PROTOCOLS`) scores the windows it keeps
+(`imr.data.eth_ucy.keep_window`): the test cache holds the peers' windows, Social-GAN's are
+those with two or more pedestrians. ``{metric}_ci`` is the 95 % percentile interval of the
+pooled mean over ``num_bootstrap`` resamples of the pedestrians (with replacement; the same
+pedestrian appears in several overlapping windows, so the interval is, if anything, narrow).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from imr.data.eth_ucy import PROTOCOLS, keep_window
+
+BOOTSTRAP_LEVEL = 0.95
+BOOTSTRAP_CHUNK = 64  # resamples drawn at once (memory: chunk x pedestrians indices)
+BOOTSTRAPPED = ("minADE", "minFDE")  # metric stems that get an interval
+
+
+def bootstrap_interval(values: np.ndarray, num: int, seed: int = 0, level: float = BOOTSTRAP_LEVEL
+                       ) -> tuple[float, float]:
+    """``(low, high)``: percentile interval at ``level`` of the mean of ``values [N]`` over ``num``
+    resamples of its N entries with replacement (NaN, NaN if ``N == 0`` or ``num < 1``)."""
+    values = np.asarray(values, np.float64)
+    if values.size == 0 or num < 1:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = []
+    for start in range(0, num, BOOTSTRAP_CHUNK):
+        idx = rng.integers(0, values.size, size=(min(BOOTSTRAP_CHUNK, num - start), values.size))
+        means.append(values[idx].mean(1))
+    lo, hi = np.quantile(np.concatenate(means), [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
+    """Every scored pedestrian with a full future: ``traj [N, K, T, 2]``, ``gt [N, T, 2]``,
+    ``prob [N, K]``, ``window [N]`` (index of its window in ``scenes``), ``size [N]`` (pedestrians
+    of its window)."""
+    from imr.constants import TrackCategory
+
+    T = pset.num_future
+    traj, gt, prob, window, size = [], [], [], [], []
+    for w, scene in enumerate(scenes):
+        H = scene.num_history
+        fut, valid = scene.agents.position[:, H : H + T], scene.agents.valid[:, H : H + T]
+        sel = np.isin(scene.agents.category, (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK)))
+        sel &= valid.all(-1) & (valid.shape[1] == T)
+        if not sel.any():
+            continue
+        pred = pset.scene(scene.scenario_id)
+        idx = pred.agent_index(scene.agents.track_id[sel])
+        traj.append(pred.trajectory[idx])
+        gt.append(fut[sel])
+        prob.append(pred.mode_probability[idx])
+        window.append(np.full(int(sel.sum()), w))
+        size.append(np.full(int(sel.sum()), len(scene.agents.track_id)))
+    if not traj:
+        raise ValueError("no scored pedestrian with a full future in these scenes")
+    return {"traj": np.concatenate(traj), "gt": np.concatenate(gt), "prob": np.concatenate(prob),
+            "window": np.concatenate(window), "size": np.concatenate(size)}
+
+
+def errors(traj: np.ndarray, gt: np.ndarray, prob: np.ndarray, window: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-pedestrian errors ``[N]`` of ``traj [N, K, T, 2]`` against ``gt [N, T, 2]`` (module doc);
+    the joint ones are spread over the window's pedestrians so that their mean is the metric."""
+    K = traj.shape[1]
+    dist = np.linalg.norm(traj - gt[:, None], axis=-1)  # [N, K, T]
+    ade, fde = dist.mean(-1), dist[..., -1]  # [N, K]
+    rows = np.arange(len(gt))
+    best = fde.argmin(-1)
+    top = prob.argmax(-1)
+    out = {f"minADE{K}": ade.min(-1), f"minADE{K}_av2": ade[rows, best], f"minFDE{K}": fde[rows, best],
+           "minADE1": ade[rows, top], "minFDE1": fde[rows, top]}
+    _, inv = np.unique(window, return_inverse=True)
+    for name, e in (("ADE", ade), ("FDE", fde)):
+        per_world = np.zeros((inv.max() + 1, K))
+        np.add.at(per_world, inv, e)  # [W, K] summed over each window's pedestrians
+        best_world = per_world.argmin(-1)  # [W]
+        out[f"joint{name}{K}"] = e[rows, best_world[inv]]
+    return out
+
+
+def protocol_metrics(pset: Any, scenes: Sequence, num_bootstrap: int = 0,
+                     protocols: Sequence[str] = PROTOCOLS) -> dict[str, dict[str, float]]:
+    """``{protocol: {metric: mean, metric_ci: [lo, hi], num_pedestrians, num_windows, num_worlds}}``."""
+    g = gather(pset, scenes)
+    errs = errors(g["traj"], g["gt"], g["prob"], g["window"])
+    out = {}
+    for protocol in protocols:
+        keep = np.array([keep_window(int(n), protocol) for n in g["size"]], bool)  # [N]
+        row: dict[str, Any] = {k: float(v[keep].mean()) for k, v in errs.items()}
+        for k, v in errs.items():
+            if num_bootstrap and any(k.startswith(s) for s in BOOTSTRAPPED) and not k.endswith("_av2"):
+                row[f"{k}_ci"] = list(bootstrap_interval(v[keep], num_bootstrap))
+        row |= {"num_pedestrians": int(keep.sum()), "num_windows": int(np.unique(g["window"][keep]).size),
+                "num_worlds": int(g["traj"].shape[1])}
+        out[protocol] = row
+    return out

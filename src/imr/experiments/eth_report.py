@@ -1,0 +1,113 @@
+"""Tables and figures of the ``eth_ucy`` experiment (`imr.experiments.eth`) from its per-scene runs.
+
+``per_scene[scene]`` is `imr.experiments.eth.scene_runs`: ``runs`` (one per seed, each with
+``metrics[protocol]``, ``curve``, ``train_seconds``, ``steps``), ``constant_velocity``
+(``[protocol]``), ``steps_per_epoch`` and ``windows``. Seeds are averaged per scene first; the
+average column is the mean over the five scenes (as the published rows).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from imr.data.eth_ucy import ETH_UCY_SCENES, PROTOCOLS
+from imr.experiments.specs import ExperimentResult
+
+K = 20  # the benchmark's samples per pedestrian
+
+
+def seed_mean(runs: list[dict], protocol: str, metric: str) -> tuple[float, float]:
+    """(mean, sample std; NaN with one seed) of ``metric`` under ``protocol`` over the seeds' runs."""
+    v = np.array([r["metrics"][protocol][metric] for r in runs], np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan")
+
+
+def _pm(mean: float, std: float) -> str:
+    return f"{mean:.3f}" if std != std else f"{mean:.3f} ± {std:.3f}"
+
+
+def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[str, tuple[float, float]]]:
+    """``{row name: {scene or "avg": (minADE, minFDE)}}`` of IMR (K = 20, seed mean) and constant velocity."""
+    scenes = list(per_scene)
+    rows = {
+        f"IMR (this project, K={K})": {s: (seed_mean(per_scene[s]["runs"], protocol, f"minADE{K}")[0],
+                                           seed_mean(per_scene[s]["runs"], protocol, f"minFDE{K}")[0]) for s in scenes},
+        "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"][protocol]["minADE1"],
+                                                     per_scene[s]["constant_velocity"][protocol]["minFDE1"]) for s in scenes},
+    }
+    if tuple(sorted(scenes)) == tuple(sorted(ETH_UCY_SCENES)):
+        for row in rows.values():
+            row["avg"] = tuple(float(np.mean([row[s][i] for s in scenes])) for i in (0, 1))
+    return rows
+
+
+def _table(rows: Mapping[str, Mapping[str, tuple[float, float]]], cols: list[str]) -> str:
+    lines = ["| method | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, row in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{row[c][0]:.2f}/{row[c][1]:.2f}" if c in row else "—" for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def detail_table(per_scene: Mapping[str, dict]) -> str:
+    """Per scene and protocol: the three ADE definitions, FDE, joint, bootstrap interval, CV, training."""
+    head = ("| scene | protocol | pedestrians (windows) | minADE20 | AV2 ADE20 | minFDE20 | joint ADE20/FDE20 | "
+            "95 % interval ADE / FDE | CV ADE1/FDE1 | seeds | epochs | train s |")
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    for s, p in per_scene.items():
+        runs = p["runs"]
+        epochs = np.mean([r["steps"] for r in runs]) / p["steps_per_epoch"]
+        secs = np.mean([r["train_seconds"] for r in runs])
+        for proto in PROTOCOLS:
+            m0 = runs[0]["metrics"][proto]
+            ci = [np.mean([r["metrics"][proto].get(f"{k}{K}_ci", [np.nan, np.nan]) for r in runs], 0)
+                  for k in ("minADE", "minFDE")]
+            cv = p["constant_velocity"][proto]
+            cells = [s, proto, f"{m0['num_pedestrians']} ({m0['num_windows']})",
+                     _pm(*seed_mean(runs, proto, f"minADE{K}")), _pm(*seed_mean(runs, proto, f"minADE{K}_av2")),
+                     _pm(*seed_mean(runs, proto, f"minFDE{K}")),
+                     f"{seed_mean(runs, proto, f'jointADE{K}')[0]:.3f}/{seed_mean(runs, proto, f'jointFDE{K}')[0]:.3f}",
+                     f"[{ci[0][0]:.3f}, {ci[0][1]:.3f}] / [{ci[1][0]:.3f}, {ci[1][1]:.3f}]",
+                     f"{cv['minADE1']:.3f}/{cv['minFDE1']:.3f}", str(len(runs)), f"{epochs:.2f}", f"{secs:.0f}"]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def curve_table(per_scene: Mapping[str, dict]) -> str:
+    """Val minADE20/minFDE20 against epochs (first seed's run of every scene)."""
+    lines = ["| scene | epoch | val minADE20 (AV2) | val minFDE20 |", "|---|---|---|---|"]
+    for s, p in per_scene.items():
+        for c in p["runs"][0]["curve"]:
+            lines.append(f"| {s} | {c['epoch']:.2f} | {c['minADE20']:.3f} | {c['minFDE20']:.3f} |")
+    return "\n".join(lines)
+
+
+def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict],
+                 published: Mapping[str, Mapping[str, tuple[float, float]]], headline: str) -> None:
+    """Fill ``res`` (sections, data, figures) from the runs; ``headline`` protocol first."""
+    from imr.experiments.plots import eth_bar_plot, eth_curve_plot
+
+    scenes = list(per_scene)
+    cols = scenes + (["avg"] if len(scenes) == len(ETH_UCY_SCENES) else [])
+    ours = {proto: main_rows(per_scene, proto) for proto in PROTOCOLS}
+    order = [headline] + [p for p in PROTOCOLS if p != headline]
+    for proto in order:
+        rows = {**published, **ours[proto]} if proto == "peers" else ours[proto]
+        what = ("every pedestrian with 8 observed and 12 future frames (the peers' test set; published rows: "
+                "shared data README)" if proto == "peers" else
+                "Social-GAN's test set (windows with two or more pedestrians)")
+        res.sections.append(f"minADE20 / minFDE20 (m), protocol **{proto}**: {what}; minADE20 is each pedestrian's "
+                            f"best ADE of 20 on its own:\n\n" + _table(rows, cols))
+    res.sections.append("Per scene and protocol (seed mean ± std; interval: 95 % bootstrap over test pedestrians, "
+                        "mean over seeds; AV2 ADE = ADE of the lowest-FDE mode; joint = per-window best of 20):\n\n"
+                        + detail_table(per_scene))
+    res.sections.append("Learning curves (validation on the held-out scene's val/ split during training; "
+                        "best.ckpt is the lowest val minFDE20):\n\n" + curve_table(per_scene))
+    res.data = {"per_scene": per_scene, "published": published, "ours": ours, "headline": headline}
+    bars = {name: {s: row[s][1] for s in scenes} for name, row in {**published, **ours["peers"]}.items()}
+    res.figures.append(eth_bar_plot(out / "eth_ucy_minfde20.png", bars, scenes, "ETH/UCY leave-one-out, minFDE20 (peers' test set)"))
+    curves = {s: p["runs"][0]["curve"] for s, p in per_scene.items()}
+    if any(len(c) > 1 for c in curves.values()):
+        res.figures.append(eth_curve_plot(out / "eth_ucy_learning_curve.png", curves, "ETH/UCY val minFDE20 against epochs"))
