@@ -34,6 +34,7 @@ model:
   time_span: 8
   decoder_history_span: 8
   anchor: kinematic        # the 20 worlds start from 20 (speed, turn) hypotheses
+  anchor_min_step: 0.2     # metres per 0.4 s step: a still pedestrian's anchors read 0.5 m/s along its heading
 loss:
   regression: mode_world
 optim:

@@ -114,6 +114,12 @@ class ModelConfig:
     for short CPU budgets: in the paper form the K worlds start identical and the first
     thousands of steps go to learning speed and breaking that symmetry (measured in
     docs/results.md); the scales and logits are unchanged. Paper recipe: none."""
+    anchor_min_step: float = 0.0
+    """Metres per observed step below which an anchor reads ``anchor_min_step`` along the
+    agent's heading instead of its last step (`imr.model.anchors.anchor_step_local`), so the K
+    anchors of a pedestrian standing still at ``T_h - 1`` do not all collapse onto its current
+    position. 0 = off (the last step as it is; AV2 and the synthetic world keep it).
+    configs/eth_ucy.yaml: 0.2 m per 0.4 s step (0.5 m/s)."""
     position_scale: float = 10.0
     """Metres per unit of the position and scale heads' raw outputs. Deviation from QCNet
     (which emits metres directly): agent-frame futures reach tens of metres while every other
@@ -159,6 +165,8 @@ class ModelConfig:
         if self.anchor == "kinematic" and self.num_modes > NUM_KINEMATIC_ANCHORS:
             raise ValueError(f"ModelConfig: anchor 'kinematic' has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
                              f"num_modes={self.num_modes}: use anchor none or constant_velocity")
+        if not self.anchor_min_step >= 0:
+            raise ValueError(f"ModelConfig: anchor_min_step must be >= 0 metres per step, got {self.anchor_min_step}")
         if not self.position_scale > 0:
             raise ValueError(f"ModelConfig: position_scale must be > 0 metres, got {self.position_scale}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",

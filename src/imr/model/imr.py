@@ -139,7 +139,7 @@ class IMR(nn.Module):
         ctx = self.relations(batch, x_a, x_pl)
         loc, scale, world_logits, mode_logits = self.decoder(ctx, n)  # loc [I, B, A, K, T_f, 2]
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
-            loc = loc + anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future)[None]
+            loc = loc + anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future, cfg.anchor_min_step)[None]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
                           mode_logits=mode_logits.to(dt))
