@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -196,28 +197,59 @@ def test_permuting_agents_permutes_outputs_and_worlds_are_symmetric():
     assert not torch.allclose(p.loc[..., 0, :, :], p.loc[..., 1, :, :])  # worlds differ
 
 
-@torch.no_grad()
-def test_model_runs_on_real_av2_scenes(av2_dirs):
-    av2 = pytest.importorskip("imr.data.av2")
-    dataset = pytest.importorskip("imr.data.dataset")
-    scenes = [av2.read_scenario(d) for d in av2_dirs if "train" in d.parts]
+def _real_scenes(source: str, shared_data):
+    """AV2 train scenarios, or 12 ETH/UCY test windows of every scene (the peers' windows: some
+    have a single pedestrian), with the tiny config their lengths need."""
+    if source == "av2":
+        av2 = pytest.importorskip("imr.data.av2")
+        scenes = [av2.read_scenario(d) for d in sorted((shared_data / "av2").glob("train/*")) if d.is_dir()]
+        kw = dict(num_future=60, num_segments=3, decoder_history_span=30, time_span=10)
+    else:
+        from imr.data import eth_ucy
+
+        root = shared_data / "eth_ucy"
+        scenes = [] if not root.is_dir() else [
+            s for name in eth_ucy.ETH_UCY_SCENES for s in eth_ucy.read_split(root, name, "test")[::97][:12]]
+        kw = dict(num_future=12, num_segments=3, decoder_history_span=8, time_span=8, anchor="kinematic",
+                  anchor_min_step=0.2)
     if not scenes:
-        pytest.skip("no AV2 train scenarios in the shared data")
+        pytest.skip(f"no {source} scenes in the shared data")
+    return scenes, kw
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("source", ["av2", "eth_ucy"])
+def test_model_runs_on_real_scenes_and_stays_invariant(source, shared_data):
+    """The invariance of the first test on real geometry: AV2 scenarios with their map, and
+    ETH/UCY pedestrian windows (no map, kinematic anchors with the still-step floor), so rotation
+    augmentation is not needed on either.
+
+    Known exception, excluded here and counted in docs/results.md §5: an input angle of exactly
+    +-pi (QCNet's raw-angle features jump by 2 pi there; rounding after a rotation picks either
+    side). ETH/UCY's 1 cm annotation makes it real in axis-aligned frames: a pedestrian that never
+    walks faster than the reader's rest speed has heading exactly 0 and can creep, or have a
+    neighbour, exactly along -x. Windows with such a heading are left out."""
+    dataset = pytest.importorskip("imr.data.dataset")
+    scenes, kw = _real_scenes(source, shared_data)
+    axis = [bool(np.any(np.isin(s.agents.heading[:, : s.num_history], (0.0, math.pi, -math.pi)))) for s in scenes]
+    if source == "eth_ucy":
+        assert 0 < sum(axis) <= len(scenes) - 8  # the exception exists (most windows), 8+ remain
+        scenes = [s for s, bad in zip(scenes, axis) if not bad]
     batch = dataset.collate(scenes)
     # float64: on real geometry float32 rounding can flip near-ties of the nearest-E choice
     batch = dataclasses.replace(batch, **{
         f.name: getattr(batch, f.name).double() for f in dataclasses.fields(batch)
         if isinstance(getattr(batch, f.name), torch.Tensor)
         and getattr(batch, f.name).dtype == torch.float32})
-    cfg = tiny(num_history=batch.num_history, num_future=60, num_segments=3,
-               decoder_history_span=30, time_span=10)
+    cfg = tiny(num_history=batch.num_history, **kw)
     p = model(cfg, torch.float64)(batch)
     assert p.loc.shape[1:4] == (len(scenes), batch.agent_mask.shape[1], 3)
     assert torch.isfinite(p.loc).all() and torch.isfinite(p.world_logits).all()
     # invariance on real geometry as well (float32 scene frames, real map)
-    q = model(cfg, torch.float64)(transform_batch(batch, 0.8, (20.0, -10.0)))
-    torch.testing.assert_close(q.loc, p.loc, atol=1e-6, rtol=0)
-
+    for theta, shift in [(0.8, (20.0, -10.0)), (-2.3, (-7.0, 3.0))]:
+        q = model(cfg, torch.float64)(transform_batch(batch, theta, shift))
+        torch.testing.assert_close(q.loc, p.loc, atol=1e-6, rtol=0)
+        torch.testing.assert_close(q.world_logits, p.world_logits, atol=1e-6, rtol=0)
 
 
 @torch.no_grad()
@@ -332,3 +364,29 @@ def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
         w = HYPOTHESES[2][1] / T_F  # turn per step; a step is the chord of its arc
         assert abs(float(last.norm() / local.norm()) - HYPOTHESES[2][0] * math.sin(w / 2) / (w / 2)) < 1e-9
     close(anchored, anchored_model(transform_batch(batch, 0.7, (-60.0, 9.0))), atol=1e-8, unit=1.0)
+
+
+def test_anchor_min_step_floors_only_still_steps_and_stays_causal():
+    """A still last step reads ``min_step`` along the heading; moving agents, padding and the
+    default (0, AV2) keep the last step; the future never enters."""
+    from imr.model.anchors import anchor_step_local, anchor_trajectories, last_step_local
+
+    batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
+    pos = batch.agent_position.clone()
+    pos[0, 2, -1] = pos[0, 2, -2]  # agent (0, 2) stands still at T_h - 1
+    batch = dataclasses.replace(batch, agent_position=pos)
+    plain = last_step_local(batch)
+    torch.testing.assert_close(anchor_step_local(batch), plain, atol=0, rtol=0)
+    floored = anchor_step_local(batch, 0.3)
+    still = plain.norm(dim=-1) < 0.3
+    assert still[0, 2] and still.sum() < still.numel() // 2
+    torch.testing.assert_close(floored[still], torch.tensor([0.3, 0.0], dtype=torch.float64).expand(int(still.sum()), 2))
+    torch.testing.assert_close(floored[~still], plain[~still], atol=0, rtol=0)
+    anchors = anchor_trajectories(batch, "kinematic", 6, T_F, 0.3)  # [B, A, 6, T_f, 2]
+    assert anchors[0, 2, :5].reshape(5, -1).unique(dim=0).shape[0] == 5  # no longer all on the spot
+    torch.testing.assert_close(anchors[0, 2, 5], torch.zeros(T_F, 2, dtype=torch.float64))  # speed 0 stays
+    torch.testing.assert_close(anchors[0, 2, 0, -1], torch.tensor([0.3 * T_F, 0.0], dtype=torch.float64))
+    future = dataclasses.replace(batch, target=batch.target + 5.0)
+    torch.testing.assert_close(anchor_trajectories(future, "kinematic", 6, T_F, 0.3), anchors, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="anchor_min_step"):
+        tiny(anchor_min_step=-1.0)
