@@ -139,7 +139,8 @@ class IMR(nn.Module):
         ctx = self.relations(batch, x_a, x_pl)
         base = None
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
-            anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future)
+            anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future,
+                                          cfg.anchor_min_step)
             base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2] (K = 1: constant velocity)
         loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base)  # [I, B, A, K, T_f, 2]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
