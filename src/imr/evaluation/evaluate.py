@@ -15,6 +15,16 @@ them by their probabilities), over the scored agents (the focal one only with
 ``benchmark="single"``). ``collision_rate`` (every multi-agent run): the share of
 (scored actor, world) pairs, over all K worlds, in which the actor comes within 1 m of another
 scored actor; ``gt_collision_rate`` is the same on the ground truth, for reference.
+
+``plausibility`` (multi-agent, scenario folders whose map has drivable areas: real AV2 and the
+synthetic world; caches do not keep them): over the scored road vehicles
+(`imr.evaluation.drivable.ROAD_VEHICLE_TYPES`, pedestrians and cyclists apart), ``dac`` = the
+share of (agent, world) trajectories that stay inside the drivable area at every step (Argoverse
+1's DAC), ``dac_weighted`` = the same with each agent's worlds weighted by their probabilities,
+``offroad_end`` / ``offroad_end_weighted`` = the share of end points off it, and ``gt_dac`` /
+``gt_offroad_end`` for the ground truth; over every scored actor, ``path_ratio`` = mean path
+length over start-to-end displacement (trajectories moving at least 5 m; 1 = straight) and
+``gt_path_ratio``.
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ import numpy as np
 
 from imr.constants import AV2_MISS_THRESHOLD_M, TrackCategory
 from imr.data.scene import Scene
+from imr.evaluation.drivable import ROAD_VEHICLE_TYPES, drivable_compliance, path_ratio
 from imr.evaluation.metrics import (
     AdeOf,
     Pooling,
@@ -181,6 +192,7 @@ def evaluate(
     worlds, singles = [], []
     cov = np.zeros(4)
     coll_pred = coll_gt = coll_n = 0
+    plaus = _Plausibility()
 
     for item in ground_truth:
         scene, routes = item if isinstance(item, tuple) else (item, None)
@@ -207,6 +219,7 @@ def evaluate(
                 coll_n += len(scored)
                 if routes:
                     cov += _coverage(traj, routes, tracks, AV2_MISS_THRESHOLD_M)
+                plaus.add(scene, scored, traj, gt[scored], pred.world_probability)
         if do_single and scene.focal_index >= 0 and gt_valid[scene.focal_index].any():
             f = scene.focal_index
             (i,) = _take(pred, scene.agents.track_id[f : f + 1], "focal", where)
@@ -233,6 +246,8 @@ def evaluate(
             out["multi"]["gt_collision_rate"] = coll_gt / coll_n
     if do_single:
         out["single"] = _aggregate_single(singles, ade_of)
+    if plaus.num_actors:
+        out["plausibility"] = plaus.result()
     if cov[1] > 0:
         out["synthetic"] = {
             "mode_coverage": float(cov[0] / cov[1]),
@@ -240,6 +255,49 @@ def evaluate(
             "num_alternatives": int(cov[1]),
         }
     return out
+
+
+class _Plausibility:
+    """Running sums of the ``plausibility`` group (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.sums = dict.fromkeys(("dac", "dac_weighted", "offroad_end", "offroad_end_weighted",
+                                   "gt_dac", "gt_offroad_end"), 0.0)
+        self.num_vehicles = 0
+        self.ratios: list[np.ndarray] = []
+        self.gt_ratios: list[np.ndarray] = []
+        self.num_actors = 0
+
+    def add(self, scene: Scene, scored: np.ndarray, traj: np.ndarray, gt: np.ndarray,
+            world_p: np.ndarray) -> None:
+        """``scored [M]`` agent indices, ``traj [M, K, T_f, 2]``, ``gt [M, T_f, 2]``, ``world_p [K]``."""
+        start = scene.agents.position[scored, scene.num_history - 1]  # [M, 2]
+        self.ratios.append(path_ratio(traj, start).ravel())
+        self.gt_ratios.append(path_ratio(gt[:, None], start).ravel())
+        self.num_actors += len(scored)
+        areas = scene.map.drivable_areas
+        road = np.isin(scene.agents.type[scored], list(ROAD_VEHICLE_TYPES))
+        if not areas or not road.any():
+            return
+        ok, off = drivable_compliance(traj[road], areas)  # [V, K]
+        gt_ok, gt_off = drivable_compliance(gt[road][:, None], areas)  # [V, 1]
+        s = self.sums
+        s["dac"] += ok.mean(-1).sum()
+        s["dac_weighted"] += (ok * world_p).sum(-1).sum()
+        s["offroad_end"] += off.mean(-1).sum()
+        s["offroad_end_weighted"] += (off * world_p).sum(-1).sum()
+        s["gt_dac"] += gt_ok.sum()
+        s["gt_offroad_end"] += gt_off.sum()
+        self.num_vehicles += int(road.sum())
+
+    def result(self) -> dict:
+        out: dict = {}
+        if self.num_vehicles:
+            out |= {k: float(v / self.num_vehicles) for k, v in self.sums.items()}
+        ratios, gt_ratios = np.concatenate(self.ratios), np.concatenate(self.gt_ratios)
+        out["path_ratio"] = float(np.nanmean(ratios)) if np.isfinite(ratios).any() else float("nan")
+        out["gt_path_ratio"] = float(np.nanmean(gt_ratios)) if np.isfinite(gt_ratios).any() else float("nan")
+        return out | {"num_road_vehicles": self.num_vehicles}
 
 
 def _aggregate_single(rows: list[tuple], ade_of: AdeOf) -> dict:
@@ -263,7 +321,7 @@ def evaluate_paths(
 def format_results(results: Mapping) -> str:
     """The results as aligned ``benchmark  metric  value`` lines, for the terminal."""
     lines = []
-    for group in ("multi", "single", "synthetic"):
+    for group in ("multi", "single", "synthetic", "plausibility"):
         for k, v in results.get(group, {}).items():
             lines.append(f"{group:<10} {k:<18} {v:.4f}" if isinstance(v, float) else f"{group:<10} {k:<18} {v}")
     return "\n".join(lines)
