@@ -12,7 +12,9 @@ from imr.commands._errors import USER_ERRORS, fail
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--ckpt", type=Path, help="model: a .ckpt (imr train) or .safetensors (imr export) file")
-    src.add_argument("--baseline", choices=["constant_velocity", "cv_multi"], help="a model-free baseline instead")
+    src.add_argument("--baseline", choices=["constant_velocity", "cv_multi", "oracle"],
+                     help="a model-free baseline instead (oracle: the synthetic route sidecar's "
+                          "alternatives, the limit row; needs `imr synth` scenario folders)")
     parser.add_argument("--data", type=Path, required=True, help="an imr prep cache, a scenario folder, or a folder of them")
     parser.add_argument("--out", type=Path, required=True, help="predictions file to write (parquet)")
     parser.add_argument("--iterations", type=int, default=None,
@@ -21,7 +23,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write every iteration i to PRED.iter{i}.parquet (for imr viz --iterations)")
     parser.add_argument("--batch-size", type=int, default=8, help="scenes per batch (default 8)")
     parser.add_argument("--device", default="auto", help="cpu, cuda[:i] or auto (default)")
-    parser.add_argument("--num-modes", type=int, default=6, help="hypotheses of --baseline cv_multi (1..6, default 6)")
+    parser.add_argument("--num-modes", type=int, default=6,
+                        help="hypotheses of --baseline cv_multi (1..6) / worlds of the oracle (default 6)")
+    parser.add_argument("--oracle", choices=["multi", "single"], default="multi",
+                        help="--baseline oracle: the K most probable joint route combinations "
+                             "(multi, default) or each agent's own alternatives by probability (single)")
     parser.add_argument("--num-future", type=int, default=None,
                         help="baseline horizon; default: the data's (60 on a split without futures)")
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
@@ -36,6 +42,13 @@ def run(args: argparse.Namespace) -> int:
     errors: tuple[type[BaseException], ...] = USER_ERRORS
     try:
         scenes = open_scenes(args.data)
+        if args.baseline == "oracle":
+            from imr.inference.oracle import MissingSidecarError, predict_oracle
+
+            errors = (*USER_ERRORS, MissingSidecarError)
+            pset = predict_oracle(scenes, args.out, args.num_modes, args.oracle, limit=args.limit)
+            print(f"imr predict: {len(pset)} scenes, {pset.source} -> {args.out}", file=sys.stderr)
+            return 0
         if args.baseline:
             from imr.inference.baselines import Baseline
 
