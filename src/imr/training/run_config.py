@@ -108,6 +108,9 @@ class TrainerConfig:
     """validation batches run before training to catch bugs early (0 = none)"""
     checkpoint_every_n_steps: int = 0
     """also refresh last.ckpt every N optimiser steps, for mid-epoch resume (0 = per epoch only)"""
+    keep_step_checkpoints: bool = False
+    """with checkpoint_every_n_steps, also keep each of them as checkpoints/step=N.ckpt (learning
+    curves); every checkpoint records the training seconds so far (``train_seconds``)"""
     monitor: str = "val/avgBrierMinFDE6"
     """validation metric (lower is better) that picks best.ckpt: val/<name><K>, K = num_modes or 1"""
     enable_progress_bar: bool = True

@@ -26,6 +26,7 @@ from __future__ import annotations
 import datetime
 import logging
 import os
+import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,12 +88,37 @@ def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint
         ModelCheckpoint(filename="epoch={epoch}", save_top_k=-1, every_n_epochs=1, save_last=True, **common),
         ModelCheckpoint(filename="best", monitor=cfg.trainer.monitor, mode="min", save_top_k=1, **common),
     ]
-    if cfg.trainer.checkpoint_every_n_steps > 0:
-        out.append(
-            ModelCheckpoint(every_n_train_steps=cfg.trainer.checkpoint_every_n_steps, save_top_k=0,
-                            save_last=True, **common)
-        )
+    every = cfg.trainer.checkpoint_every_n_steps
+    if every > 0:  # keep_step_checkpoints: step=N.ckpt kept beside last (save_top_k=-1)
+        keep = cfg.trainer.keep_step_checkpoints
+        out.append(ModelCheckpoint(filename="step={step}" if keep else None, every_n_train_steps=every,
+                                   save_top_k=-1 if keep else 0, save_last=True, **common))
     return out
+
+
+class TrainClock(Callback):
+    """Training wall-clock seconds, carried across resumes: every checkpoint stores the seconds
+    spent in ``fit`` so far under ``"train_seconds"`` (validation included, start-up not)."""
+
+    def __init__(self) -> None:
+        self.offset = 0.0
+        self._start: float | None = None
+
+    @property
+    def seconds(self) -> float:
+        return self.offset + (time.perf_counter() - self._start if self._start is not None else 0.0)
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        self._start = time.perf_counter()
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        checkpoint["train_seconds"] = self.seconds
+
+    def state_dict(self) -> dict:
+        return {"seconds": self.seconds}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.offset, self._start = float(state.get("seconds", 0.0)), None
 
 
 class _NoAdvertisement(logging.Filter):
@@ -146,7 +172,7 @@ def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] =
         default_root_dir=str(run_dir),
         logger=loggers,
         callbacks=[*checkpoint_callbacks(cfg, run_dir / CHECKPOINT_DIR),
-                   LearningRateMonitor(logging_interval="step"), *callbacks],
+                   LearningRateMonitor(logging_interval="step"), TrainClock(), *callbacks],
         plugins=[AtomicCheckpointIO()],
     )
 
