@@ -1,4 +1,4 @@
-"""``imr experiment NAME --out DIR [--budget tiny|small|full|converged] [--seeds ...] [--protocol peers|sgan]``: one results experiment
+"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan]``: one results experiment
 end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
 
 A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
@@ -10,16 +10,19 @@ import argparse
 import sys
 from pathlib import Path
 
-NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "eth_ucy")
+from imr.experiments.budgets import BUDGETS
+
+NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "learning_curve", "eth_ucy")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=NAMES, help="which experiment")
     parser.add_argument("--out", type=Path, default=Path("runs/experiments"),
                         help="output folder; sub-runs live in OUT/work/<budget> (default runs/experiments)")
-    parser.add_argument("--budget", choices=("tiny", "small", "full", "converged"), default="small",
+    parser.add_argument("--budget", choices=tuple(BUDGETS), default="small",
                         help="data size, steps and model size (imr.experiments.budgets; default small; "
-                             "converged: the ETH/UCY training plan, hours of CPU)")
+                             "medium: the learning curve's hour per run; converged: the ETH/UCY "
+                             "training plan, hours of CPU)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="training seeds (default: the budget's; for ensemble: the members)")
     parser.add_argument("--scenes", nargs="+", default=None,

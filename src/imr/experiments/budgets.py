@@ -23,6 +23,7 @@ threads were ~10x slower per step than one here (thread oversubscription).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 
@@ -80,6 +81,8 @@ class Budget:
     """test set of the main table (`imr.data.eth_ucy.PROTOCOLS`; both are always scored)"""
     eth_bootstrap: int = 1000
     """resamples of the test pedestrians for the 95 % interval (0 = none)"""
+    curve_every: int = 0
+    """learning_curve: keep and score a checkpoint every this many steps (0 = max_steps / 4)"""
     # --- machine --------------------------------------------------------------------------
     threads: int = 1
     """torch intra-op threads while the experiment runs"""
@@ -142,7 +145,13 @@ CONVERGED = Budget(
     eth_val_every=10**9, eth_model=SMALL_WIDTH + ("model.num_iterations=3",),
     eth_seeds=(0, 1, 2), eth_val_batches=None, predict_batch_size=16,
 )
-BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, FULL, CONVERGED)}
+# The learning curve's budget: >= 4000 training scenes and about an hour of training per run
+# on one core of the 2-core machine (two runs side by side), the demo's 32-wide model.
+MEDIUM = dataclasses.replace(
+    SMALL, name="medium", num_train=4000, max_steps=1500, seeds=(0,), curve_every=150,
+    val_batches=1,
+)
+BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, MEDIUM, FULL, CONVERGED)}
 
 
 def get_budget(name: str) -> Budget:

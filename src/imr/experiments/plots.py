@@ -89,3 +89,28 @@ def eth_curve_plot(path: Path, curves: Mapping[str, Sequence[Mapping[str, float]
     ax.set_title(title, fontsize=10)
     save_figure(fig, path)
     return path
+
+
+def curve_plot(path: Path, curves: Mapping[str, Sequence[Mapping[str, float]]],
+               refs: Mapping[str, Mapping[str, float]], metrics: Sequence[str]) -> Path:
+    """One panel per metric: each form's value against training steps (top axis: minutes of
+    training of the first form), the oracle / constant turn rate / constant velocity as lines."""
+    fig = Figure(figsize=(4.2 * len(metrics) / 2, 7.0), layout="constrained")
+    cols = (len(metrics) + 1) // 2
+    styles = {"oracle": ("k", ":"), "anchors": ("tab:red", "--"), "cv": ("tab:gray", "-.")}
+    names = {"oracle": "oracle", "anchors": "constant turn rate", "cv": "constant velocity"}
+    for i, m in enumerate(metrics):
+        ax = fig.add_subplot(2, cols, i + 1)
+        for form, points in curves.items():
+            ax.plot([p["step"] for p in points], [p.get(m, float("nan")) for p in points], "o-",
+                    ms=3, label=form)
+        for ref, (color, ls) in styles.items():
+            v = refs.get(ref, {}).get(m)
+            if v is not None:
+                ax.axhline(v, color=color, ls=ls, lw=1, label=names[ref])
+        ax.set_xlabel("training step")
+        ax.set_title(m.split("/")[-1], fontsize=10)
+        if i == 0:
+            ax.legend(fontsize=7)
+    save_figure(fig, path)
+    return path

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable, Sequence, TextIO
 
 from imr.experiments.budgets import get_budget
+from imr.experiments.curve import learning_curve
 from imr.experiments.eth import eth_ucy
 from imr.experiments.runner import Workspace, write_json
 from imr.io import write_text
@@ -20,10 +21,11 @@ from imr.pipeline.machine import machine_info
 
 
 def _experiments() -> dict[str, Callable]:
-    return {**SYNTH_EXPERIMENTS, "eth_ucy": eth_ucy}
+    return {**SYNTH_EXPERIMENTS, "learning_curve": learning_curve, "eth_ucy": eth_ucy}
 
 
-EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "eth_ucy")
+EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "learning_curve",
+               "eth_ucy")
 
 
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,

@@ -195,6 +195,24 @@ class Workspace:
         pset, path = self.predict(load_model(ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}", iterations)
         return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset, path
 
+    def oracle_metrics(self) -> dict:
+        """Val-split metrics of the route-sidecar oracle (`imr.inference.oracle`): multi-agent,
+        coverage and plausibility from the joint top-K file, single-agent from the per-agent one."""
+        from imr.inference.oracle import predict_oracle
+
+        d = self.synth()
+        out = {}
+        for kind in ("multi", "single"):
+            key = stage_key("predict", "oracle", kind, 6, d["marker"]["val"])
+            path = self.root / "predictions" / f"{key}.parquet"
+            if done(path, key) is None or not path.is_file():
+                pset = predict_oracle(open_scenes(d["raw"]["val"]), path, 6, kind)
+                write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
+            pset = read_predictions(path)
+            out[kind] = self.metrics(path, lambda p=pset: evaluate(p, self.truth(), "both"))
+        m = out["multi"]
+        return {k: v for k, v in m.items() if k != "single"} | {"single": out["single"]["single"]}
+
     def baseline_metrics(self, name: str) -> tuple[dict, Any]:
         """Val-split metrics of the baseline ``name`` (constant_velocity or cv_multi, K=6)."""
         d = self.synth()

@@ -26,7 +26,8 @@ from imr.evaluation.evaluate import evaluate
 from imr.experiments.plots import iterations_plot, loss_figure
 from imr.experiments.runner import Workspace
 from imr.experiments.tables import (
-    EXTRA_COLUMNS, MULTI_COLUMNS, SINGLE_COLUMNS, aggregate, flatten, markdown_table, single,
+    EXTRA_COLUMNS, EXTRA_HEADERS, MULTI_COLUMNS, SINGLE_COLUMNS, aggregate, flatten, markdown_table,
+    single,
 )
 from imr.inference.checkpoint import load_model
 from imr.inference.ensemble import ensemble
@@ -59,10 +60,11 @@ def with_run_info(metrics: dict, run) -> dict:
 
 
 def baseline_rows(ws: Workspace) -> dict[str, dict]:
-    """Table rows of the two model-free baselines on the val split."""
+    """Table rows of the route-sidecar oracle (the limit) and the two model-free baselines."""
     cv, _ = ws.baseline_metrics("constant_velocity")
     ctr, _ = ws.baseline_metrics("cv_multi")
-    return {"constant velocity (K=1)": single(cv), "constant turn rate (K=6)": single(ctr)}
+    return {"oracle (sidecar routes, the limit)": single(ws.oracle_metrics()),
+            "constant velocity (K=1)": single(cv), "constant turn rate (K=6)": single(ctr)}
 
 
 def metric_tables(rows: dict[str, dict], with_run: bool = True) -> list[str]:
@@ -72,8 +74,10 @@ def metric_tables(rows: dict[str, dict], with_run: bool = True) -> list[str]:
         "Multi-agent (scored + focal actors, K = 6 shared worlds):\n\n" + markdown_table(rows, MULTI_COLUMNS),
         "Single-agent (focal track, its own K = 6 modes):\n\n" + markdown_table(rows, SINGLE_COLUMNS),
         "Mode coverage of the synthetic route alternatives (end point within 2 m), share of "
-        "(actor, world) pairs in a collision over all K worlds, training time and steps:\n\n"
-        + markdown_table(rows, extra, ["coverage", "coverage (p-weighted)", "collision rate", "train s", "steps"][: len(extra)]),
+        "(actor, world) pairs in a collision over all K worlds, drivable-area compliance of the "
+        "scored road vehicles' worlds (p-weighted; ground truth in the last row's reference "
+        "column), path length over displacement (1 = straight), training time and steps:\n\n"
+        + markdown_table(rows, extra, list(EXTRA_HEADERS + ("train s", "steps"))[: len(extra)]),
     ]
 
 

@@ -1,0 +1,116 @@
+"""``learning_curve``: val metrics against training steps and wall-clock, for the paper form and
+the kinematic-anchor form of IMR, with the oracle and the two baselines as horizontal lines.
+
+Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
+checkpoint every ``budget.curve_every`` steps (``trainer.keep_step_checkpoints``), each carrying
+the training seconds spent so far; every checkpoint is scored on the synthetic val split like
+any other model (predictions file + `imr.evaluation.evaluate`), all reused by key on a rerun.
+
+The oracle-gap fraction of a metric is ``(constant turn rate - IMR) / (constant turn rate -
+oracle)``: 0 = no better than the hand-set anchors, 1 = the limit of the synthetic world.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from imr.evaluation.evaluate import evaluate
+from imr.experiments.plots import curve_plot
+from imr.experiments.runner import TrainedRun, Workspace
+from imr.experiments.specs import IMR_DEFAULT, ExperimentResult
+from imr.experiments.tables import flatten
+from imr.inference.checkpoint import load_model, safe_torch_load
+from imr.inference.predict import open_scenes
+from imr.pipeline.markers import stage_key
+
+FORMS: dict[str, tuple[str, ...]] = {
+    "paper form (anchor none)": IMR_DEFAULT + ("model.anchor=none",),
+    "kinematic anchors": IMR_DEFAULT,  # configs/experiments/synth.yaml's default
+}
+CURVE_COLUMNS = (
+    ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),
+    ("multi/avgMinFDE1", "avgMinFDE1"), ("single/minFDE6", "minFDE6"),
+    ("single/brier-minFDE6", "brier-minFDE6"), ("synthetic/mode_coverage", "coverage"),
+    ("plausibility/dac_weighted", "DAC (p)"), ("plausibility/path_ratio", "path ratio"),
+)
+GAP_METRICS = ("single/minFDE6", "multi/avgMinFDE6")
+
+
+def gap_fraction(model: float, anchors: float, oracle: float) -> float:
+    """Share of the constant-turn-rate -> oracle gap that ``model`` closes (NaN if no gap)."""
+    gap = anchors - oracle
+    return (anchors - model) / gap if gap > 0 else float("nan")
+
+
+def step_checkpoints(run: TrainedRun) -> list[tuple[int, Path]]:
+    """``[(step, checkpoints/step=N.ckpt)]`` of ``run``, by step."""
+    found = []
+    for p in (run.run_dir / "checkpoints").glob("step=*.ckpt"):
+        m = re.fullmatch(r"step=(\d+)\.ckpt", p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def curve_points(ws: Workspace, run: TrainedRun) -> list[dict]:
+    """One flattened metric dict per kept checkpoint of ``run`` (+ ``step``, ``train_seconds``)."""
+    d = ws.synth()
+    points = []
+    for step, ckpt in step_checkpoints(run):
+        key = stage_key("predict", run.marker, d["marker"]["val"], ckpt.name)
+        seconds = float(safe_torch_load(ckpt).get("train_seconds", float("nan")))
+        pset, path = ws.predict(load_model(ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}")
+        metrics = ws.metrics(path, lambda p=pset: evaluate(p, ws.truth(), "both"))
+        points.append(flatten(metrics) | {"step": step, "train_seconds": seconds})
+    return points
+
+
+def _row(point: dict, refs: dict[str, dict]) -> str:
+    cells = [f"{point['step']}", f"{point['train_seconds'] / 60:.1f}"]
+    cells += [f"{point.get(c, float('nan')):.3f}" for c, _ in CURVE_COLUMNS]
+    for m in GAP_METRICS:
+        cells.append(f"{gap_fraction(point[m], refs['anchors'][m], refs['oracle'][m]):.2f}")
+    return "| " + " | ".join(cells) + " |"
+
+
+def train_form(ws: Workspace, form: str, seed: int) -> TrainedRun:
+    """Train (or reuse) the learning-curve run of ``form`` (a key of `FORMS`); separate
+    processes may train the two forms side by side, the experiment then reuses both."""
+    b = ws.budget
+    every = b.curve_every or max(1, b.max_steps // 4)
+    cfg = ws.synth_config(FORMS[form] + ("trainer.keep_step_checkpoints=true",
+                                         f"trainer.checkpoint_every_n_steps={every}"), seed)
+    d = ws.synth()
+    return ws.train(cfg, d["marker"]["train"], d["marker"]["val"], f"{form} seed={seed}")
+
+
+def learning_curve(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
+    """Both forms, ``seeds[0]``, scored at every kept checkpoint; tables and one figure."""
+    res = ExperimentResult("learning_curve")
+    b = ws.budget
+    every = b.curve_every or max(1, b.max_steps // 4)
+    refs = {"oracle": flatten(ws.oracle_metrics()),
+            "anchors": flatten(ws.baseline_metrics("cv_multi")[0]),
+            "cv": flatten(ws.baseline_metrics("constant_velocity")[0])}
+    base = {"oracle (sidecar routes, the limit)": refs["oracle"],
+            "constant turn rate (K=6)": refs["anchors"], "constant velocity (K=1)": refs["cv"]}
+    curves = {}
+    header = (["step", "train min"] + [h for _, h in CURVE_COLUMNS]
+              + [f"gap closed, {m.split('/')[1]}" for m in GAP_METRICS])
+    for form in FORMS:
+        run = train_form(ws, form, seeds[0])
+        curves[form] = curve_points(ws, run)
+        lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+        lines += [_row(p, refs) for p in curves[form]]
+        res.sections.append(f"IMR, {form}, seed {seeds[0]} ({b.max_steps} steps of {b.batch_size} "
+                            f"scenes on {b.num_train} scenes, val {b.num_val} scenes):\n\n" + "\n".join(lines))
+    ref_lines = ["| | " + " | ".join(h for _, h in CURVE_COLUMNS) + " |", "|---" * (len(CURVE_COLUMNS) + 1) + "|"]
+    for name, flat in base.items():
+        ref_lines.append(f"| {name} | " + " | ".join(f"{flat.get(c, float('nan')):.3f}" for c, _ in CURVE_COLUMNS) + " |")
+    res.sections.append("References on the same val split:\n\n" + "\n".join(ref_lines))
+    fig = curve_plot(out / "learning_curve.png", curves, refs,
+                     [c for c, _ in CURVE_COLUMNS[:4]] + ["synthetic/mode_coverage", "plausibility/dac_weighted"])
+    res.figures.append(fig)
+    res.data = {"curves": curves, "references": base, "every": every, "seed": seeds[0]}
+    return res
