@@ -199,3 +199,19 @@ def test_median_times_separates_wall_and_cpu():
 
     wall, cpu = bench_model.median_times(busy, 3, torch.device("cpu"), 0)
     assert cpu >= 0.02 and wall >= cpu * 0.99
+
+
+def test_fit_cli_memorises_two_scenes(capsys, tmp_path):
+    """``imr bench fit`` on 2 scenes with a tiny model: the curve is written at every report
+    step and training lowers the training minFDE6 (the diagnosis the bench exists for)."""
+    out = tmp_path / "fit.json"
+    tiny = ["model.hidden_dim=16", "model.num_heads=2", "model.head_dim=8", "model.num_freq_bands=4",
+            "model.num_iterations=2", "model.anchor=none", "optim.lr=0.01"]
+    args = ["bench", "fit", "--scenes", "2", "--batch-size", "2", "--steps", "30", "--every", "15",
+            "--json", str(out)] + [a for s in tiny for a in ("--set", s)]
+    assert main(args) == 0
+    curve = json.loads(out.read_text())["curve"]
+    assert [p["step"] for p in curve] == [0, 15, 30]
+    assert curve[-1]["minFDE6"] < 0.7 * curve[0]["minFDE6"], curve
+    assert "minFDE6" in capsys.readouterr().out
+    assert main(["bench", "fit", "--steps", "0"]) == 2

@@ -1,4 +1,4 @@
-"""``imr bench prep|neighbors|model``: benchmarks that print figures (not timed tests)."""
+"""``imr bench prep|neighbors|model|fit``: benchmarks that print figures (not timed tests)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ BENCHES = {
     "prep": "preprocessing speed: read floor vs full Scene vs imr prep end to end",
     "neighbors": "neighbour-set statistics per relation on real scenes",
     "model": "parameters, GFLOPs, inference/train-step time and peak memory",
+    "fit": "memorise a few synthetic training scenes: training minFDE6 and world spread by step",
 }
 
 
