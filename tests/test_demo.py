@@ -84,7 +84,7 @@ def test_failed_stage_names_itself_and_what_to_do(quick_runs, tmp_path):
     out = quick_runs[0]
     proc, _ = _demo(out, "--config", str(tmp_path / "missing.yaml"))
     assert proc.returncode == 1
-    assert "stage 5/10 'train' failed" in proc.stderr and "missing.yaml" in proc.stderr
+    assert "stage 5/11 'train' failed" in proc.stderr and "missing.yaml" in proc.stderr
     assert "what to do:" in proc.stderr
     with pytest.raises(DemoError, match="'train' failed"):
         run_demo(replace(QUICK, config=str(tmp_path / "missing.yaml"), progress=False), out, log=io.StringIO())

@@ -153,6 +153,21 @@ def _results(out, name) -> dict:
     return json.loads((out / name / "results.json").read_text())
 
 
+def test_learning_curve_scores_every_kept_checkpoint_with_the_oracle_row(tiny_runs):
+    from imr.experiments.curve import FORMS, gap_fraction
+
+    out, reports = tiny_runs
+    md = reports["learning_curve"].read_text()
+    r = _results(out, "learning_curve")
+    for form in FORMS:
+        steps = [p["step"] for p in r["curves"][form]]
+        assert steps == [1, 2]  # tiny: 2 steps, a checkpoint every max_steps // 4 = 1 step
+        assert f"IMR, {form}" in md
+    assert "| oracle (sidecar routes, the limit) |" in md
+    assert (out / "learning_curve" / "learning_curve.png").is_file()
+    assert gap_fraction(5.0, 10.0, 0.0) == 0.5 and gap_fraction(10.0, 10.0, 0.0) == 0.0
+
+
 def test_loss_ablation_table_and_figure(tiny_runs):
     out, reports = tiny_runs
     md = reports["loss_ablation"].read_text()
@@ -231,7 +246,7 @@ def test_eth_ucy_k20_rows(tiny_runs):
 def test_eth_ucy_seeds_protocol_and_reuse(tiny_runs, monkeypatch):
     """A second seed trains one run (seed 0 is reused), --protocol sgan heads the tables, and a
     third invocation trains nothing (resumable across sessions)."""
-    import imr.train
+    import imr.pipeline.stages
     from imr.experiments import run_experiment
 
     out, _ = tiny_runs
@@ -247,7 +262,7 @@ def test_eth_ucy_seeds_protocol_and_reuse(tiny_runs, monkeypatch):
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")
 
-    monkeypatch.setattr(imr.train, "train", no_training)
+    monkeypatch.setattr(imr.pipeline.stages, "train", no_training)  # where train_stage looks it up
     run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], log=open(out / "eth3.log", "w"))
 
 
@@ -270,7 +285,7 @@ def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
 
 
 def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):
-    import imr.training.train
+    import imr.pipeline.stages
     from imr.experiments import run_experiment
 
     out, _ = tiny_runs
@@ -279,7 +294,7 @@ def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")
 
-    monkeypatch.setattr(imr.training.train, "train", no_training)
+    monkeypatch.setattr(imr.pipeline.stages, "train", no_training)  # where train_stage looks it up
     t0 = time.perf_counter()
     run_experiment("loss_ablation", out, "tiny", log=open(out / "again.log", "w"))
     assert time.perf_counter() - t0 < 30

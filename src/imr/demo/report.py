@@ -27,8 +27,8 @@ from imr.pipeline.markers import done, write_marker
 from imr.training.run_config import RunConfig
 from imr.viz.scene import crop_box, draw_scene, iterations_figure, save_figure
 
-# (group, metric name without K, K of the row or None, higher is better, meaning)
-ROWS: tuple[tuple[str, str, int | None, bool, str], ...] = (
+# (group, metric name without K, K of the row or None, higher is better (None: neither), meaning)
+ROWS: tuple[tuple[str, str, int | None, bool | None, str], ...] = (
     ("multi", "avgBrierMinFDE", 6, False, "joint worlds: best-world mean FDE + (1 - p)^2 [m]"),
     ("multi", "avgMinFDE", 6, False, "joint worlds: best-world mean FDE [m]"),
     ("multi", "avgMinADE", 6, False, "joint worlds: best-world mean ADE [m]"),
@@ -45,7 +45,12 @@ ROWS: tuple[tuple[str, str, int | None, bool, str], ...] = (
     ("single", "minADE", 1, False, "focal agent: most likely mode ADE [m]"),
     ("synthetic", "mode_coverage", None, True, "true route alternatives some world ends within 2 m of"),
     ("synthetic", "mode_coverage_weighted", None, True, "the same, weighted by route probability"),
+    ("plausibility", "dac_weighted", None, True, "road vehicles: worlds inside the drivable area (p-weighted)"),
+    ("plausibility", "offroad_end_weighted", None, False, "road vehicles: world end points off it (p-weighted)"),
+    ("plausibility", "path_ratio", None, None, "path length / displacement (1 = straight; compare with the truth's below)"),
 )
+ORACLE = "oracle (limit)"
+"""The route-sidecar oracle's column (`imr.inference.oracle`): the limit, never bold."""
 HEADLINE = (("multi", "avgBrierMinFDE", 6), ("multi", "avgMinFDE", 6), ("single", "minFDE", 6),
             ("multi", "avgMinFDE", 1), ("single", "minFDE", 1))
 
@@ -69,27 +74,45 @@ def metrics_table(metrics: dict[str, dict]) -> str:
     lines = [head, "|" + "---|" * (len(names) + 2)]
     for group, name, k, higher, meaning in ROWS:
         vals = [metric_value(metrics[n], group, name, k) for n in names]
-        finite = [v for v in vals if v is not None and np.isfinite(v)]
-        best = (max(finite) if higher else min(finite)) if finite else None
-        cells = ["—" if v is None else (f"**{v:.3f}**" if v == best and len(finite) > 1 else f"{v:.3f}") for v in vals]
-        arrow = "↑" if higher else "↓"
+        finite = [v for v, n in zip(vals, names) if v is not None and np.isfinite(v) and n != ORACLE]
+        best = (max(finite) if higher else min(finite)) if finite and higher is not None else None
+        cells = ["—" if v is None else (f"**{v:.3f}**" if v == best and len(finite) > 1 and n != ORACLE
+                                         else f"{v:.3f}") for v, n in zip(vals, names)]
+        arrow = {True: "↑", False: "↓", None: "·"}[higher]
         lines.append(f"| {group} {row_label(name, k)} {arrow} | " + " | ".join(cells) + f" | {meaning} |")
     return "\n".join(lines)
 
 
 def verdict(metrics: dict[str, dict], model: str = "IMR", baseline: str = "constant velocity") -> str:
-    """One sentence: does ``model`` beat ``baseline`` on the headline metrics, with the numbers."""
+    """One sentence: does ``model`` beat ``baseline`` on the headline metrics (and mode coverage,
+    higher is better), with the numbers."""
     parts, wins = [], 0
-    for group, name, k in HEADLINE:
+    for group, name, k in HEADLINE + (("synthetic", "mode_coverage", None),):
         a, b = metric_value(metrics[model], group, name, k), metric_value(metrics[baseline], group, name, k)
         if a is None or b is None:
             continue
-        wins += a < b
+        wins += (a > b) if group == "synthetic" else (a < b)
         parts.append(f"{group} {row_label(name, k)} {a:.3f} vs {b:.3f}")
     if not parts:
         return f"no common metrics between {model} and {baseline}"
     word = "beats" if wins == len(parts) else ("does not beat" if wins == 0 else "partly beats")
-    return f"{model} {word} {baseline} ({wins} of {len(parts)} headline metrics lower): " + "; ".join(parts) + "."
+    return f"{model} {word} {baseline} (better on {wins} of {len(parts)} headline metrics): " + "; ".join(parts) + "."
+
+
+def verdicts(metrics: dict[str, dict]) -> str:
+    """The verdict against each baseline present, and the oracle-gap fractions."""
+    lines = [verdict(metrics, baseline=b) for b in ("constant velocity", "constant turn rate")
+             if "IMR" in metrics and b in metrics]
+    if {"IMR", "constant turn rate", ORACLE} <= set(metrics):
+        gaps = []
+        for group, name in (("single", "minFDE6"), ("multi", "avgMinFDE6")):
+            m, a, o = (metrics[x].get(group, {}).get(name) for x in ("IMR", "constant turn rate", ORACLE))
+            if None not in (m, a, o) and a > o:
+                gaps.append(f"{group} {name} {(a - m) / (a - o):.2f}")
+        if gaps:
+            lines.append("Share of the gap from constant turn rate to the oracle that IMR closes: "
+                         + "; ".join(gaps) + ".")
+    return "\n\n".join(lines)
 
 
 # --- gallery ------------------------------------------------------------------------------
@@ -212,6 +235,8 @@ def commands(r: DemoResult) -> str:
         f"imr predict --ckpt {run / 'checkpoints/last.ckpt'} --data {out / 'cache/val'} --out {out / 'predictions/imr.parquet'}",
         f"imr predict --baseline constant_velocity --data {out / 'cache/val'} --out {out / 'predictions/constant_velocity.parquet'}",
         f"imr predict --baseline cv_multi --data {out / 'cache/val'} --out {out / 'predictions/cv_multi.parquet'}",
+        f"imr predict --baseline oracle --oracle multi --data {out / 'synth/val'} --out {out / 'predictions/oracle_multi.parquet'}",
+        f"imr predict --baseline oracle --oracle single --data {out / 'synth/val'} --out {out / 'predictions/oracle_single.parquet'}",
         f"imr eval --pred {out / 'predictions/imr.parquet'} --data {out / 'synth/val'}",
         f"imr viz --pred {out / 'predictions/imr.parquet'} --data {out / 'synth/val'} --all {c.num_gallery} --out {out / 'figures/imr'}",
     ]
@@ -232,7 +257,7 @@ def write_report(r: DemoResult) -> Path:
     figs = "\n\n".join(f"![{p.stem}]({os.path.relpath(p, r.out)})" for p in r.figures) or "(no figures)"
     text = f"""# IMR demo on the synthetic AV2 world
 
-{verdict(r.metrics) if "IMR" in r.metrics and "constant velocity" in r.metrics else ""}{quick}
+{verdicts(r.metrics)}{quick}
 
 Validation: {r.cfg.num_val} synthetic scenarios (seed {r.cfg.seed}, indices from {r.cfg.val_offset}),
 {first.get('multi', {}).get('num_actors', '?')} scored actors, {first.get('single', {}).get('num_agents', '?')} focal agents,
@@ -246,6 +271,11 @@ Every predictor goes through the same `imr predict` → predictions file → `im
 Constant velocity has a single world, so its K=6 rows are its single-world values. Constant
 turn rate (`cv_multi`) is the hand-set 6-hypothesis baseline of `imr.inference.baselines`. Ground-truth
 collision rate (reference): {first.get('multi', {}).get('gt_collision_rate', float('nan')):.3f}.
+The oracle (`imr predict --baseline oracle`) reads the synthetic world's route sidecar: its
+multi-agent rows are the 6 most probable joint route combinations (independent agents), its
+single-agent rows the focal agent's own alternatives; it is the limit, not a competitor.
+Drivable area of the ground truth (reference): DAC {first.get('plausibility', {}).get('gt_dac', float('nan')):.3f},
+path ratio {first.get('plausibility', {}).get('gt_path_ratio', float('nan')):.3f}.
 All numbers: `metrics.json`.
 
 ## Training
@@ -292,4 +322,4 @@ Demo parameters: `{describe(r.cfg)}`
     return write_text(path, text)
 
 
-__all__ = ["DemoResult", "ROWS", "draw_gallery", "metric_value", "metrics_table", "verdict", "write_report"]
+__all__ = ["DemoResult", "ORACLE", "ROWS", "draw_gallery", "metric_value", "metrics_table", "verdict", "write_report"]

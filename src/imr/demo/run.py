@@ -7,9 +7,11 @@ Stages (each prints a header on stderr and shows its own progress bar):
 5. train                       `imr.training.train.train` of ``cfg.config`` into ``OUT/train/<key>``
 6. predict IMR                 `imr.inference.predict.predict` with ``checkpoints/last.ckpt`` on the val cache
 7. predict baselines           constant velocity (K=1) and the 6-hypothesis constant turn rate
-8. evaluate                    `imr.evaluation.evaluate.evaluate` (multi + single + synthetic) -> ``OUT/metrics.json``
-9. gallery                     `imr.viz.scene.draw_scene` panels IMR | constant velocity -> ``OUT/figures``
-10. report                     ``OUT/report.md`` (`imr.demo.report`)
+8. predict oracle              `imr.inference.oracle` from the val route sidecars (the limit row)
+9. evaluate                    `imr.evaluation.evaluate.evaluate` (multi + single + synthetic +
+                               plausibility) -> ``OUT/metrics.json``
+10. gallery                    `imr.viz.scene.draw_scene` panels IMR | constant velocity -> ``OUT/figures``
+11. report                     ``OUT/report.md`` (`imr.demo.report`)
 
 Each stage is one of `imr.pipeline.stages`. Reuse (decision): every stage output carries a marker (`imr.pipeline.markers`) ``.demo-done.json`` (beside a file:
 ``<file>.demo-done.json``) holding a *key*, a hash of the stage's parameters and of the markers
@@ -40,12 +42,14 @@ import torch
 from imr.io import write_text
 from imr.constants import AV2_NUM_FUTURE
 from imr.demo.config import DemoConfig, DemoError
-from imr.demo.report import DemoResult, draw_gallery, write_report
+from imr.demo.report import ORACLE, DemoResult, draw_gallery, write_report
 from imr.evaluation.evaluate import evaluate
 from imr.inference.baselines import Baseline
+from imr.inference.oracle import predict_oracle
 from imr.inference.checkpoint import load_model
 from imr.inference.predict import num_future_of, open_scenes
-from imr.pipeline.markers import stage_key
+from imr.inference.predictions import read_predictions
+from imr.pipeline.markers import done, stage_key, write_marker
 from imr.pipeline.stages import (
     load_val_truth, predict_stage, prep_split, resolve_config_path, synth_split, train_stage,
 )
@@ -110,7 +114,7 @@ def run_demo(cfg: DemoConfig, out: str | os.PathLike, log=None) -> Path:
 def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    stage = Stages(total=10, log=log)
+    stage = Stages(total=11, log=log)
     again = f"fix the cause and rerun `imr demo --out {out}` (finished stages are reused)"
     raw = {s: out / "synth" / s for s in ("train", "val")}
     cache = {s: out / "cache" / s for s in ("train", "val")}
@@ -148,9 +152,25 @@ def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
                 cfg.predict_batch_size, cfg.progress)
         st["reused"] = all(reused.values())
 
-    with stage("evaluate", f"AV2 multi/single metrics + mode coverage on {raw['val']}", again):
+    with stage("predict oracle", f"the route sidecars of {raw['val']} (the limit: joint top-6 "
+               "combinations and each agent's own alternatives)", again) as st:
+        oracle, reused_o = {}, []
+        for kind in ("multi", "single"):
+            path = pred_dir / f"oracle_{kind}.parquet"
+            key = stage_key("predict", "oracle", kind, synth_m["val"])
+            reused_o.append(done(path, key) is not None and path.is_file())
+            if reused_o[-1]:
+                oracle[kind] = read_predictions(path)
+            else:
+                oracle[kind] = predict_oracle(open_scenes(raw["val"]), path, 6, kind)
+                write_marker(path, {"key": key, "done": True, "num_scenes": len(oracle[kind])})
+        st["reused"] = all(reused_o)
+
+    with stage("evaluate", f"AV2 multi/single metrics + mode coverage + drivable area on {raw['val']}", again):
         truth = load_val_truth(raw["val"])
         metrics = {name: evaluate(p, truth, "both") for name, p in preds.items()}
+        joint, own = evaluate(oracle["multi"], truth, "both"), evaluate(oracle["single"], truth, "single")
+        metrics[ORACLE] = {k: v for k, v in joint.items() if k != "single"} | {"single": own["single"]}
         _write_json(out / "metrics.json", metrics)
 
     with stage("gallery", f"{cfg.num_gallery} val scenes -> {out / 'figures'}", again) as st:
