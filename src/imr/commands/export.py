@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from imr.commands._errors import fail
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", type=Path, required=True, help="Lightning checkpoint written by imr train")
@@ -18,7 +20,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         out = export_weights(args.ckpt, args.out)
     except (FileNotFoundError, ValueError, UnsafeCheckpointError) as e:
-        print(f"imr export: {e}", file=sys.stderr)
-        return 2
+        return fail("export", e)
     print(f"imr export: wrote {out} and {sidecar_path(out)}")
     return 0

@@ -46,6 +46,15 @@ class UnsafeCheckpointError(RuntimeError):
     """A checkpoint that cannot be loaded with ``weights_only=True``."""
 
 
+class CheckpointError(ValueError):
+    """A checkpoint or weights file that is unreadable (empty, truncated) or does not fit its config."""
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to a temp file beside ``path``, fsync, then ``os.replace``."""
     path = Path(path)
@@ -59,13 +68,21 @@ def safe_torch_load(path: str | Path, map_location: Any = "cpu") -> dict[str, An
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty file, not a checkpoint; use another checkpoint of the run "
+                              "(e.g. checkpoints/epoch=N.ckpt) or retrain")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         raise UnsafeCheckpointError(
             f"{path}: refused to load: it holds objects other than tensors and plain containers "
             f"(unpickling them could run code). Only load checkpoints you trust, and re-save "
-            f"them as weights with `imr export`. Detail: {str(e).splitlines()[0]}"
+            f"them as weights with `imr export`. Detail: {_first_line(e)}"
+        ) from None
+    except (RuntimeError, EOFError) as e:  # torn zip archive, truncated pickle stream
+        raise CheckpointError(
+            f"{path}: unreadable checkpoint (truncated or not written by torch.save: {_first_line(e)}); "
+            "use another checkpoint of the run (e.g. checkpoints/epoch=N.ckpt) or retrain"
         ) from None
 
 
@@ -159,9 +176,13 @@ def export_weights(ckpt_path: str | Path, out: str | Path) -> Path:
 
 
 def _load_safetensors(path: Path) -> tuple[ModelConfig, dict[str, torch.Tensor]]:
-    with safe_open(str(path), framework="pt", device="cpu") as f:
-        state = {k: f.get_tensor(k) for k in f.keys()}
-        header = f.metadata() or {}
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            state = {k: f.get_tensor(k) for k in f.keys()}
+            header = f.metadata() or {}
+    except Exception as e:  # the Rust reader raises its own SafetensorError
+        raise CheckpointError(f"{path}: unreadable weights file (truncated or not safetensors: "
+                              f"{_first_line(e)}); re-run imr export") from None
     side = sidecar_path(path)
     if side.is_file():
         try:
@@ -190,10 +211,29 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> to
     else:
         raise ValueError(f"{path}: expected a .ckpt (imr train) or .safetensors (imr export) file")
     model = IMR(model_cfg)
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(
-            f"{path}: weights do not match the model config: missing {missing[:5]}, unexpected "
-            f"{unexpected[:5]}"
-        )
+    config_file = sidecar_path(path) if path.suffix == ".safetensors" and sidecar_path(path).is_file() else path
+    mismatch = state_mismatch(model.state_dict(), state)
+    if mismatch:
+        raise CheckpointError(f"{path}: weights do not match the model config in {config_file}: {mismatch}; "
+                              "re-run imr export, or keep the weights with their own config")
+    model.load_state_dict(state)
     return model.to(map_location).eval()
+
+
+MAX_LISTED_KEYS = 3  # parameter names shown in a mismatch message
+
+
+def state_mismatch(expected: dict[str, torch.Tensor], found: dict[str, torch.Tensor]) -> str:
+    """What differs between two state dicts (missing / unexpected keys, shapes); "" if they fit."""
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    shapes = [f"{k} {list(found[k].shape)} != {list(expected[k].shape)}"
+              for k in sorted(set(expected) & set(found)) if found[k].shape != expected[k].shape]
+    parts = []
+    if shapes:
+        parts.append(f"{len(shapes)} shapes differ ({'; '.join(shapes[:MAX_LISTED_KEYS])})")
+    if missing:
+        parts.append(f"missing {missing[:MAX_LISTED_KEYS]}")
+    if unexpected:
+        parts.append(f"unexpected {unexpected[:MAX_LISTED_KEYS]}")
+    return ", ".join(parts)
