@@ -32,6 +32,10 @@ class MissingCacheError(FileNotFoundError):
     """A scene cache named in the config does not exist."""
 
 
+class EmptyCacheError(ValueError):
+    """A scene cache named in the config holds no scenes (training on it would do nothing)."""
+
+
 def _make_hint(source: str, split: str, path: Path) -> str:
     raw = {"av2": f"<av2>/{split}", "synth": f"runs/synth/{split}", "eth_ucy": f"<eth_ucy>/<scene>/{split}"}[source]
     make = f"imr prep --source {source} --raw {raw} --out {path}"
@@ -134,9 +138,15 @@ class SceneDataModule(pl.LightningDataModule):
         self._pending_state: dict | None = None  # loader state restored from a checkpoint
 
     def check(self) -> None:
-        """Raise `MissingCacheError` now if a cache is missing (before any Trainer starts)."""
-        open_cache(self.cfg.train_cache, self.cfg.source, "train")
-        open_cache(self.cfg.val_cache, self.cfg.source, "val")
+        """Raise `MissingCacheError` / `EmptyCacheError` now if a cache is missing or holds no
+        scenes (before any Trainer starts or any run folder is written)."""
+        for split, path in (("train", self.cfg.train_cache), ("val", self.cfg.val_cache)):
+            if len(open_cache(path, self.cfg.source, split)) == 0:
+                raise EmptyCacheError(
+                    f"data.{split}_cache: the scene cache at {path} holds no scenes (every input failed "
+                    f"in `imr prep`? see {Path(path) / 'index.json'}); rebuild it from good inputs or point "
+                    f"data.{split}_cache at another cache"
+                )
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_scenes is None and stage in (None, "fit"):

@@ -47,6 +47,13 @@ class DataConfig:
     pin_memory: bool = True
     """pin host memory for faster copies to a GPU (ignored on CPU)"""
 
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "val_batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name}={getattr(self, name)}: must be at least 1 scene per batch")
+        if self.num_workers < 0:
+            raise ConfigError(f"data.num_workers={self.num_workers}: must be >= 0 (0 = load in the training process)")
+
 
 @dataclass(frozen=True)
 class OptimConfig:
@@ -70,6 +77,21 @@ class OptimConfig:
     """linear warm-up from 0 over this many optimiser steps (step interval only)"""
     grad_clip_norm: float | None = None
     """clip the global gradient norm to this value (None = no clipping)"""
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "eta_min", "weight_decay"):
+            if not getattr(self, name) >= 0:  # also refuses NaN
+                raise ConfigError(f"optim.{name}={getattr(self, name)}: must be >= 0")
+        if not self.lr > 0:
+            raise ConfigError(f"optim.lr={self.lr}: must be > 0, e.g. --set optim.lr=5e-4")
+        if not self.eps > 0:
+            raise ConfigError(f"optim.eps={self.eps}: must be > 0")
+        if not all(0 <= b < 1 for b in self.betas):
+            raise ConfigError(f"optim.betas={list(self.betas)}: each must be in [0, 1)")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"optim.warmup_steps={self.warmup_steps}: must be >= 0")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
+            raise ConfigError(f"optim.grad_clip_norm={self.grad_clip_norm}: must be > 0 (or null for no clipping)")
 
 
 @dataclass(frozen=True)
@@ -117,6 +139,12 @@ class TrainerConfig:
     """show a progress bar"""
 
     def __post_init__(self) -> None:
+        for name in ("accumulate_grad_batches", "log_every_n_steps", "check_val_every_n_epoch"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"trainer.{name}={getattr(self, name)}: must be >= 1")
+        if self.checkpoint_every_n_steps < 0:
+            raise ConfigError(f"trainer.checkpoint_every_n_steps={self.checkpoint_every_n_steps}: must be >= 0 "
+                              "(0 = per epoch only)")
         if not _MONITOR_RE.fullmatch(self.monitor):
             raise ConfigError(
                 f"trainer.monitor={self.monitor!r}: expected val/<name><K> with name one of "
