@@ -1,4 +1,4 @@
-"""How the prediction commands (predict, eval, submit, ensemble, viz) report bad input.
+"""How the commands report bad input.
 
 A library error that means "this input is wrong" (missing file, wrong format, ids or horizons
 that do not match) becomes one line ``imr <cmd>: error: <message>`` on stderr and exit code 2,

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+from imr.commands._errors import fail
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,25 +19,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from imr.inference.checkpoint import CheckpointError, UnsafeCheckpointError
     from imr.config import ConfigError
-    from imr.training.datamodule import MissingCacheError
-    from imr.training.train import CONFIG_NAME, train
+    from imr.data.cache_format import CacheError
+    from imr.training.datamodule import EmptyCacheError, MissingCacheError
     from imr.training.run_config import load_run_config
+    from imr.training.train import CONFIG_NAME, ResumeError, train
+
+    # input errors, all raised before training starts (anything later is a bug or a real fault)
+    errors = (ConfigError, CacheError, MissingCacheError, EmptyCacheError, CheckpointError, UnsafeCheckpointError,
+              ResumeError, FileNotFoundError, FileExistsError)
 
     config = args.config
     if config is None and args.resume is not None:
         run_dir = args.resume if args.resume.suffix != ".ckpt" else args.resume.parent.parent
         config = run_dir / CONFIG_NAME
     if config is None:
-        print("imr train: give --config configs/X.yaml (or --resume RUN_DIR)", file=sys.stderr)
-        return 2
+        return fail("train", "give --config configs/X.yaml (or --resume RUN_DIR)")
     if args.resume is not None and args.run_dir is not None:
-        print("imr train: --resume and --run-dir exclude each other (a resume uses its own folder)", file=sys.stderr)
-        return 2
+        return fail("train", "--resume and --run-dir exclude each other (a resume uses its own folder)")
     try:
         cfg = load_run_config(config, args.overrides)
         train(cfg, run_dir=args.run_dir, resume=args.resume)
-    except (ConfigError, MissingCacheError, FileNotFoundError, FileExistsError) as e:
-        print(f"imr train: {e}", file=sys.stderr)
-        return 2
+    except errors as e:
+        return fail("train", e)
     return 0

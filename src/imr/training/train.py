@@ -7,13 +7,17 @@ A run folder holds::
                                 trainer.checkpoint_every_n_steps steps if set)
     checkpoints/epoch=N.ckpt    one per epoch
     checkpoints/best.ckpt       lowest trainer.monitor so far (e.g. val/avgBrierMinFDE6)
+    config.resume-K.yaml        the resolved config of the K-th resume, if it differs
+                                from the checkpoint's (config.yaml is never rewritten)
     tensorboard/                TensorBoard events
-    csv/metrics.csv             the same scalars as CSV
+    csv/metrics.csv             the same scalars as CSV, whole across resumes (imr.training.run_log)
 
 Checkpoints are written atomically (`imr.inference.checkpoint.AtomicCheckpointIO`) and hold only plain
 data, so they load with ``weights_only=True``. ``resume`` continues a run from its
 ``last.ckpt`` (mid-epoch too: data order and RNG continue exactly, see `imr.training.datamodule` and
-`imr.training.module`).
+`imr.training.module`). A resume first loads and checks the checkpoint (readable, and the model of the
+config has its shapes, else `ResumeError`) and writes nothing into the run folder before that,
+so a failed resume leaves the folder exactly as it was.
 
 The same call runs on many devices: ``trainer.devices`` / ``num_nodes`` / ``strategy``
 (e.g. ``ddp``) go to Lightning, whose launcher re-runs the same command once per extra local
@@ -35,20 +39,27 @@ import lightning.pytorch as pl
 import torch
 import yaml
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
-from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 
-from imr.io import write_text
-from imr.inference.checkpoint import AtomicCheckpointIO
 from imr.config import to_dict
+from imr.inference.checkpoint import CONFIG_KEY, AtomicCheckpointIO, CheckpointError, safe_torch_load, state_mismatch
+from imr.io import write_text
 from imr.training.datamodule import SceneDataModule
 from imr.training.module import IMRModule
 from imr.training.run_config import RunConfig
+from imr.training.run_log import KEEP_ALL_ROWS, LOG_PENDING_KEY, LOG_ROWS_KEY, LogRowsCallback, RunCSVLogger
 
 RUN_DIR_ENV = "IMR_RUN_DIR"
 CONFIG_NAME = "config.yaml"
 CHECKPOINT_DIR = "checkpoints"
 LAST_CKPT = "last.ckpt"
+RESUME_CONFIG_PATTERN = "config.resume-{k}.yaml"
+LIGHTNING_KEYS = ("state_dict", "loops", "global_step", "optimizer_states")
+
+
+class ResumeError(ValueError):
+    """A checkpoint that cannot continue this run (unreadable, or another model shape)."""
 
 
 def resolve_precision(precision: str, accelerator: str) -> str:
@@ -141,13 +152,15 @@ def _quiet_lightning_noise() -> None:
     warnings.filterwarnings("ignore", message=LEAFSPEC_WARNING, category=FutureWarning)
 
 
-def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] = ()) -> pl.Trainer:
-    """The Lightning Trainer for ``cfg`` writing into ``run_dir``."""
+def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] = (),
+                  resume_rows: int | None = None, pending_row: dict | None = None) -> pl.Trainer:
+    """The Lightning Trainer for ``cfg`` writing into ``run_dir``; ``resume_rows`` and
+    ``pending_row``: the log of the checkpoint resumed from (see `imr.run_log`)."""
     t = cfg.trainer
     _quiet_lightning_noise()
     loggers = [
         TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""),
-        CSVLogger(save_dir=str(run_dir), name="csv", version=""),
+        RunCSVLogger(run_dir, resume_rows=resume_rows, pending=pending_row),
     ]
     return pl.Trainer(
         accelerator=t.accelerator,
@@ -172,7 +185,7 @@ def build_trainer(cfg: RunConfig, run_dir: Path, callbacks: Sequence[Callback] =
         default_root_dir=str(run_dir),
         logger=loggers,
         callbacks=[*checkpoint_callbacks(cfg, run_dir / CHECKPOINT_DIR),
-                   LearningRateMonitor(logging_interval="step"), TrainClock(), *callbacks],
+                   LearningRateMonitor(logging_interval="step"), TrainClock(), LogRowsCallback(), *callbacks],
         plugins=[AtomicCheckpointIO()],
     )
 
@@ -185,6 +198,45 @@ def _resume_checkpoint(resume: str | Path) -> tuple[Path, Path]:
         raise FileNotFoundError(f"--resume {resume}: no checkpoint at {ckpt}; nothing to resume")
     run_dir = ckpt.parent.parent if ckpt.parent.name == CHECKPOINT_DIR else ckpt.parent
     return run_dir, ckpt
+
+
+def _model_changes(old: dict, new: dict) -> list[str]:
+    """``model.<field> old -> new`` for every model field that differs."""
+    return [f"model.{k} {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+
+
+def check_resume(cfg: RunConfig, ckpt: Path, module: IMRModule) -> dict:
+    """Load ``ckpt`` and check that it can continue training ``module`` (built from ``cfg``).
+
+    Reads only. Raises `ResumeError` naming the file and the problem; returns the checkpoint.
+    """
+    try:
+        state = safe_torch_load(ckpt)
+    except CheckpointError as e:
+        raise ResumeError(f"--resume: {e}") from None
+    missing = [k for k in LIGHTNING_KEYS if k not in state]
+    if missing:
+        raise ResumeError(f"--resume: {ckpt}: not a training checkpoint of imr train (no {missing}); "
+                          "give a run folder or its checkpoints/*.ckpt")
+    mismatch = state_mismatch(module.state_dict(), state["state_dict"])
+    if mismatch:
+        old = state.get(CONFIG_KEY, {}).get("model", {})
+        changes = ", ".join(_model_changes(old, to_dict(cfg.model))) or "the model config"
+        raise ResumeError(
+            f"--resume: {ckpt}: {changes} changes the model's shapes ({mismatch}); a resume cannot "
+            "change them: drop that --set, or start a new run with --config and --run-dir"
+        )
+    return state
+
+
+def _record_resume_config(cfg: RunConfig, run_dir: Path, state: dict) -> None:
+    """Write the resolved config as a new ``config.resume-K.yaml`` if it differs from the checkpoint's."""
+    if state.get(CONFIG_KEY) == to_dict(cfg):
+        return
+    k = 1
+    while (run_dir / RESUME_CONFIG_PATTERN.format(k=k)).exists():
+        k += 1
+    write_config(cfg, run_dir / RESUME_CONFIG_PATTERN.format(k=k))
 
 
 def train(
@@ -212,13 +264,20 @@ def train(
     child = _is_launched_child()
     if not child and resume is None and (run_dir / CHECKPOINT_DIR / LAST_CKPT).exists():
         raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir} or another --run-dir")
-    if not child:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_config(cfg, run_dir / CONFIG_NAME)
 
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
     module = IMRModule(cfg)
-    trainer = build_trainer(cfg, run_dir, callbacks)
+    resume_rows, pending_row = None, None
+    if ckpt is not None:  # everything is checked before the run folder is touched
+        state = check_resume(cfg, ckpt, module)
+        resume_rows, pending_row = int(state.get(LOG_ROWS_KEY, KEEP_ALL_ROWS)), state.get(LOG_PENDING_KEY)
+        if not child:
+            _record_resume_config(cfg, run_dir, state)
+        del state
+    elif not child:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_config(cfg, run_dir / CONFIG_NAME)
+    trainer = build_trainer(cfg, run_dir, callbacks, resume_rows=resume_rows, pending_row=pending_row)
     previous = os.environ.get(RUN_DIR_ENV)
     os.environ[RUN_DIR_ENV] = str(run_dir)  # inherited by DDP-launched processes
     try:

@@ -1,0 +1,110 @@
+"""Resume under faults: SIGKILL mid-step, then ``imr train --resume``, must end where an
+uninterrupted run of the same seed ends (weights equal on the same thread count) with the
+whole training log; the logger never deletes a log it finds."""
+
+from __future__ import annotations
+
+import csv
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from imr.inference.checkpoint import safe_torch_load
+from imr.config import to_dict
+from imr.training.run_log import BACKUP_PATTERN, RunCSVLogger
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_helpers import synth_cache, tiny_config  # noqa: E402
+
+FAULT_SCRIPT = Path(__file__).parent / "fault_train.py"
+STEPS_PER_EPOCH, EPOCHS = 2, 3  # 2 scenes at batch 1
+TOTAL_STEPS = STEPS_PER_EPOCH * EPOCHS
+SIGKILL_EXIT = -9
+SUBPROCESS_TIMEOUT_S = 300
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    return synth_cache(tmp_path_factory.mktemp("synth_resume"), num=2)
+
+
+def _run(argv: list[str]) -> subprocess.CompletedProcess:
+    env = dict(os.environ, **ONE_THREAD)
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S,
+                          env=env)
+
+
+def _rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "csv" / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    return safe_torch_load(run_dir / "checkpoints" / "last.ckpt")["state_dict"]
+
+
+def test_sigkill_mid_step_then_resume_matches_uninterrupted_run(cache, tmp_path):
+    kill_at = int(os.environ.get("KILL_AT", 0)) or random.randrange(1, TOTAL_STEPS)  # any step but the first
+    cfg = tiny_config(cache, tmp_path, [f"trainer.max_epochs={EPOCHS}", "trainer.checkpoint_every_n_steps=1",
+                                        "model.dropout=0.2"])
+    config = tmp_path / "run.yaml"
+    config.write_text(yaml.safe_dump(to_dict(cfg)))
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+
+    first = _run([str(FAULT_SCRIPT), str(config), str(killed), str(kill_at)])
+    assert first.returncode == SIGKILL_EXIT, (kill_at, first.stderr[-2000:])
+    assert safe_torch_load(killed / "checkpoints" / "last.ckpt")["global_step"] == kill_at
+    resumed = _run(["-m", "imr.cli", "train", "--resume", str(killed)])
+    assert resumed.returncode == 0, (kill_at, resumed.stderr[-2000:])
+    full = _run([str(FAULT_SCRIPT), str(config), str(ref)])
+    assert full.returncode == 0, full.stderr[-2000:]
+
+    a, b = _weights(ref), _weights(killed)
+    assert safe_torch_load(killed / "checkpoints" / "last.ckpt")["global_step"] == TOTAL_STEPS
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), f"weights differ after a kill at step {kill_at}"
+    rows_ref, rows_resumed = _rows(ref), _rows(killed)
+    steps = {int(r["step"]) for r in rows_ref if r.get("train/loss")}
+    assert steps == set(range(TOTAL_STEPS))
+    assert rows_resumed == rows_ref, f"log differs after a kill at step {kill_at}"
+    assert not (killed / "config.resume-1.yaml").exists()  # same config: nothing new recorded
+
+
+def _write_log(path: Path, rows: list[dict[str, object]], torn: str = "") -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "train/loss"])
+        w.writeheader()
+        w.writerows(rows)
+        f.write(torn)
+
+
+def test_logger_keeps_rows_of_the_checkpoint_and_backs_up_the_rest(tmp_path):
+    log = tmp_path / "csv" / "metrics.csv"
+    rows = [{"step": i, "train/loss": float(10 - i)} for i in range(5)]
+    _write_log(log, rows, torn="5,4.")  # killed mid-write
+    before = log.read_bytes()
+    logger = RunCSVLogger(tmp_path, resume_rows=3)  # the checkpoint saw 3 rows on disk
+    logger.log_metrics({"train/loss": 7.5}, step=3)
+    logger.save()
+    got = _rows(tmp_path)
+    assert [r["step"] for r in got] == ["0", "1", "2", "3"] and got[3]["train/loss"] == "7.5"
+    assert (tmp_path / "csv" / BACKUP_PATTERN.format(k=1)).read_bytes() == before  # nothing lost
+
+
+def test_logger_of_a_fresh_run_never_deletes_an_old_log(tmp_path):
+    log = tmp_path / "csv" / "metrics.csv"
+    _write_log(log, [{"step": 0, "train/loss": 1.0}])
+    before = log.read_bytes()
+    logger = RunCSVLogger(tmp_path)
+    logger.log_metrics({"train/loss": 2.0}, step=0)
+    logger.save()
+    assert (tmp_path / "csv" / BACKUP_PATTERN.format(k=1)).read_bytes() == before
+    assert [r["train/loss"] for r in _rows(tmp_path)] == ["2.0"]
