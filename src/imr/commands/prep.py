@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from imr.commands._errors import fail
+
 MAX_LISTED_FAILURES = 20
 
 
@@ -33,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"inputs per shard file (default {DEFAULT_SHARD_SIZE}); keep it when resuming or sharding")
     parser.add_argument("--merge", type=Path, nargs="+", metavar="PART",
                         help="instead of reading raw data, merge these --shard part caches into --out")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into an --out that holds other files or another cache (only cache files "
+                             "are ever replaced or deleted)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -44,22 +49,19 @@ def run(args: argparse.Namespace) -> int:
             summary = merge_caches(args.merge, args.out)
         else:
             if args.source is None or args.raw is None:
-                print("imr prep: --source and --raw are required (or use --merge PART...)", file=sys.stderr)
-                return 2
+                return fail("prep", "--source and --raw are required (or use --merge PART...)")
             summary = prep(args.source, args.raw, args.out, workers=args.workers, strict=args.strict,
-                           shard=args.shard, shard_size=args.shard_size, progress=not args.no_progress)
+                           shard=args.shard, shard_size=args.shard_size, progress=not args.no_progress,
+                           overwrite=args.overwrite)
         code = 0
     except PrepError as e:
         if e.summary is None:
-            print(f"imr prep: {e}", file=sys.stderr)
-            return 2
+            return fail("prep", e)
         summary, code = e.summary, 1
     except CacheError as e:
-        print(f"imr prep: {e}", file=sys.stderr)
-        return 2
+        return fail("prep", e)
     except OSError as e:  # disk full, permissions: finished shards stay valid
-        print(f"imr prep: {e}; finished shards are kept, rerun the same command to resume", file=sys.stderr)
-        return 2
+        return fail("prep", f"{e}; finished shards are kept, rerun the same command to resume")
     for path, reason in summary.failures[:MAX_LISTED_FAILURES]:
         print(f"imr prep: skipped {path}: {reason}", file=sys.stderr)
     if summary.num_failed > MAX_LISTED_FAILURES:

@@ -186,7 +186,7 @@ def merge_caches(parts: list[Path], out: Path) -> PrepSummary:
             if st["shard"] is not None:
                 _copy_into(p / st["shard"], out / st["shard"])
             _copy_into(status_path(p, c), status_path(out, c))
-        meta = {key: indexes[0][key] for key in keys} | {"part": None}
+        meta = {key: indexes[0][key] for key in keys} | {"raw": indexes[0].get("raw"), "part": None}
         index = build_index(meta, [st for _, st in found.values()])
         write_json(out / INDEX_NAME, index)
     return PrepSummary(

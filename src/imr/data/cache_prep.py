@@ -35,6 +35,15 @@ from imr.data.cache_format import (
     status_path,
     write_json,
 )
+from imr.data.cache_inputs import (
+    CHUNK_FILE_RE,
+    PREP_VERSION,
+    TMP_FILE_RE,
+    check_out_folder,
+    duplicate_scenario_id,
+    fingerprint,
+    unchanged,
+)
 from imr.data.scene import Scene, SceneError
 from imr.io import TMP_SUFFIX
 
@@ -67,11 +76,15 @@ class PrepSummary:
     elapsed: float = 0.0  # seconds
     num_chunks: int = 0
     num_chunks_reused: int = 0
+    num_reread: int = 0  # inputs read again: changed ones, and the others of their chunk
+    num_changed: int = 0  # inputs whose size, mtime and contents differ from the cache's record
+    num_retried: int = 0  # inputs that had failed before and were read again
 
     def line(self) -> str:
         return (
             f"{self.num_inputs} inputs -> {self.num_scenes} scenes, {self.num_failed} failed, "
-            f"{self.num_skipped_done} reused ({self.num_chunks_reused}/{self.num_chunks} shards) "
+            f"{self.num_skipped_done} reused, {self.num_reread} re-read ({self.num_changed} changed), "
+            f"{self.num_retried} retried ({self.num_chunks_reused}/{self.num_chunks} shards reused) "
             f"in {self.elapsed:.1f} s"
         )
 
@@ -120,8 +133,11 @@ def build_chunk(job: dict) -> dict:
     reader = _load_reader(job["reader"])
     raw, out, chunk = Path(job["raw"]), Path(job["out"]), job["chunk"]
     writer, failures, ids = ShardWriter(chunk), [], []
+    fingerprints, input_ids = [], []
     for rel in job["inputs"]:
         path = raw / rel
+        fingerprints.append(fingerprint(path))  # before reading: a later change is seen next run
+        input_ids.append([])
         try:
             got = reader(path)
             scenes = [got] if isinstance(got, Scene) else list(got)
@@ -135,10 +151,15 @@ def build_chunk(job: dict) -> dict:
             failures.append([rel, f"{type(e).__name__}: {e}"])
         else:
             ids.extend(s.scenario_id for s in scenes)
+            input_ids[-1] = [s.scenario_id for s in scenes]
     status = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
+        "prep_version": PREP_VERSION,
         "source": job["source"],
+        "raw": job["raw_id"],
+        "fingerprints": fingerprints,
+        "input_ids": input_ids,
         "chunk": chunk,
         "inputs": job["inputs"],
         "num_scenes": len(ids),
@@ -154,8 +175,20 @@ def build_chunk(job: dict) -> dict:
     return status
 
 
+def stale_inputs(st: dict, raw: Path) -> tuple[int, int]:
+    """(changed, failed) inputs of a finished chunk status: it is reused only if both are 0."""
+    if st.get("prep_version") != PREP_VERSION:
+        return len(st["inputs"]), 0  # written by older code: no record of what it was made from
+    failed = {rel for rel, _ in st["failures"]}
+    changed = sum(1 for rel, fp in zip(st["inputs"], st["fingerprints"])
+                  if rel not in failed and not unchanged(raw / rel, fp))
+    return changed, len(failed)
+
+
 def finished_status(out: Path, chunk: int, source: str | None, inputs: list[str] | None) -> dict | None:
-    """The status of a finished, valid chunk in ``out``, or None if it must be (re)built."""
+    """The status of a finished, valid chunk in ``out``, or None if it must be (re)built.
+
+    Checks the shard only; whether its inputs changed since is `stale_inputs`."""
     try:
         st = read_json(status_path(out, chunk))
     except (FileNotFoundError, CacheError):
@@ -228,8 +261,9 @@ class CacheLock:
         except OSError as e:
             self._f.close()
             raise PrepError(f"{self.path.parent}: another `imr prep` is writing this cache ({e})") from e
-        for tmp in self.path.parent.glob(f".*{TMP_SUFFIX}"):  # leftovers of a killed run
-            tmp.unlink(missing_ok=True)
+        for tmp in self.path.parent.glob(f".*{TMP_SUFFIX}"):  # leftovers of a killed run (ours only)
+            if TMP_FILE_RE.fullmatch(tmp.name):
+                tmp.unlink(missing_ok=True)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -239,8 +273,7 @@ class CacheLock:
 def _remove_stale_chunks(out: Path, num_chunks: int) -> None:
     """Delete shard and status files of chunks ``>= num_chunks`` (left by a run on more inputs)."""
     for path in out.glob("shard-*.*"):
-        stem = path.name.split(".", 1)[0]
-        if path.suffix in (".json", ".safetensors") and stem[6:].isdigit() and int(stem[6:]) >= num_chunks:
+        if CHUNK_FILE_RE.fullmatch(path.name) and int(path.name[6:12]) >= num_chunks:
             path.unlink(missing_ok=True)
 
 
@@ -276,16 +309,21 @@ def prep(
     shard_size: int = DEFAULT_SHARD_SIZE,
     progress: bool = True,
     *,
+    overwrite: bool = False,
     _reader: str | None = None,
     _stop_after: int | None = None,
 ) -> PrepSummary:
     """Turn the raw split ``raw`` of ``source`` (av2 | synth | eth_ucy) into a cache at ``out``.
 
     ``workers`` processes build chunks of ``shard_size`` inputs; ``shard=(I, N)`` builds
-    only this machine's part. Finished chunks are reused. Failing inputs are skipped and
-    listed in the summary; with ``strict`` a `PrepError` is raised after the cache is
-    written. ``_reader`` ("module:function") and ``_stop_after`` (raise after that many
-    chunks, simulating a kill) are for tests.
+    only this machine's part. A finished chunk is reused if its inputs are unchanged
+    (`imr.data.cache_inputs`) and none of them failed; otherwise it is rebuilt. Failing
+    inputs are skipped and listed in the summary; with ``strict`` a `PrepError` is raised
+    after the cache is written. A `PrepError` without summary (nothing written to the index)
+    when every input fails or two inputs hold one scenario id. ``out`` must be new, empty or
+    a cache of the same source and raw folder, unless ``overwrite``. ``_reader``
+    ("module:function") and ``_stop_after`` (raise after that many chunks, simulating a
+    kill) are for tests.
     """
     t0 = time.perf_counter()
     raw, out = Path(raw), Path(out)
@@ -294,22 +332,29 @@ def prep(
     if shard is not None and not (shard[1] >= 1 and 0 <= shard[0] < shard[1]):
         raise PrepError(f"--shard {shard[0]}/{shard[1]}: need 0 <= I < N")
     inputs = list_inputs(source, raw)
+    raw_id = os.path.abspath(raw)
+    check_out_folder(out, source, raw_id, overwrite)
     chunks = chunk_inputs(inputs, shard_size)
     mine = [c for c in range(len(chunks)) if shard is None or c % shard[1] == shard[0]]
     out.mkdir(parents=True, exist_ok=True)
     with CacheLock(out):
-        statuses = {}
+        statuses, changed, retried, reread = {}, 0, 0, 0
         for c in mine:
             st = finished_status(out, c, source, chunks[c])
-            if st is not None:
+            if st is None:
+                continue
+            n_changed, n_failed = stale_inputs(st, raw)
+            if n_changed or n_failed:
+                changed, retried, reread = changed + n_changed, retried + n_failed, reread + len(chunks[c]) - n_failed
+            else:
                 statuses[c] = st
         reused = sum(len(chunks[c]) for c in statuses)
         if len(statuses) < len(mine):  # the old index would no longer describe the shards
             (out / INDEX_NAME).unlink(missing_ok=True)
         _remove_stale_chunks(out, len(chunks))
         jobs = [
-            {"reader": _reader or READERS[source], "source": source, "raw": str(raw), "out": str(out),
-             "chunk": c, "inputs": chunks[c]}
+            {"reader": _reader or READERS[source], "source": source, "raw": str(raw), "raw_id": raw_id,
+             "out": str(out), "chunk": c, "inputs": chunks[c]}
             for c in mine if c not in statuses
         ]
         from tqdm import tqdm
@@ -327,10 +372,11 @@ def prep(
                     raise PrepError(f"stopped after {n_done} chunks (test hook)")
         finally:
             bar.close()
-        meta = {"source": source, "shard_size": shard_size, "num_inputs": len(inputs),
+        meta = {"source": source, "raw": raw_id, "shard_size": shard_size, "num_inputs": len(inputs),
                 "inputs_sha256": inputs_digest(inputs), "num_chunks": len(chunks),
                 "part": list(shard) if shard is not None else None}
         index = build_index(meta, list(statuses.values()))
+        _check_result(index, raw, sum(len(chunks[c]) for c in mine), list(statuses.values()))
         write_json(out / INDEX_NAME, index)
     summary = PrepSummary(
         num_inputs=sum(len(chunks[c]) for c in mine),
@@ -341,7 +387,21 @@ def prep(
         elapsed=time.perf_counter() - t0,
         num_chunks=len(mine),
         num_chunks_reused=len(mine) - len(jobs),
+        num_reread=reread,
+        num_changed=changed,
+        num_retried=retried,
     )
     if strict and summary.num_failed:
         raise PrepError(f"{summary.num_failed} inputs failed (--strict); the others are cached in {out}", summary)
     return summary
+
+
+def _check_result(index: dict, raw: Path, num_inputs: int, statuses: list[dict]) -> None:
+    """Raise `PrepError` (no index is written) if the cache would be empty or ids repeat."""
+    if num_inputs and index["num_scenes"] == 0:
+        first = index["failures"][0] if index["failures"] else ("?", "no scenes")
+        raise PrepError(f"--raw {raw}: every one of the {num_inputs} inputs failed, nothing to cache (first: "
+                        f"{raw / first[0]}: {first[1]}); fix or re-download them and rerun (failed inputs are retried)")
+    duplicate = duplicate_scenario_id(statuses)
+    if duplicate:
+        raise PrepError(f"--raw {raw}: {duplicate}; a cache needs unique scenario ids: remove one copy and rerun")
