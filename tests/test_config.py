@@ -31,3 +31,14 @@ def test_unknown_key_is_named():
 def test_wrong_type():
     with pytest.raises(ConfigError, match="inner.width"):
         from_dict(Outer, {"inner": {"width": "eight"}})
+
+
+def test_float_written_without_a_dot_is_a_number():
+    from imr.training.run_config import OptimConfig
+
+    cfg = from_dict(OptimConfig, apply_overrides({}, ["lr=1e-3", "eta_min=-0e-4"]))  # YAML 1.1: strings
+    assert cfg.lr == 1e-3 and cfg.eta_min == 0.0
+    with pytest.raises(ConfigError, match="optim.lr=-0.001: must be > 0"):
+        from_dict(OptimConfig, apply_overrides({}, ["lr=-1e-3"]))
+    with pytest.raises(ConfigError, match="expected a number"):
+        from_dict(OptimConfig, apply_overrides({}, ["lr=fast"]))

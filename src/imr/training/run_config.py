@@ -79,11 +79,11 @@ class OptimConfig:
     """clip the global gradient norm to this value (None = no clipping)"""
 
     def __post_init__(self) -> None:
-        for name in ("lr", "eta_min", "weight_decay"):
-            if not getattr(self, name) >= 0:  # also refuses NaN
-                raise ConfigError(f"optim.{name}={getattr(self, name)}: must be >= 0")
-        if not self.lr > 0:
+        if not self.lr > 0:  # also refuses NaN
             raise ConfigError(f"optim.lr={self.lr}: must be > 0, e.g. --set optim.lr=5e-4")
+        for name in ("eta_min", "weight_decay"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"optim.{name}={getattr(self, name)}: must be >= 0")
         if not self.eps > 0:
             raise ConfigError(f"optim.eps={self.eps}: must be > 0")
         if not all(0 <= b < 1 for b in self.betas):
