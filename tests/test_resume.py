@@ -108,3 +108,17 @@ def test_logger_of_a_fresh_run_never_deletes_an_old_log(tmp_path):
     logger.save()
     assert (tmp_path / "csv" / BACKUP_PATTERN.format(k=1)).read_bytes() == before
     assert [r["train/loss"] for r in _rows(tmp_path)] == ["2.0"]
+
+
+def test_resume_with_a_new_length_records_it_beside_the_old_config(cache, tmp_path):
+    from imr.training.train import CONFIG_NAME, RESUME_CONFIG_PATTERN, train
+
+    base = ["trainer.limit_val_batches=0", "trainer.max_epochs=-1"]
+    run = train(tiny_config(cache, tmp_path, [*base, "trainer.max_steps=1"]), run_dir=tmp_path / "run")
+    before = (run / CONFIG_NAME).read_bytes()
+    train(tiny_config(cache, tmp_path, [*base, "trainer.max_steps=2"]), resume=run)
+    assert (run / CONFIG_NAME).read_bytes() == before  # never edited in place
+    extended = yaml.safe_load((run / RESUME_CONFIG_PATTERN.format(k=1)).read_text())
+    assert extended["trainer"]["max_steps"] == 2
+    assert safe_torch_load(run / "checkpoints" / "last.ckpt")["global_step"] == 2
+    assert [r["step"] for r in _rows(run) if r.get("train/loss")] == ["0", "1"]
