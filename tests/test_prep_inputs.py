@@ -101,3 +101,10 @@ def test_two_inputs_with_one_scenario_id_are_an_error(tmp_path, raw):
     with pytest.raises(PrepError, match=f"scenario id {first.name} comes from two inputs"):
         prep("av2", raw, tmp_path / "out", shard_size=2, progress=False)
     assert not (tmp_path / "out" / "index.json").exists()
+
+
+def test_demo_marker_is_a_known_companion():
+    from imr.data.cache_inputs import COMPANION_FILES
+    from imr.pipeline.markers import MARKER
+
+    assert MARKER in COMPANION_FILES  # the demo keeps its marker inside the cache folder

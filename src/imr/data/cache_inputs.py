@@ -27,6 +27,8 @@ CHUNK_FILE_RE = re.compile(r"shard-\d{6}\.(json|safetensors)")
 # `imr.io.atomic_output` temp names: ".<file>.<mkstemp random>.tmp"
 TMP_FILE_RE = re.compile(r"\.(index\.json|shard-\d{6}\.(json|safetensors))\.[A-Za-z0-9_]+" + re.escape(TMP_SUFFIX))
 MAX_LISTED_FILES = 5
+COMPANION_FILES = frozenset({".demo-done.json"})
+"""Files other imr tools keep in a cache folder (`imr.pipeline.markers.MARKER`): allowed, never touched."""
 
 
 def is_cache_file(name: str) -> bool:
@@ -96,7 +98,7 @@ def check_out_folder(out: Path, source: str, raw: str, overwrite: bool) -> None:
     if not out.is_dir():
         raise CacheError(f"--out {out}: not a folder")
     names = sorted(os.listdir(out))
-    foreign = [n for n in names if not is_cache_file(n)]
+    foreign = [n for n in names if not is_cache_file(n) and n not in COMPANION_FILES]
     if foreign and not overwrite:
         shown = ", ".join(foreign[:MAX_LISTED_FILES]) + (" ..." if len(foreign) > MAX_LISTED_FILES else "")
         raise CacheError(f"--out {out}: holds files that are not an imr cache ({shown}); give an empty or new "
