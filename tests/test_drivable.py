@@ -88,6 +88,7 @@ def test_inside_matches_matplotlib_path_on_the_real_av2_maps(av2_dirs):
 def test_evaluate_reports_plausibility_on_synthetic_folders(tmp_path):
     """Ground truth as predictions: its DAC equals the gt reference and its path ratio the gt's;
     a prediction thrown 500 m away is off the drivable area everywhere."""
+    from imr.constants import SCORED_CATEGORIES
     from imr.data.synth import generate_dataset
     from imr.evaluation.evaluate import evaluate, load_ground_truth
     from imr.inference.predictions import PredictionSet, ScenePrediction
@@ -98,7 +99,7 @@ def test_evaluate_reports_plausibility_on_synthetic_folders(tmp_path):
         scenes = []
         for scene, _ in gt:
             h = scene.num_history
-            idx = np.flatnonzero(np.isin(scene.agents.category, (2, 3)))
+            idx = np.flatnonzero(np.isin(scene.agents.category, SCORED_CATEGORIES))
             fut = scene.agents.position[idx, h:][:, None] + shift  # [M, 1, T_f, 2]
             scenes.append(ScenePrediction(scene.scenario_id, scene.agents.track_id[idx].astype(object),
                                           scene.agents.category[idx], np.repeat(fut, 2, 1),

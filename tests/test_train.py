@@ -23,7 +23,7 @@ from imr.training.optim import param_groups, warmup_cosine
 from imr.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import TINY_MODEL, synth_cache, tiny_config  # noqa: E402
+from train_helpers import synth_cache, tiny_config  # noqa: E402
 
 
 @pytest.fixture(scope="module")

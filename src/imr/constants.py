@@ -67,6 +67,11 @@ class TrackCategory(enum.IntEnum):
     FOCAL_TRACK = 3
 
 
+SCORED_CATEGORIES: tuple[int, ...] = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
+"""The categories the benchmarks score (AV2 multi-agent: scored + focal tracks); the one
+definition every module uses (``np.isin(category, SCORED_CATEGORIES)``)."""
+
+
 class PolygonType(enum.IntEnum):
     """Map polygon types: the three AV2 lane types plus pedestrian crossings."""
 

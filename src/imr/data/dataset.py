@@ -41,7 +41,7 @@ import torch
 
 from imr import geometry
 from imr.batch import Batch
-from imr.constants import TrackCategory
+from imr.constants import SCORED_CATEGORIES
 from imr.data.scene import Scene
 
 class SceneDataset(torch.utils.data.Dataset):
@@ -176,7 +176,7 @@ def _fill_agents(i: int, s: Scene, o: np.ndarray, out: dict[str, np.ndarray]) ->
     out["agent_origin"][i, :n] = a_o
     out["agent_theta"][i, :n] = a_t
     now = hv[:, t_h - 1]  # [n]
-    scored = (ag.category == TrackCategory.SCORED_TRACK) | (ag.category == TrackCategory.FOCAL_TRACK)  # [n]
+    scored = np.isin(ag.category, SCORED_CATEGORIES)  # [n]
     if s.num_future > 0:
         fv = ag.valid[:, t_h:] & now[:, None]  # [n, T_f_s]
         local = geometry.to_local(ag.position[:, t_h:], a_o[:, None], a_t[:, None])  # [n, T_f_s, 2] f8

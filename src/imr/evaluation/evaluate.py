@@ -36,7 +36,7 @@ from typing import Iterable, Iterator, Literal, Mapping
 
 import numpy as np
 
-from imr.constants import AV2_MISS_THRESHOLD_M, TrackCategory
+from imr.constants import AV2_MISS_THRESHOLD_M, SCORED_CATEGORIES
 from imr.data.scene import Scene
 from imr.evaluation.drivable import ROAD_VEHICLE_TYPES, drivable_compliance, path_ratio
 from imr.evaluation.metrics import (
@@ -50,7 +50,6 @@ from imr.evaluation.metrics import (
 from imr.inference.predictions import PredictionSet, ScenePrediction
 
 Benchmark = Literal["multi", "single", "both"]
-SCORED_CATEGORIES = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
 
 
 class EvaluationError(ValueError):

@@ -33,7 +33,6 @@ import re
 import time
 from pathlib import Path
 
-import numpy as np
 
 from imr.experiments.runner import CPU_TRAINER, REPO_ROOT, Workspace
 from imr.experiments.specs import ExperimentResult

@@ -24,6 +24,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from imr.constants import SCORED_CATEGORIES
 from imr.data.eth_ucy import PROTOCOLS, keep_window
 
 BOOTSTRAP_LEVEL = 0.95
@@ -51,14 +52,12 @@ def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
     """Every scored pedestrian with a full future: ``traj [N, K, T, 2]``, ``gt [N, T, 2]``,
     ``prob [N, K]``, ``window [N]`` (index of its window in ``scenes``), ``size [N]`` (pedestrians
     of its window)."""
-    from imr.constants import TrackCategory
-
     T = pset.num_future
     traj, gt, prob, window, size = [], [], [], [], []
     for w, scene in enumerate(scenes):
         H = scene.num_history
         fut, valid = scene.agents.position[:, H : H + T], scene.agents.valid[:, H : H + T]
-        sel = np.isin(scene.agents.category, (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK)))
+        sel = np.isin(scene.agents.category, SCORED_CATEGORIES)
         sel &= valid.all(-1) & (valid.shape[1] == T)
         if not sel.any():
             continue

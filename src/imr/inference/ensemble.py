@@ -29,10 +29,9 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from imr.constants import TrackCategory
+from imr.constants import SCORED_CATEGORIES
 from imr.inference.predictions import PredictionFormatError, PredictionSet, ScenePrediction
 
-SCORED_CATEGORIES = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
 
 
 def default_feature_steps(num_future: int, num_points: int = 6) -> np.ndarray:

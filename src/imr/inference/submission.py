@@ -30,7 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, TrackCategory
+from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, SCORED_CATEGORIES, TrackCategory
 from imr.data.scene import Scene
 from imr.io import atomic_output
 from imr.inference.predictions import PredictionSet, ScenePrediction
@@ -38,7 +38,6 @@ from imr.inference.predictions import PredictionSet, ScenePrediction
 SUM_TOLERANCE = 1e-3  # |sum(p) - 1| above this is refused; below it p is renormalised
 TIE_EPS = 1e-9  # step used to break exact probability ties
 _SCENES_PER_ROW_GROUP = 2000
-SCORED_CATEGORIES = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
 
 
 class SubmissionError(ValueError):

@@ -28,14 +28,14 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Rectangle
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
-from imr.constants import DYNAMIC_OBJECT_TYPES, ObjectType, TrackCategory
+from imr.constants import DYNAMIC_OBJECT_TYPES, SCORED_CATEGORIES, ObjectType
 from imr.data.scene import Scene
 from imr.inference.predictions import ScenePrediction
 from imr.viz.map import draw_map
 
 HISTORY, FUTURE, PREDICTED, FOCAL, EGO, OTHER = "#2ca02c", "#ff7f0e", "#1f5fbf", "#d62728", "#444444", "#8fbf8f"
 ROUTE = "#8e44ad"  # synthetic route alternatives (purple: amber dashes are lane marks)
-SCORED = (int(TrackCategory.SCORED_TRACK), int(TrackCategory.FOCAL_TRACK))
+SCORED = SCORED_CATEGORIES
 BOX_SIZE = {  # (length, width) in metres of the drawn agent boxes
     int(ObjectType.VEHICLE): (4.6, 1.9), int(ObjectType.BUS): (11.0, 2.6),
     int(ObjectType.PEDESTRIAN): (0.7, 0.7), int(ObjectType.CYCLIST): (1.8, 0.7),
