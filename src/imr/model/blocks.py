@@ -13,14 +13,8 @@ import torch.nn as nn
 
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.layers import MLP, Float32MLP, RelationAttention, self_attention
+from imr.model.layers import MLP, Float32MLP, attention, self_attention
 from imr.model.ops import take_rows
-
-
-def attention(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
-    """A `RelationAttention` with the config's sizes."""
-    return RelationAttention(cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
-                             has_relation=has_relation, ffn_ratio=cfg.ffn_ratio)
 
 
 Prepared = dict[str, torch.Tensor]

@@ -25,16 +25,11 @@ from imr.constants import (
 from imr.geometry import angle_between
 from imr.model.config import ModelConfig
 from imr.model.layers import (
-    FourierEmbedding, GroupedSenders, RelationAttention, embed_pairs, gather_senders,
+    FourierEmbedding, GroupedSenders, attention, embed_pairs, gather_senders,
     maybe_checkpoint, relative_features,
 )
 from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
 from imr.model.ops import take_rows
-
-
-def _attn(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
-    return RelationAttention(cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
-                             has_relation=has_relation, ffn_ratio=cfg.ffn_ratio)
 
 
 def heading_vector(heading: torch.Tensor) -> torch.Tensor:
@@ -58,8 +53,8 @@ class MapEncoder(nn.Module):
         self.polygon_emb = FourierEmbedding(0, d, f)  # categorical only
         self.r_pt2pl_emb = FourierEmbedding(3, d, f)
         self.r_pl2pl_emb = FourierEmbedding(3, d, f)
-        self.pt2pl = nn.ModuleList(_attn(cfg) for _ in range(cfg.num_map_layers))
-        self.pl2pl = nn.ModuleList(_attn(cfg) for _ in range(cfg.num_map_layers))
+        self.pt2pl = nn.ModuleList(attention(cfg) for _ in range(cfg.num_map_layers))
+        self.pl2pl = nn.ModuleList(attention(cfg) for _ in range(cfg.num_map_layers))
 
     def forward(self, batch) -> torch.Tensor:
         cfg = self.cfg
@@ -108,11 +103,11 @@ class AgentEncoder(nn.Module):
         self.r_t_emb = FourierEmbedding(4, d, f)
         self.r_a2a_emb = FourierEmbedding(3, d, f)
         n = cfg.num_agent_layers
-        self.t_attn = nn.ModuleList(_attn(cfg) for _ in range(n))
-        self.a2a_attn = nn.ModuleList(_attn(cfg) for _ in range(n))
+        self.t_attn = nn.ModuleList(attention(cfg) for _ in range(n))
+        self.a2a_attn = nn.ModuleList(attention(cfg) for _ in range(n))
         if cfg.use_map:
             self.r_pl2a_emb = FourierEmbedding(3, d, f)
-            self.pl2a_attn = nn.ModuleList(_attn(cfg) for _ in range(n))
+            self.pl2a_attn = nn.ModuleList(attention(cfg) for _ in range(n))
 
     @staticmethod
     def input_features(pos: torch.Tensor, head: torch.Tensor, vel: torch.Tensor,

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from imr.geometry import angle_between, wrap_angle
+from imr.model.config import ModelConfig
 from imr.model.ops import Dropout, masked_softmax
 from imr.model.senders import GroupedSenders, SceneRows
 
@@ -134,6 +135,12 @@ class FourierEmbedding(nn.Module):
         if out is None:
             raise ValueError("FourierEmbedding: neither continuous nor categorical inputs given")
         return self.to_out(out)
+
+
+def attention(cfg: ModelConfig, has_relation: bool = True) -> RelationAttention:
+    """A `RelationAttention` with ``cfg``'s sizes (the one constructor encoder and decoder use)."""
+    return RelationAttention(cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
+                             has_relation=has_relation, ffn_ratio=cfg.ffn_ratio)
 
 
 def gather_senders(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -377,7 +384,7 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "Float32MLP", "FourierEmbedding", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
+    "MLP", "Float32MLP", "FourierEmbedding", "attention", "Pairs", "RelationAttention", "embed_pairs", "gather_senders",
     "init_weights", "masked_zero", "maybe_checkpoint", "relative_features", "self_attention",
 ]
 
