@@ -24,13 +24,6 @@ def wrap_angle(angle: ArrayT) -> ArrayT:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def rotation_matrix(theta: ArrayT) -> ArrayT:
-    """``[..., 2, 2]`` matrices rotating by ``theta [...]`` counter-clockwise."""
-    lib = _lib(theta)
-    c, s = lib.cos(theta), lib.sin(theta)
-    return lib.stack([lib.stack([c, -s], -1), lib.stack([s, c], -1)], -2)
-
-
 def rotate(xy: ArrayT, theta: ArrayT) -> ArrayT:
     """Rotate vectors ``xy [..., 2]`` by ``theta`` (broadcast against ``xy[..., 0]``)."""
     c, s = _lib(xy).cos(theta), _lib(xy).sin(theta)
@@ -57,24 +50,6 @@ def angle_between(ctr: ArrayT, nbr: ArrayT) -> ArrayT:
     cross = ctr[..., 0] * nbr[..., 1] - ctr[..., 1] * nbr[..., 0]
     dot = (ctr * nbr).sum(-1)
     return lib.arctan2(cross, dot) if lib is np else torch.atan2(cross, dot)
-
-
-def relative_pose(
-    pos_i: ArrayT, head_i: ArrayT, pos_j: ArrayT, head_j: ArrayT
-) -> tuple[ArrayT, ArrayT, ArrayT]:
-    """Pose of sender j seen from receiver i, as (distance, azimuth, relative heading).
-
-    Shapes broadcast: ``pos_* [..., 2]``, ``head_* [...]``. The azimuth is the angle of
-    ``pos_j - pos_i`` in i's frame; the relative heading is ``head_j - head_i`` wrapped.
-    These three numbers are invariant to moving or rotating the whole scene.
-    """
-    lib = _lib(pos_i)
-    d = pos_j - pos_i
-    dist = lib.sqrt((d * d).sum(-1)) if lib is np else torch.linalg.vector_norm(d, dim=-1)
-    atan2 = np.arctan2 if lib is np else torch.atan2
-    azimuth = wrap_angle(atan2(d[..., 1], d[..., 0]) - head_i)
-    rel_heading = wrap_angle(head_j - head_i)
-    return dist, azimuth, rel_heading
 
 
 _SMALL_YAW_RATE = 1e-6  # rad/s below which the straight-line limit of M is used

@@ -8,7 +8,7 @@ Every reader (AV2, synthetic world, ETH/UCY) produces this type, the cache store
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -105,8 +105,3 @@ class Scene:
     def num_future(self) -> int:
         """Target steps the source defines beyond the history (0 on the AV2 test split)."""
         return self.agents.num_steps - self.num_history
-
-
-def array_fields(obj) -> dict[str, np.ndarray]:
-    """The numpy-array fields of an `Agents` or `MapFeatures`, by name."""
-    return {f.name: getattr(obj, f.name) for f in fields(obj) if isinstance(getattr(obj, f.name), np.ndarray)}

@@ -362,11 +362,11 @@ def relative_features(pos_i: torch.Tensor, head_i: torch.Tensor, pos_j: torch.Te
                       head_j: torch.Tensor) -> torch.Tensor:
     """``[..., 3]`` = (distance, azimuth of j in i's frame, heading of j relative to i).
 
-    Shapes broadcast: ``pos_* [..., 2]``, ``head_* [...]``. Same numbers as
-    `imr.geometry.relative_pose`, except that the azimuth is computed as the angle from i's
-    heading vector to ``pos_j - pos_i`` (`imr.geometry.angle_between`), which is exactly 0
-    for coincident points (e.g. a polygon and its first point vector) whatever the scene's
-    rotation, where ``atan2(d) - head_i`` would be ``-head_i``.
+    Shapes broadcast: ``pos_* [..., 2]``, ``head_* [...]``. The azimuth is the angle from i's
+    heading vector to ``pos_j - pos_i`` (`imr.geometry.angle_between`), exactly 0 for
+    coincident points (e.g. a polygon and its first point vector) whatever the scene's
+    rotation, where ``atan2(d) - head_i`` would be ``-head_i``; the relative heading is
+    ``head_j - head_i`` wrapped. All three are invariant to moving or rotating the scene.
     """
     d = pos_j - pos_i
     hv = torch.stack([head_i.cos(), head_i.sin()], dim=-1)

@@ -1,7 +1,7 @@
 """`IMRModule`: the thin LightningModule around `IMR`, `compute_loss` and `ForecastMetrics`.
 
-One step function (`IMRModule.step`) serves train, val and test: forward, loss, logs, and
-(val/test) metric updates. Choices:
+One step function (`IMRModule.step`) serves train and val: forward, loss, logs, and
+(val) metric updates. Choices:
 
 - **Schedule**: AdamW over `imr.training.optim.param_groups`; cosine annealing to ``eta_min`` either
   per optimiser step over the whole run (``optim.interval = "step"``, the default; total steps
@@ -52,7 +52,6 @@ class IMRModule(pl.LightningModule):
         self.model = IMR(cfg.model)
         # metrics at the model's K (AV2: 6; ETH/UCY: best of 20), so val/minFDE<K> exists
         self.val_metrics = ForecastMetrics(num_modes=cfg.model.num_modes)
-        self.test_metrics = ForecastMetrics(num_modes=cfg.model.num_modes)
         self.skipped_batches = 0
         self._rng_to_restore: dict | None = None
         self._current_ids: list[str] = []
@@ -62,7 +61,7 @@ class IMRModule(pl.LightningModule):
         return self.model(batch)
 
     def step(self, batch: Batch, stage: str) -> dict[str, torch.Tensor] | None:
-        """Forward + loss (+ metric updates for val/test) + logs ``{stage}/{loss term}``.
+        """Forward + loss (+ metric updates for val) + logs ``{stage}/{loss term}``.
 
         Returns the loss terms, or None for a training batch skipped for a non-finite loss.
         """
@@ -74,7 +73,7 @@ class IMRModule(pl.LightningModule):
         if training and not self._train_loss_finite(losses["loss"]):
             return None
         if not training:
-            (self.val_metrics if stage == "val" else self.test_metrics).update(pred, batch)
+            self.val_metrics.update(pred, batch)
         self.log_dict(
             {f"{stage}/{k}": v.detach() for k, v in losses.items() if v.ndim == 0},
             batch_size=b,
@@ -112,9 +111,6 @@ class IMRModule(pl.LightningModule):
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         self.step(batch, "val")
 
-    def test_step(self, batch: Batch, batch_idx: int) -> None:
-        self.step(batch, "test")
-
     def _log_metrics(self, metrics: ForecastMetrics, stage: str) -> None:
         values = metrics.compute()  # synced across ranks by torchmetrics
         self.log_dict({f"{stage}/{k}": v for k, v in values.items()}, sync_dist=False, prog_bar=False)
@@ -122,9 +118,6 @@ class IMRModule(pl.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics(self.val_metrics, "val")
-
-    def on_test_epoch_end(self) -> None:
-        self._log_metrics(self.test_metrics, "test")
 
     # --- optimiser --------------------------------------------------------------------------
     def configure_optimizers(self):
