@@ -29,7 +29,7 @@ from imr.constants import AV2_FREQ_HZ, AV2_NUM_HISTORY, AV_TRACK_ID, OBJECT_TYPE
 from imr.data.av2_map import read_map
 from imr.data.scene import Agents, Scene, SceneError
 
-__all__ = ["find_scenario_files", "read_map", "read_scenario", "read_tracks", "REQUIRED_COLUMNS"]
+__all__ = ["find_scenario_files", "is_scenario_folder", "scenario_folders", "read_map", "read_scenario", "read_tracks", "REQUIRED_COLUMNS"]
 
 # parquet columns the reader uses (the release also has observed, start/end_timestamp, ...)
 REQUIRED_COLUMNS = (
@@ -39,6 +39,19 @@ REQUIRED_COLUMNS = (
 )  # fmt: skip
 _CONSTANT_COLUMNS = ("scenario_id", "num_timestamps", "focal_track_id", "city")  # one value per file
 _KINEMATICS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+
+
+def is_scenario_folder(d: Path) -> bool:
+    """Whether ``d`` holds a ``scenario_*.parquet`` (an AV2 or `imr synth` scenario folder)."""
+    return any(Path(d).glob("scenario_*.parquet"))
+
+
+def scenario_folders(path: str | Path) -> list[Path]:
+    """``[path]`` if it is a scenario folder, else its scenario sub-folders, sorted (maybe [])."""
+    path = Path(path)
+    if is_scenario_folder(path):
+        return [path]
+    return sorted(d for d in path.iterdir() if d.is_dir() and is_scenario_folder(d))
 
 
 def find_scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:

@@ -37,6 +37,7 @@ from typing import Iterable, Iterator, Literal, Mapping
 import numpy as np
 
 from imr.constants import AV2_MISS_THRESHOLD_M, SCORED_CATEGORIES
+from imr.data.av2 import read_scenario, scenario_folders
 from imr.data.scene import Scene
 from imr.evaluation.drivable import ROAD_VEHICLE_TYPES, drivable_compliance, path_ratio
 from imr.evaluation.metrics import (
@@ -78,8 +79,6 @@ class GroundTruth:
             for i in range(len(cache)):
                 yield cache[i], None
             return
-        from imr.data.av2 import read_scenario
-
         for folder in self.folders:
             yield read_scenario(folder), _read_routes(folder)
 
@@ -96,10 +95,6 @@ def _read_routes(folder: Path) -> dict | None:
         return None
 
 
-def _is_scenario_folder(d: Path) -> bool:
-    return any(d.glob("scenario_*.parquet"))
-
-
 def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
     """Ground truth from a scene cache (``imr prep`` output), one scenario folder, or a folder of them."""
     path = Path(path)
@@ -107,9 +102,7 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
         raise FileNotFoundError(f"{path}: ground truth not found; give a scenario folder, a folder of them, or a cache")
     if (path / "index.json").is_file():
         return GroundTruth(path, "cache", [])
-    if _is_scenario_folder(path):
-        return GroundTruth(path, "folders", [path])
-    folders = sorted(d for d in path.iterdir() if d.is_dir() and _is_scenario_folder(d))
+    folders = scenario_folders(path)
     if not folders:
         raise EvaluationError(
             f"{path}: no scenario folders (scenario_<id>.parquet) and no cache index.json inside; "

@@ -26,6 +26,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from imr.batch import Prediction
+from imr.data.av2 import read_scenario, scenario_folders
 from imr.data.dataset import SceneDataset, collate
 from imr.data.scene import Scene
 from imr.inference.predictions import PredictionSet, concatenate, from_model_output, write_predictions
@@ -40,10 +41,6 @@ class PredictError(ValueError):
 # --- data ---------------------------------------------------------------------------------
 
 
-def _is_scenario_folder(d: Path) -> bool:
-    return any(d.glob("scenario_*.parquet"))
-
-
 class ScenarioFolders(Sequence):
     """Lazy sequence of `Scene` read from scenario folders; ids are the folder names."""
 
@@ -55,8 +52,6 @@ class ScenarioFolders(Sequence):
         return len(self.folders)
 
     def __getitem__(self, i: int) -> Scene:
-        from imr.data.av2 import read_scenario
-
         return read_scenario(self.folders[int(i)])
 
     @property
@@ -87,9 +82,7 @@ def open_scenes(path: str | os.PathLike):
         from imr.data.cache import SceneCache
 
         return SceneCache(path)
-    if _is_scenario_folder(path):
-        return ScenarioFolders([path])
-    folders = sorted(d for d in path.iterdir() if d.is_dir() and _is_scenario_folder(d))
+    folders = scenario_folders(path)
     if not folders:
         raise PredictError(
             f"{path}: no scenario folders (<id>/scenario_<id>.parquet) and no cache index.json inside; "
