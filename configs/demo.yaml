@@ -1,5 +1,5 @@
 # The demo: IMR trained on the synthetic AV2 world (imr synth) on a 2-core CPU in about
-# 8 minutes. `imr demo` (make demo) replaces the cache paths with its own; by hand:
+# 10 minutes. `imr demo` (make demo) replaces the cache paths with its own; by hand:
 #
 #   imr synth --out data/synth/train --num 800 --seed 0
 #   imr synth --out data/synth/val --num 200 --seed 0 --split-offset 1000000
@@ -46,7 +46,7 @@ trainer:
   devices: 1
   precision: "32"
   max_epochs: -1
-  max_steps: 400           # ~1.2 s a step of 8 scenes on 2 idle cores: about 8 minutes
+  max_steps: 400           # ~1.5 s a step of 8 scenes on 2 cores: about 10 minutes (measured 594 s)
   limit_val_batches: 4
   num_sanity_val_steps: 0
   checkpoint_every_n_steps: 100
