@@ -45,13 +45,13 @@ from imr.demo.config import DemoConfig, DemoError
 from imr.demo.report import ORACLE, DemoResult, draw_gallery, write_report
 from imr.evaluation.evaluate import evaluate
 from imr.inference.baselines import Baseline
-from imr.inference.oracle import predict_oracle
+from imr.inference.oracle import oracle_metrics
 from imr.inference.checkpoint import load_model
 from imr.inference.predict import num_future_of, open_scenes
-from imr.inference.predictions import read_predictions
-from imr.pipeline.markers import done, stage_key, write_marker
+from imr.pipeline.markers import stage_key
 from imr.pipeline.stages import (
-    load_val_truth, predict_stage, prep_split, resolve_config_path, synth_split, train_stage,
+    load_val_truth, oracle_stage, predict_stage, prep_split, resolve_config_path, synth_split,
+    train_stage,
 )
 from imr.training.run_config import RunConfig, load_run_config
 
@@ -156,21 +156,15 @@ def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
                "combinations and each agent's own alternatives)", again) as st:
         oracle, reused_o = {}, []
         for kind in ("multi", "single"):
-            path = pred_dir / f"oracle_{kind}.parquet"
-            key = stage_key("predict", "oracle", kind, synth_m["val"])
-            reused_o.append(done(path, key) is not None and path.is_file())
-            if reused_o[-1]:
-                oracle[kind] = read_predictions(path)
-            else:
-                oracle[kind] = predict_oracle(open_scenes(raw["val"]), path, 6, kind)
-                write_marker(path, {"key": key, "done": True, "num_scenes": len(oracle[kind])})
+            oracle[kind], _, reused_k = oracle_stage(raw["val"], synth_m["val"], pred_dir, kind)
+            reused_o.append(reused_k)
         st["reused"] = all(reused_o)
 
     with stage("evaluate", f"AV2 multi/single metrics + mode coverage + drivable area on {raw['val']}", again):
         truth = load_val_truth(raw["val"])
         metrics = {name: evaluate(p, truth, "both") for name, p in preds.items()}
-        joint, own = evaluate(oracle["multi"], truth, "both"), evaluate(oracle["single"], truth, "single")
-        metrics[ORACLE] = {k: v for k, v in joint.items() if k != "single"} | {"single": own["single"]}
+        metrics[ORACLE] = oracle_metrics(evaluate(oracle["multi"], truth, "both"),
+                                         evaluate(oracle["single"], truth, "single"))
         _write_json(out / "metrics.json", metrics)
 
     with stage("gallery", f"{cfg.num_gallery} val scenes -> {out / 'figures'}", again) as st:

@@ -36,7 +36,10 @@ from imr.inference.checkpoint import load_model
 from imr.inference.predict import num_future_of, open_scenes, predict
 from imr.inference.predictions import read_predictions
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
-from imr.pipeline.stages import load_val_truth, predict_stage, prep_split, synth_split, train_stage
+from imr.inference.oracle import oracle_metrics
+from imr.pipeline.stages import (
+    load_val_truth, oracle_stage, predict_stage, prep_split, synth_split, train_stage,
+)
 from imr.training.run_config import load_run_config
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -196,22 +199,15 @@ class Workspace:
         return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset, path
 
     def oracle_metrics(self) -> dict:
-        """Val-split metrics of the route-sidecar oracle (`imr.inference.oracle`): multi-agent,
-        coverage and plausibility from the joint top-K file, single-agent from the per-agent one."""
-        from imr.inference.oracle import predict_oracle
-
+        """Val-split metrics of the route-sidecar oracle (`imr.pipeline.stages.oracle_stage`):
+        multi-agent, coverage and plausibility from the joint top-K file, single-agent from the
+        per-agent one (`imr.inference.oracle.oracle_metrics`)."""
         d = self.synth()
         out = {}
         for kind in ("multi", "single"):
-            key = stage_key("predict", "oracle", kind, 6, d["marker"]["val"])
-            path = self.root / "predictions" / f"{key}.parquet"
-            if done(path, key) is None or not path.is_file():
-                pset = predict_oracle(open_scenes(d["raw"]["val"]), path, 6, kind)
-                write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
-            pset = read_predictions(path)
+            pset, path, _ = oracle_stage(d["raw"]["val"], d["marker"]["val"], self.root / "predictions", kind)
             out[kind] = self.metrics(path, lambda p=pset: evaluate(p, self.truth(), "both"))
-        m = out["multi"]
-        return {k: v for k, v in m.items() if k != "single"} | {"single": out["single"]["single"]}
+        return oracle_metrics(out["multi"], out["single"])
 
     def baseline_metrics(self, name: str) -> tuple[dict, Any]:
         """Val-split metrics of the baseline ``name`` (constant_velocity or cv_multi, K=6)."""

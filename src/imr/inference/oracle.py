@@ -144,3 +144,10 @@ def predict_oracle(scenes, out: str | Path | None, num_worlds: int = 6, kind: Or
     if out is not None:
         write_predictions(pset, out)
     return pset
+
+
+def oracle_metrics(joint: dict, own: dict) -> dict:
+    """The oracle's table row from `imr.evaluation.evaluate` results of its two files: every
+    group of the ``multi`` file's (``joint``) but the single-agent one, which comes from the
+    ``single`` file (``own``)."""
+    return {k: v for k, v in joint.items() if k != "single"} | {"single": own["single"]}

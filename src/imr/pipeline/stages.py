@@ -18,7 +18,8 @@ from imr.data.cache import SceneCache, prep
 from imr.data.synth import generate_dataset, scenario_id
 from imr.evaluation.evaluate import load_ground_truth
 from imr.inference.checkpoint import safe_torch_load
-from imr.inference.predict import predict
+from imr.inference.oracle import predict_oracle
+from imr.inference.predict import open_scenes, predict
 from imr.inference.predictions import read_predictions
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
@@ -118,6 +119,19 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
             "global_step": int(ckpt.get("global_step", -1)), "epoch": int(ckpt.get("epoch", -1)),
             "checkpoint": str(last), "created": time.time()}
     return run_dir, write_marker(run_dir, info), False
+
+
+def oracle_stage(raw: Path, raw_marker: dict, out_dir: Path, kind: str) -> tuple:
+    """The route-sidecar oracle of ``kind`` on the scenario folders ``raw`` in
+    ``out_dir/oracle_<kind>.parquet`` (reused if its marker matches). Returns ``(PredictionSet,
+    path, reused)``."""
+    path = out_dir / f"oracle_{kind}.parquet"
+    key = stage_key("predict", "oracle", kind, raw_marker)
+    if done(path, key) is not None and path.is_file():
+        return read_predictions(path), path, True
+    pset = predict_oracle(open_scenes(raw), path, 6, kind)
+    write_marker(path, {"key": key, "done": True, "num_scenes": len(pset), "created": time.time()})
+    return pset, path, False
 
 
 def predict_stage(model, scenes, out_file: Path, key: str, batch_size: int, progress: bool,
