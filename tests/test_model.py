@@ -431,3 +431,47 @@ def test_anchor_min_step_floors_only_still_steps_and_stays_causal():
     torch.testing.assert_close(anchor_trajectories(future, "kinematic", 6, T_F, 0.3), anchors, atol=0, rtol=0)
     with pytest.raises(ValueError, match="anchor_min_step"):
         tiny(anchor_min_step=-1.0)
+
+
+def test_receptive_steps_by_hand():
+    from imr.model.encoder import receptive_steps
+
+    assert receptive_steps(20, 1, 10) == (10, [20])  # demo: 1 layer, span 10, T_h 50, span 30
+    assert receptive_steps(20, 2, 10) == (0, [10, 20])  # paper config
+    assert receptive_steps(5, 3, 2) == (0, [1, 3, 5])
+    assert receptive_steps(0, 2, 10) == (0, [0, 0])
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_agent_encoder_computes_only_the_steps_the_decoder_reads(layers):
+    """Trimming the agent encoder to the receptive field of the steps asked for changes none
+    of them (and the skipped steps are zeros)."""
+    from imr.model.encoder import receptive_steps
+
+    cfg = tiny(num_agent_layers=layers, time_span=2)
+    m = model(cfg, torch.float64)
+    batch = pad_batch(random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64), extra_agents=2)
+    from imr.model.imr import sanitize_batch
+
+    b = sanitize_batch(batch)
+    x_pl = m.map_encoder(b)
+    full = m.agent_encoder(b, x_pl, 0)
+    for first in (1, 4, T_H - 1):
+        part = m.agent_encoder(b, x_pl, first)
+        torch.testing.assert_close(part[:, :, first:], full[:, :, first:], atol=1e-12, rtol=0)
+        lo_in, lo = receptive_steps(first, layers, 2)
+        if lo[-1] > 0:
+            assert (part[:, :, :lo[-1]] == 0).all()
+    assert full.abs().sum() > 0
+
+
+@torch.no_grad()
+def test_compact_rows_equal_the_static_dense_path_with_two_agent_layers():
+    batch = pad_batch(random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64), extra_agents=2)
+    cfg = dict(num_agent_layers=2, time_span=2, decoder_history_span=3)
+    p = model(tiny(**cfg), torch.float64)(batch)
+    q = model(tiny(compact_relations=False, **cfg), torch.float64)(batch)
+    query = batch.agent_valid[:, :, -1] & batch.agent_mask
+    torch.testing.assert_close(p.loc[:, query], q.loc[:, query], atol=1e-10, rtol=0)
+    torch.testing.assert_close(p.world_logits, q.world_logits, atol=1e-10, rtol=0)

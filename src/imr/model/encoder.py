@@ -126,33 +126,44 @@ class AgentEncoder(nn.Module):
             vel.norm(dim=-1), angle_between(hv, vel),
         ], dim=-1)
 
-    def forward(self, batch, x_pl: torch.Tensor | None) -> torch.Tensor:
-        """Tokens are rows ``(b, a, t)`` of a flat table; with ``compact_relations`` only valid
-        agent-timesteps are computed (the rest stay zero: they are masked everywhere)."""
+    def forward(self, batch, x_pl: torch.Tensor | None, first_step: int = 0) -> torch.Tensor:
+        """``x_a [B, A, T_h, D]``, exact at steps ``t >= first_step`` (the only ones the caller
+        reads); earlier steps are zero with ``compact_relations`` (see `receptive_steps`).
+
+        Tokens are rows ``(b, a, t)`` of a flat table; with ``compact_relations`` only the valid
+        agent-timesteps inside the receptive field of the steps asked for are computed (the
+        rest stay zero: they are masked everywhere)."""
         cfg = self.cfg
         pos, head, vel = batch.agent_position, batch.agent_heading, batch.agent_velocity
         valid = batch.agent_valid & batch.agent_mask.unsqueeze(-1)  # [B, A, T]
         b, a, t = valid.shape
         n, compact, dev = b * a * t, cfg.compact_relations, pos.device
         flat_valid = valid.reshape(n)
-        rows, inv = active_rows(flat_valid, compact)  # [M], [N]
-        b_r, a_r, t_r = rows // (a * t), (rows // t) % a, rows % t
+        steps = torch.arange(n, device=dev) % t  # [N] step of each flat row
+        lo_in, lo = receptive_steps(first_step if compact else 0, cfg.num_agent_layers,
+                                    cfg.time_span)
+        rows, inv = active_rows(flat_valid & (steps >= lo_in), compact)  # [M], [N]: the table
         tok_pos, tok_head = pos.reshape(n, 2), head.reshape(n)
-        p_r, h_r, ok_r = tok_pos[rows], tok_head[rows], flat_valid[rows]  # [M, 2], [M], [M]
         feats = self.input_features(pos, head, vel, valid).reshape(n, -1)[rows]  # [M, 4]
-        x = self.x_emb(feats, self.agent_type(batch.agent_type)[b_r, a_r])  # [M, D]
+        b_in, a_in = rows // (a * t), (rows // t) % a
+        x = self.x_emb(feats, self.agent_type(batch.agent_type)[b_in, a_in])  # [M, D]
+        # receivers of the first layer (every later layer's are a subset): relations once
+        recv = rows[steps[rows] >= lo[0]]  # [R] flat rows
+        b_r, a_r, t_r = recv // (a * t), (recv // t) % a, recv % t
+        p_r, h_r, ok_r = tok_pos[recv], tok_head[recv], flat_valid[recv]  # [R, 2], [R], [R]
         # temporal: own previous steps (flat index - gap), relation includes the time gap
         gaps = torch.arange(1, cfg.time_span + 1, device=dev)
-        src = rows.unsqueeze(-1) - gaps  # [M, s] flat rows of (b, a, t - gap)
+        t_src = recv.unsqueeze(-1) - gaps  # [R, s] flat rows of (b, a, t - gap)
         in_range = (t_r.unsqueeze(-1) - gaps) >= 0
-        src = torch.where(in_range, src, rows.unsqueeze(-1))
-        t_valid = in_range & flat_valid[src] & ok_r.unsqueeze(-1)  # [M, s]
-        t_idx = inv[src]
-        r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[src], tok_head[src])
+        t_src = torch.where(in_range, t_src, recv.unsqueeze(-1))
+        t_valid = in_range & flat_valid[t_src] & ok_r.unsqueeze(-1)  # [R, s]
+        r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[t_src],
+                                tok_head[t_src])
         r_t = torch.cat([r_t, (-gaps).to(pos.dtype).expand(r_t.shape[:-1]).unsqueeze(-1)], -1)
         r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
                           recompute=cfg.activation_checkpointing)
         # map -> agent: polygons of the token's scene near it
+        pl_idx = pl_valid = r_pl = None
         if cfg.use_map:
             assert x_pl is not None
             p = x_pl.shape[1]
@@ -160,43 +171,80 @@ class AgentEncoder(nn.Module):
             pl_ori = batch.polygon_orientation.reshape(b * p)
             pl_idx, pl_valid = neighbors_in_table(
                 p_r, ok_r, batch.polygon_position[b_r], batch.polygon_valid[b_r],
-                cfg.pl2a_radius, cfg.pl2a_neighbors, trim=compact)  # [M, E]
+                cfg.pl2a_radius, cfg.pl2a_neighbors, trim=compact)  # [R, E]
             pl_flat = b_r.unsqueeze(-1) * p + pl_idx  # rows of the [B*P] polygon table
             r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), pl_pos[pl_flat],
                                      pl_ori[pl_flat])
             r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact,
                                recompute=cfg.activation_checkpointing)
-            scene_counts = torch.bincount(b_r, minlength=b).tolist()  # rows are sorted by scene
         # social: other agents of the scene at the same step
         agents = torch.arange(a, device=dev)
-        cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [M, A] flat rows
+        cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [R, A] flat rows
         cand_valid = flat_valid[cand] & (agents != a_r.unsqueeze(-1))
         a_idx, a_valid = neighbors_in_table(p_r, ok_r, tok_pos[cand], cand_valid,
                                             cfg.a2a_radius, cfg.a2a_neighbors,
-                                            trim=compact)  # [M, E]
-        a_src = torch.gather(cand, 1, a_idx)
+                                            trim=compact)  # [R, E]
+        a_src = torch.gather(cand, 1, a_idx)  # [R, E] flat rows
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[a_src],
                                 tok_head[a_src])
         r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact,
                           recompute=cfg.activation_checkpointing)
-        a_idx = inv[a_src]
 
+        table = rows  # flat rows of the table x holds
         for i in range(cfg.num_agent_layers):
-            def layer(x, i=i):
+            keep = t_r >= lo[i]  # [R] this layer's receivers among the first layer's
+            sub = recv if i == 0 else recv[keep]  # [R_i] flat rows, sorted
+            here = _inverse(sub, n)  # flat row -> position among this layer's receivers
+            into_table = _inverse(table, n) if i > 0 else inv  # flat row -> position in x
+            pick = (lambda q: q) if i == 0 else (lambda q, keep=keep: q[keep])
+            pairs = (r_t, r_pl, r_a) if i == 0 else tuple(
+                None if r is None else r.select_rows(keep) for r in (r_t, r_pl, r_a))
+            counts = (torch.bincount(b_r if i == 0 else b_r[keep], minlength=b).tolist()
+                      if cfg.use_map else None)  # receivers are sorted by scene
+            recv_pos = into_table[sub]  # [R_i] positions of the receivers in x
+
+            def layer(x, i=i, pick=pick, pairs=pairs, counts=counts, here=here,
+                      into_table=into_table, recv_pos=recv_pos):
+                rt, rpl, ra = pairs
                 t_attn = self.t_attn[i]
-                k, v = t_attn.kv_senders(x)  # [M, H*d]
-                k, v = take_rows(k, t_idx), take_rows(v, t_idx)  # [M, span, H*d]
-                x = t_attn.forward_relation(x, k, v, r_t, t_valid)
+                k, v = t_attn.kv_senders(x)  # [M_i, H*d]
+                t_idx = into_table[pick(t_src)]
+                y = t_attn.forward_relation(take_rows(x, recv_pos), take_rows(k, t_idx),
+                                            take_rows(v, t_idx), rt, pick(t_valid))
                 if cfg.use_map:
                     pl2a = self.pl2a_attn[i]
                     k, v = pl2a.kv_senders(x_pl)  # [B, P, H*d]: scored per scene, not gathered
-                    senders = GroupedSenders(k, v, scene_counts, pl_idx)
-                    x = pl2a.forward_relation(x, senders, None, r_pl, pl_valid)
+                    senders = GroupedSenders(k, v, counts, pick(pl_idx))
+                    y = pl2a.forward_relation(y, senders, None, rpl, pick(pl_valid))
                 a2a = self.a2a_attn[i]
-                k, v = a2a.kv_senders(x)
-                return a2a.forward_relation(x, take_rows(k, a_idx), take_rows(v, a_idx), r_a,
-                                           a_valid)
+                k, v = a2a.kv_senders(y)
+                a_pos = here[pick(a_src)]  # senders are receivers of this layer (same step)
+                return a2a.forward_relation(y, take_rows(k, a_pos), take_rows(v, a_pos), ra,
+                                            pick(a_valid))
 
-            x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)
-        out = x.new_zeros(n, x.shape[-1]).index_copy_(0, rows, x)
+            x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)  # [R_i, D]
+            table = sub
+        out = x.new_zeros(n, x.shape[-1]).index_copy_(0, table, x)
         return out.view(b, a, t, -1)
+
+
+def receptive_steps(first_step: int, num_layers: int, span: int) -> tuple[int, list[int]]:
+    """``(lo_in, [lo_0, ..., lo_{L-1}])``: the first step whose input token, and whose output
+    of layer ``i``, the encoder's outputs at steps ``>= first_step`` depend on.
+
+    Temporal attention is the only relation across steps (a token reads its own ``span``
+    previous steps; map and social attention stay at the same step), so layer ``i``'s
+    receivers need to start only ``span`` steps per later layer before ``first_step``, and the
+    input tokens ``span`` steps before the first layer's. With ``first_step = T_h -
+    decoder_history_span`` (what the decoder reads) on the demo config (one layer, span 10,
+    decoder span 30 of 50) the layer computes 30 of 50 steps from 40 input steps; on the
+    paper config (two layers) 40 and 30 of 50, from all 50."""
+    lo = [max(first_step - (num_layers - 1 - i) * span, 0) for i in range(num_layers)]
+    return max(lo[0] - span, 0), lo
+
+
+def _inverse(rows: torch.Tensor, n: int) -> torch.Tensor:
+    """``[N]``: the position of each of ``rows [M]`` (distinct, in ``0..N-1``) within it (0 elsewhere)."""
+    out = torch.zeros(n, dtype=torch.long, device=rows.device)
+    out[rows] = torch.arange(rows.shape[0], device=rows.device)
+    return out

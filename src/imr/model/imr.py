@@ -135,7 +135,9 @@ class IMR(nn.Module):
         n = self.resolve_iterations(iterations)
         batch = sanitize_batch(batch)
         x_pl = self.map_encoder(batch) if self.map_encoder is not None else None
-        x_a = self.agent_encoder(batch, x_pl)  # [B, A, T_h, D]
+        # the decoder reads only the last decoder_history_span steps of x_a
+        first = batch.num_history - min(cfg.decoder_history_span, batch.num_history)
+        x_a = self.agent_encoder(batch, x_pl, first)  # [B, A, T_h, D]
         ctx = self.relations(batch, x_a, x_pl)
         base = None
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)

@@ -163,6 +163,13 @@ class Pairs:
     compact: bool
     _slots: torch.Tensor | None = field(default=None, repr=False)
 
+    def select_rows(self, keep: torch.Tensor) -> Pairs:
+        """The pairs of the receivers ``keep [Q]`` (bool over the first axis of ``valid [Q, E]``)."""
+        if not self.compact:
+            return Pairs(self.values[keep], self.valid[keep], compact=False)
+        pair_keep = keep.unsqueeze(-1).expand_as(self.valid)[self.valid]  # [pairs] bool
+        return Pairs(self.values[pair_keep], self.valid[keep], compact=True)
+
     def dense(self, values: torch.Tensor | None = None) -> torch.Tensor:
         """``[..., E, C]``: ``values`` (default ``self.values``) at valid slots, zeros elsewhere."""
         x = self.values if values is None else values
