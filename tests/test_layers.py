@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from imr.model.layers import (
-    FourierEmbedding, RelationAttention, embed_pairs, gather_senders, relative_features,
-)
+from imr.model.attention import RelationAttention, self_attention
+from imr.model.layers import FourierEmbedding, embed_pairs, gather_senders, relative_features
 from imr.model.ops import masked_softmax
 from imr.model.senders import scene_rows
 from imr.model.neighbors import (
@@ -249,7 +248,6 @@ def test_scene_rows_of_full_scenes_match_the_general_layout():
 
 
 def test_dense_self_attention_equals_masked_path_with_all_valid():
-    from imr.model.layers import self_attention
 
     layer = _attn(has_relation=False)
     x = torch.randn(3, 7, 8, generator=torch.Generator().manual_seed(9))

@@ -287,7 +287,8 @@ def _count_calls(m: IMR, batch, fn_name: str, cls) -> int:
 
 
 def test_relations_are_embedded_once_and_projected_once_per_layer_module():
-    from imr.model.layers import FourierEmbedding, RelationAttention
+    from imr.model.attention import RelationAttention
+    from imr.model.layers import FourierEmbedding
 
     batch = random_batch(t_h=T_H, t_f=T_F)
     emb = {(n, s): _count_calls(model(tiny(num_iterations=n, num_segments=s)), batch, "forward",

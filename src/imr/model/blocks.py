@@ -13,7 +13,8 @@ import torch.nn as nn
 
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
-from imr.model.layers import MLP, Float32MLP, attention, self_attention
+from imr.model.attention import attention, self_attention
+from imr.model.layers import MLP, Float32MLP
 from imr.model.ops import take_rows
 
 

@@ -24,12 +24,13 @@ from imr.constants import (
 )
 from imr.geometry import angle_between
 from imr.model.config import ModelConfig
+from imr.model.attention import attention
 from imr.model.layers import (
-    FourierEmbedding, GroupedSenders, attention, embed_pairs, gather_senders,
-    maybe_checkpoint, relative_features,
+    FourierEmbedding, embed_pairs, gather_senders, maybe_checkpoint, relative_features,
 )
 from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
 from imr.model.ops import take_rows
+from imr.model.senders import GroupedSenders
 
 
 def heading_vector(heading: torch.Tensor) -> torch.Tensor:
