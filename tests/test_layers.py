@@ -349,3 +349,49 @@ def test_lstm_init_orthogonal_recurrence_and_forget_bias_one():
     torch.testing.assert_close(lstm.bias_hh_l0.detach(), torch.zeros(4 * h))
     bound = math.sqrt(6.0 / (8 + h))  # Xavier-uniform per gate block
     assert float(lstm.weight_ih_l0.abs().max()) <= bound
+
+
+def test_segment_softmax_equals_masked_softmax_on_the_padded_layout():
+    from imr.model.ops import segment_softmax
+
+    g = torch.Generator().manual_seed(21)
+    sim = torch.randn(4, 6, 3, generator=g, dtype=torch.float64) * 30  # [Q, V, H], large logits
+    valid = torch.rand(4, 6, generator=g) > 0.4
+    valid[2] = False  # a receiver without senders
+    sim.requires_grad_(True)
+    ref = masked_softmax(sim, valid.unsqueeze(-1), dim=1)  # [Q, V, H]
+    nz = valid.nonzero()
+    out = segment_softmax(sim[valid], nz[:, 0], 4)  # [N, H]
+    torch.testing.assert_close(out, ref[valid])
+    sums = torch.zeros(4, 3, dtype=out.dtype).index_add(0, nz[:, 0], out)
+    torch.testing.assert_close(sums[valid.any(1)], torch.ones_like(sums[valid.any(1)]))
+    w = torch.randn(out.shape, generator=g, dtype=out.dtype)
+    g_ref, = torch.autograd.grad((ref[valid] * w).sum(), sim)
+    g_out, = torch.autograd.grad((out * w).sum(), sim)
+    torch.testing.assert_close(g_out, g_ref)
+
+
+def test_segment_attention_equals_relation_attention_on_padded_senders():
+    """Points -> polygon on the flat list of valid points = the padded [Q, V] form."""
+    layer = _attn().double()
+    g = torch.Generator().manual_seed(22)
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.copy_(0.3 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+    x = torch.randn(5, 8, generator=g, dtype=torch.float64)  # [Q, D]
+    x_src = torch.randn(5, 7, 8, generator=g, dtype=torch.float64)  # [Q, V, D]
+    valid = torch.rand(5, 7, generator=g) > 0.5
+    valid[3] = False
+    emb = FourierEmbedding(3, 8, 4).double()
+    pairs = embed_pairs(emb, torch.randn(5, 7, 3, generator=g, dtype=torch.float64), valid)
+    k, v = layer.kv_senders(x_src)
+    ref = layer.forward_relation(x, k, v, pairs, valid)
+    ks, vs = layer.kv_senders(x_src[valid])
+    out = layer.forward_segments(x, ks, vs, pairs.values, valid.nonzero()[:, 0])
+    torch.testing.assert_close(out, ref)
+    params = list(layer.parameters())
+    g_ref = torch.autograd.grad(ref.square().sum(), params, allow_unused=True)
+    g_out = torch.autograd.grad(out.square().sum(), params, allow_unused=True)
+    for a, b in zip(g_ref, g_out):
+        if a is not None or b is not None:
+            torch.testing.assert_close(a, b)

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from imr.model.config import ModelConfig
 from imr.model.layers import Pairs
-from imr.model.ops import Dropout, masked_softmax
+from imr.model.ops import Dropout, masked_softmax, segment_softmax, take_rows
 from imr.model.senders import GroupedSenders, SceneRows
 
 
@@ -131,6 +131,27 @@ class RelationAttention(nn.Module):
         else:
             vh = v.unflatten(-1, (h, d)).transpose(-3, -2)  # [..., Q, H, E, d]
             msg = msg + torch.matmul(attn.unsqueeze(-2), vh).squeeze(-2)  # [..., Q, H, d]
+        return self._finish(x, xd, msg.flatten(-2))
+
+    def forward_segments(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                         r: torch.Tensor, seg: torch.Tensor) -> torch.Tensor:
+        """Each receiver attends to the senders that belong to it alone, listed flat (no padding).
+
+        ``x [Q, D]`` receivers, sender parts ``k, v [N, H*d]`` (`kv_senders` of the senders),
+        relation embeddings ``r [N, D]``, ``seg [N]`` the receiver of each sender (the points
+        of each polygon) -> ``[Q, D]``. The same numbers as `forward_relation` on the padded
+        ``[Q, V]`` layout up to float rounding, on the N real senders only (21-28 % of the
+        padded point slots of the synthetic and real AV2 maps). A receiver without senders
+        gets a zero message, as a fully masked row does."""
+        xd = self.norm_dst(x)
+        h, d = self.num_heads, self.head_dim
+        rn = self.norm_r(r)
+        kh = (k + self.to_k_r(rn)).unflatten(-1, (h, d))  # [N, H, d]
+        vh = (v + self.to_v_r(rn)).unflatten(-1, (h, d))
+        q = self.to_q(xd).unflatten(-1, (h, d))  # [Q, H, d]
+        sim = (take_rows(q, seg) * kh).sum(-1) * self.scale  # [N, H]
+        attn = self.attn_drop(segment_softmax(sim, seg, x.shape[0]))
+        msg = vh.new_zeros(x.shape[0], h, d).index_add(0, seg, attn.unsqueeze(-1) * vh)
         return self._finish(x, xd, msg.flatten(-2))
 
     def split_heads(self, t: torch.Tensor) -> torch.Tensor:

@@ -62,30 +62,41 @@ class MapEncoder(nn.Module):
         pl_pos, pl_ori, pl_valid = (batch.polygon_position, batch.polygon_orientation,
                                     batch.polygon_valid)
         pt_valid = batch.point_valid & pl_valid.unsqueeze(-1)  # [B, P, V]
-        # tokens
-        x_pt = self.point_emb(batch.point_magnitude.unsqueeze(-1),
-                              self.point_type(batch.point_type) + self.point_side(batch.point_side))
+        b, p = pl_valid.shape
+        compact = cfg.compact_relations
+        # point tokens and points -> polygon relations (point vector seen from its polygon's
+        # pose); compact: the N valid points only, listed flat with their polygon (seg)
+        sel = pt_valid if compact else slice(None)
+        x_pt = self.point_emb(batch.point_magnitude[sel].unsqueeze(-1),
+                              self.point_type(batch.point_type[sel])
+                              + self.point_side(batch.point_side[sel]))  # [N, D] | [B, P, V, D]
         x_pl = self.polygon_emb(None, self.polygon_type(batch.polygon_type)
                                 + self.polygon_intersection(batch.polygon_is_intersection))
-        # points -> polygon: relation of each point vector to its polygon's pose
         r_pt = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1),
                                  batch.point_position, batch.point_orientation)  # [B, P, V, 3]
-        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=cfg.compact_relations,
+        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=compact,
                            recompute=cfg.activation_checkpointing)
+        seg = None
+        if compact:  # [N] flat polygon of each valid point (row-major, the order of r_pt)
+            nz = pt_valid.nonzero()
+            seg = nz[:, 0] * p + nz[:, 1]
         # polygon -> polygon within the radius, with the lane-graph relation type
         idx, nb_valid = radius_neighbors(pl_pos, pl_valid, pl_pos, pl_valid, cfg.pl2pl_radius,
                                          cfg.pl2pl_neighbors, exclude_self=True,
-                                         trim=cfg.compact_relations)  # [B, P, E]
+                                         trim=compact)  # [B, P, E]
         nb_pos = gather_senders(pl_pos, idx)  # [B, P, E, 2]
         nb_ori = gather_senders(pl_ori.unsqueeze(-1), idx).squeeze(-1)  # [B, P, E]
         r_pl = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1), nb_pos, nb_ori)
         rel_type = torch.gather(batch.polygon_relation, 2, idx)  # [B, P, E]
         r_pl = embed_pairs(self.r_pl2pl_emb, r_pl, nb_valid, self.relation_type(rel_type),
-                           compact=cfg.compact_relations,
-                           recompute=cfg.activation_checkpointing)
+                           compact=compact, recompute=cfg.activation_checkpointing)
         for pt2pl, pl2pl in zip(self.pt2pl, self.pl2pl):
-            k, v = pt2pl.kv_senders(x_pt)  # [B, P, V, H*d]
-            x_pl = pt2pl.forward_relation(x_pl, k, v, r_pt, pt_valid)
+            k, v = pt2pl.kv_senders(x_pt)  # [N, H*d] | [B, P, V, H*d]
+            if compact:
+                x_pl = pt2pl.forward_segments(x_pl.reshape(b * p, -1), k, v, r_pt.values,
+                                              seg).view(b, p, -1)
+            else:
+                x_pl = pt2pl.forward_relation(x_pl, k, v, r_pt, pt_valid)
             k, v = pl2pl.kv_senders(x_pl)  # [B, P, H*d]
             x_pl = pl2pl.forward_relation(x_pl, gather_senders(k, idx), gather_senders(v, idx),
                                           r_pl, nb_valid)

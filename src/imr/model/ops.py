@@ -9,6 +9,8 @@
   ~10 % of a paper-config train step, docs/benchmarks.md). On other devices it is
   ``F.dropout`` (fused there).
 - `take_rows`: ``x[idx]`` by ``index_select``, whose backward is cheaper.
+- `segment_softmax`: a softmax over each receiver's senders when senders are listed flat with
+  their receiver's index (no padding).
 """
 
 from __future__ import annotations
@@ -96,3 +98,16 @@ def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     ``[*I, *C]``, by ``index_select``: its backward is ``index_add_`` (~6x faster on CPU than
     the ``index_put_(accumulate=True)`` behind advanced indexing, on the decoder's gathers)."""
     return x.index_select(0, idx.reshape(-1)).view(*idx.shape, *x.shape[1:])
+
+
+def segment_softmax(sim: torch.Tensor, seg: torch.Tensor, num_segments: int) -> torch.Tensor:
+    """Softmax of ``sim [N, *C]`` within each segment: entries with the same ``seg [N]`` (in
+    ``0..num_segments-1``) sum to 1. Empty segments have no entries. The per-segment maximum
+    is subtracted for stability (detached: a softmax does not depend on it) and exponents are
+    clamped at `EXP_FLOOR`, as in `masked_softmax`."""
+    idx = seg.view(-1, *([1] * (sim.dim() - 1))).expand_as(sim)
+    top = sim.new_full((num_segments, *sim.shape[1:]), torch.finfo(sim.dtype).min)
+    top = top.scatter_reduce(0, idx, sim.detach(), "amax", include_self=True)
+    e = (sim - take_rows(top, seg)).clamp_min(EXP_FLOOR).exp()
+    den = sim.new_zeros(num_segments, *sim.shape[1:]).index_add(0, seg, e)
+    return e / take_rows(den, seg).clamp_min(torch.finfo(sim.dtype).tiny)
