@@ -133,6 +133,8 @@ def test_model_cli_tiny(av2_dirs, capsys, tmp_path):
     assert r["infer_s"] > 0 and r["train_s"] > 0 and r["matmul_gflops_fp32"] > 0
     assert r["infer_cpu_s"] > 0 and r["train_cpu_s"] > 0 and r["matmul_gflops_fp32_end"] > 0
     assert r["train_mem_gb"] >= r["infer_mem_gb"] >= r["rss_before_gb"] > 0
+    assert r["train_scenes_per_s"] == pytest.approx(2 / r["train_s"])
+    assert "scenes/s" in text
 
 
 def test_matmul_gflops_counts_flops():

@@ -6,6 +6,8 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
   gathers and softmaxes are not counted) for inference and for one train step (fwd + bwd);
 - inference ms: eval mode, ``no_grad``, median of ``--repeat`` after ``--warmup`` calls;
 - train-step ms: forward + `imr.training.loss.compute_loss` + backward + AdamW step, median;
+- throughput: scenes per second of the train step and of inference (batch / median time),
+  the figure to compare across configs and batch sizes;
 - with each, the median process CPU time per call (all threads), a load-robust estimate on
   a shared machine (see `median_times`);
 - peak memory: on CPU the process's peak RSS (``ru_maxrss``, monotone, so the train-step
@@ -269,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
     res["matmul_gflops_fp32_end"] = matmul_gflops(device)
     res["rss_before_gb"] = rss0 if device.type == "cpu" else None
     res["infer_util"] = res["fwd_gflop"] / res["infer_s"] / peak
+    res["train_scenes_per_s"] = batch.num_scenes / res["train_s"]
+    res["infer_scenes_per_s"] = batch.num_scenes / res["infer_s"]
     res["train_util"] = res["train_gflop"] / res["train_s"] / peak
     print_table(res)
     if args.profile:
@@ -300,6 +304,8 @@ def print_table(r: dict) -> None:
           f"{r['train_mem_gb']:>14.2f} GB{extra}")
     print(f"process CPU time per call (all {r['threads']} threads): inference "
           f"{r['infer_cpu_s'] * 1e3:.1f} ms, train step {r['train_cpu_s'] * 1e3:.1f} ms")
+    print(f"throughput: train step {r['train_scenes_per_s']:.2f} scenes/s, inference "
+          f"{r['infer_scenes_per_s']:.2f} scenes/s (batch of {r['batch']})")
     print(f"train-step loss {r['loss']:.4f}")
 
 
