@@ -45,8 +45,6 @@ model:
   num_iterations: 6        # N
   num_segments: 3          # S (20 steps each)
   num_layers_per_block: 3  # L
-  share_iterations: false
-  inference_iterations: null
   decoder_history_span: 30
   pl2m_radius: 150.0
   a2m_radius: 150.0
@@ -55,8 +53,8 @@ model:
   traj_patch: 3            # re-encoder tokens of 3 steps: a speed deviation (imr.model.config)
   min_scale: 0.1
   compact_relations: true
-  activation_checkpointing: true   # batch 32 on one 80 GB GPU
-  checkpoint_decoder_blocks: false # keep the decoder's activations: ~1/4 less step time
+  activation_checkpointing: except_decoder_blocks  # batch 32 on one 80 GB GPU; keeping the
+                                                  # decoder's activations: ~1/4 less step time
 loss:
   regression: mode_world
   w_mode: 0.5

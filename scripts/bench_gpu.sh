@@ -26,8 +26,8 @@ run() {  # name, extra args...
       --json "$out/$name.json" "$@" 2>&1 | tee "$out/$name.txt" || echo "== $name FAILED (see $out/$name.txt)"
 }
 run b32_bf16_ckpt --precision bf16
-run b32_bf16_ckpt_all --precision bf16 --set model.checkpoint_decoder_blocks=true
-run b32_bf16_nockpt --precision bf16 --set model.activation_checkpointing=false
+run b32_bf16_ckpt_all --precision bf16 --set model.activation_checkpointing=all
+run b32_bf16_nockpt --precision bf16 --set model.activation_checkpointing=none
 run b32_fp32_ckpt --precision 32
 run b2_bf16 --precision bf16 --batch-size 2
 echo "wrote $out/"

@@ -114,10 +114,6 @@ def test_shapes_and_early_exit_is_a_prefix_of_the_full_run():
         assert part.num_iterations == n
         torch.testing.assert_close(part.loc, full.loc[:n])
         torch.testing.assert_close(part.scale, full.scale[:n])
-    # cfg.inference_iterations applies in eval mode only
-    m2 = model(dataclasses.replace(cfg, inference_iterations=2))
-    assert m2(batch).num_iterations == 2
-    assert m2.train()(batch).num_iterations == 3
     with pytest.raises(ValueError, match="iterations"):
         m(batch, iterations=4)
 
@@ -125,8 +121,8 @@ def test_shapes_and_early_exit_is_a_prefix_of_the_full_run():
 def test_config_and_input_checks():
     with pytest.raises(ValueError, match="divisible"):
         tiny(num_future=7, num_segments=2)
-    with pytest.raises(ValueError, match="inference_iterations"):
-        tiny(inference_iterations=5)
+    with pytest.raises(ValueError, match="anchor 'kinematic'"):
+        tiny(anchor="kinematic", num_modes=99)
     with pytest.raises(ValueError, match="traj_patch=4"):
         tiny(traj_patch=4)  # does not divide T_f = 6
     m = model(tiny())
@@ -134,11 +130,7 @@ def test_config_and_input_checks():
         m(random_batch(t_h=T_H + 2, t_f=T_F))
 
 
-def test_share_iterations_reduces_parameters_and_propose_refine_runs():
-    def count(cfg):
-        return sum(p.numel() for p in IMR(cfg).parameters())
-
-    assert count(tiny(share_iterations=True)) < count(tiny())
+def test_propose_refine_runs_and_exits_early():
     m = model(tiny(decoder="propose_refine"))
     batch = random_batch(t_h=T_H, t_f=T_F)
     with torch.no_grad():
@@ -147,8 +139,7 @@ def test_share_iterations_reduces_parameters_and_propose_refine_runs():
         torch.testing.assert_close(m(batch, iterations=1).loc, p.loc[:1])
 
 
-@pytest.mark.parametrize("kw", [{}, {"share_iterations": True}, {"decoder": "propose_refine"},
-                                {"traj_patch": 2}])
+@pytest.mark.parametrize("kw", [{}, {"decoder": "propose_refine"}, {"traj_patch": 2}])
 def test_gradients_reach_every_parameter(kw):
     m = model(tiny(dropout=0.1, **kw)).train()
     p = m(random_batch(t_h=T_H, t_f=T_F))
@@ -158,15 +149,15 @@ def test_gradients_reach_every_parameter(kw):
     assert all(torch.isfinite(q.grad).all() for q in m.parameters())
 
 
-@pytest.mark.parametrize("decoder_blocks", [True, False])
-def test_activation_checkpointing_gives_the_same_gradients(decoder_blocks):
+@pytest.mark.parametrize("what", ["except_decoder_blocks", "all"])
+def test_activation_checkpointing_gives_the_same_gradients(what):
     """Recomputation (with dropout on: the masks must replay) changes no gradient, whether
     or not the decoder blocks are among the recomputed parts."""
     batch = random_batch(t_h=T_H, t_f=T_F)
     grads = []
-    for ckpt in (False, True):
-        m = model(tiny(activation_checkpointing=ckpt, checkpoint_decoder_blocks=decoder_blocks,
-                       dropout=0.1)).train()  # model() seeds: the same masks in both runs
+    for ckpt in ("none", what):
+        m = model(tiny(activation_checkpointing=ckpt, dropout=0.1)).train()  # model() seeds:
+        # the same masks in both runs
         p = m(batch)
         dummy_loss(p).backward()
         grads.append({n: q.grad.clone() for n, q in m.named_parameters()})
@@ -294,9 +285,6 @@ def test_relations_are_embedded_once_and_projected_once_per_layer_module():
     emb = {(n, s): _count_calls(model(tiny(num_iterations=n, num_segments=s)), batch, "forward",
                                 FourierEmbedding) for n, s in [(1, 1), (3, 2), (3, 3)]}
     assert len(set(emb.values())) == 1  # independent of iterations and segments
-    proj = {n: _count_calls(model(tiny(num_iterations=n, share_iterations=True)), batch,
-                            "kv_relation", RelationAttention) for n in (1, 3)}
-    assert proj[1] == proj[3]  # a shared block projects its relations once per forward
     proj_own = {n: _count_calls(model(tiny(num_iterations=n, num_segments=3)), batch,
                                 "kv_relation", RelationAttention) for n in (1, 3)}
     per_block = proj_own[3] - proj_own[1]
@@ -331,12 +319,13 @@ def test_degenerate_batches_single_agent_no_queries_no_tokens(compact):
 
 
 @torch.no_grad()
-@pytest.mark.parametrize("kind", ["constant_velocity", "kinematic"])
-def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
+def test_anchors_are_added_to_the_paper_form_and_keep_invariance():
     """With an anchor, the first iteration's outputs = the paper-form outputs + the anchor
     trajectories; later iterations re-encode the whole trajectory (anchor included), so they
     differ; moving and rotating the scene still changes nothing."""
     from imr.model.anchors import HYPOTHESES, anchor_trajectories
+
+    kind = "kinematic"
 
     batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
     anchor = anchor_trajectories(batch, kind, 3, T_F)  # [B, A, K or 1, T_f, 2]
@@ -357,15 +346,15 @@ def test_anchors_are_added_to_the_paper_form_and_keep_invariance(kind):
     th = -batch.agent_theta[b, a]
     local = torch.stack([torch.cos(th) * d[0] - torch.sin(th) * d[1], torch.sin(th) * d[0] + torch.cos(th) * d[1]])
     torch.testing.assert_close(anchor[b, a, 0, 2], 3 * local)
-    if kind == "kinematic":
-        torch.testing.assert_close(anchor[b, a, 1, 2], 1.5 * local)
-        # world 2 turns left by HYPOTHESES[2][1] over the horizon at 0.8 speed: the last step's
-        # direction is turned by (T_f - 1/2) / T_f of it, its chord is 0.8 |step| sinc
-        last = anchor[b, a, 2, -1] - anchor[b, a, 2, -2]
-        turn = torch.atan2(last[1], last[0]) - torch.atan2(local[1], local[0])
-        assert abs(float(turn) - HYPOTHESES[2][1] * (T_F - 0.5) / T_F) < 1e-6
-        w = HYPOTHESES[2][1] / T_F  # turn per step; a step is the chord of its arc
-        assert abs(float(last.norm() / local.norm()) - HYPOTHESES[2][0] * math.sin(w / 2) / (w / 2)) < 1e-9
+    # the other worlds: slower, and turning
+    torch.testing.assert_close(anchor[b, a, 1, 2], 1.5 * local)
+    # world 2 turns left by HYPOTHESES[2][1] over the horizon at 0.8 speed: the last step's
+    # direction is turned by (T_f - 1/2) / T_f of it, its chord is 0.8 |step| sinc
+    last = anchor[b, a, 2, -1] - anchor[b, a, 2, -2]
+    turn = torch.atan2(last[1], last[0]) - torch.atan2(local[1], local[0])
+    assert abs(float(turn) - HYPOTHESES[2][1] * (T_F - 0.5) / T_F) < 1e-6
+    w = HYPOTHESES[2][1] / T_F  # turn per step; a step is the chord of its arc
+    assert abs(float(last.norm() / local.norm()) - HYPOTHESES[2][0] * math.sin(w / 2) / (w / 2)) < 1e-9
     close(anchored, anchored_model(transform_batch(batch, 0.7, (-60.0, 9.0))), atol=1e-8, unit=1.0)
 
 

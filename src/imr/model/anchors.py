@@ -64,18 +64,15 @@ def anchor_step_local(batch: Batch, min_step: float = 0.0) -> torch.Tensor:
 
 
 def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int, min_step: float = 0.0) -> torch.Tensor:
-    """``[B, A, K, T_f, 2]`` agent-frame anchors (``[B, A, 1, T_f, 2]`` for constant_velocity),
-    in the dtype of ``batch.agent_position``; ``min_step`` as `anchor_step_local`.
+    """``[B, A, K, T_f, 2]`` agent-frame anchors of ``kind`` ``kinematic`` (the first K
+    hypotheses), in the dtype of ``batch.agent_position``; ``min_step`` as `anchor_step_local`.
     Translation- and rotation-invariant."""
     step = anchor_step_local(batch, min_step)  # [B, A, 2]
-    if kind == "constant_velocity":
-        hyp = torch.tensor([(1.0, 0.0)], dtype=torch.float64)
-    elif kind == "kinematic":
-        if num_modes > len(HYPOTHESES):
-            raise ValueError(f"anchor 'kinematic' has {len(HYPOTHESES)} hypotheses; num_modes={num_modes}")
-        hyp = torch.tensor(HYPOTHESES[:num_modes], dtype=torch.float64)  # [K, 2]
-    else:
-        raise ValueError(f"unknown anchor {kind!r}: use none, constant_velocity or kinematic")
+    if kind != "kinematic":
+        raise ValueError(f"unknown anchor {kind!r}: use kinematic (or model.anchor none)")
+    if num_modes > len(HYPOTHESES):
+        raise ValueError(f"anchor 'kinematic' has {len(HYPOTHESES)} hypotheses; num_modes={num_modes}")
+    hyp = torch.tensor(HYPOTHESES[:num_modes], dtype=torch.float64)  # [K, 2]
     # turn_rollout takes a yaw rate per step of length dt = 1 (the step is in metres per step)
     loc = turn_rollout(step, hyp[:, 0], hyp[:, 1] / num_future, num_future, 1.0)  # [B, A, K, T_f, 2]
     return loc.to(batch.agent_position.dtype)

@@ -81,10 +81,6 @@ class ModelConfig:
     """S: segments per iteration (T_f / S steps each)."""
     num_layers_per_block: int = 3
     """L: interaction layers per block (then one attention across worlds)."""
-    share_iterations: bool = False
-    """One set of interaction-block weights for every iteration."""
-    inference_iterations: int | None = None
-    """Early exit: iterations run in eval mode (None = all)."""
     decoder_history_span: int = 30
     """Last history tokens of its own track a world query attends to."""
     pl2m_radius: float = 150.0
@@ -106,10 +102,9 @@ class ModelConfig:
     min_scale: float = 0.1
     """Floor of the Laplace scale, metres: b_t = sum of the head's per-step increments
     (elu(.) + 1 each) up to t, + min_scale (`imr.model.blocks.accumulate`)."""
-    anchor: Literal["none", "constant_velocity", "kinematic"] = "none"
+    anchor: Literal["none", "kinematic"] = "none"
     """What the position heads are relative to. ``none`` (the paper): they emit agent-frame
-    positions. ``constant_velocity``: the offset from the agent's constant-velocity
-    extrapolation (its last observed step repeated). ``kinematic``: world ``k`` is relative to
+    positions. ``kinematic``: world ``k`` is relative to
     the ``k``-th fixed (speed scale, turn) hypothesis of `imr.model.anchors` (the first is
     constant velocity), so an untrained model already predicts K distinct worlds. A deviation
     for short CPU budgets: in the paper form the K worlds start identical and the first
@@ -127,16 +122,12 @@ class ModelConfig:
     relation-embedding compute and memory on padded sets); False keeps every tensor at a
     static shape (torch.compile with fullgraph, CUDA graphs, ONNX export)."""
     # --- memory -----------------------------------------------------------------------------
-    activation_checkpointing: bool = False
-    """Recompute in backward (torch.utils.checkpoint) the encoder layers, the relation
-    embeddings, the trajectory re-encoder and (see `checkpoint_decoder_blocks`) the decoder's
-    interaction blocks."""
-    checkpoint_decoder_blocks: bool = True
-    """With `activation_checkpointing`, also recompute the decoder's interaction blocks. On
-    the paper config they hold about a third of a train step's saved activations (~1 GB of
-    3.1 at the two-scene AV2 batch) but are most of the recomputation (~70 % of the forward
-    runs in them): False trades that memory for ~20 % of the step time (measured in
-    docs/benchmarks.md, "Activation checkpointing")."""
+    activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
+    """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;
+    ``except_decoder_blocks``: the encoder layers, the relation embeddings and the trajectory
+    re-encoder; ``all``: those and the decoder's interaction blocks, which hold about a third
+    of a train step's saved activations but are most of what would be recomputed
+    (docs/benchmarks.md, "Activation checkpointing")."""
 
     def __post_init__(self) -> None:
         if self.num_future % self.num_segments:
@@ -149,16 +140,9 @@ class ModelConfig:
                 f"ModelConfig: traj_patch={self.traj_patch} must be >= 1 and divide "
                 f"num_future={self.num_future}"
             )
-        if self.inference_iterations is not None and not (
-            1 <= self.inference_iterations <= self.num_iterations
-        ):
-            raise ValueError(
-                f"ModelConfig: inference_iterations={self.inference_iterations} must be in "
-                f"[1, num_iterations={self.num_iterations}] or null"
-            )
         if self.anchor == "kinematic" and self.num_modes > NUM_KINEMATIC_ANCHORS:
             raise ValueError(f"ModelConfig: anchor 'kinematic' has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
-                             f"num_modes={self.num_modes}: use anchor none or constant_velocity")
+                             f"num_modes={self.num_modes}: use anchor none")
         if not self.anchor_min_step >= 0:
             raise ValueError(f"ModelConfig: anchor_min_step must be >= 0 metres per step, got {self.anchor_min_step}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",
@@ -167,9 +151,14 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig: {name} must be >= 1, got {getattr(self, name)}")
 
     @property
+    def recompute(self) -> bool:
+        """Whether the encoder, the relation embeddings and the re-encoder are recomputed."""
+        return self.activation_checkpointing != "none"
+
+    @property
     def recompute_decoder_blocks(self) -> bool:
-        """Whether the decoder's interaction blocks are activation-checkpointed."""
-        return self.activation_checkpointing and self.checkpoint_decoder_blocks
+        """Whether the decoder's interaction blocks are recomputed too."""
+        return self.activation_checkpointing == "all"
 
     @property
     def segment_length(self) -> int:

@@ -85,7 +85,7 @@ class DecoderRelations(nn.Module):
         gap = torch.arange(-span + 1, 1, device=dev, dtype=pos.dtype)
         r_t = torch.cat([r_t, gap.expand(r_t.shape[:-1]).unsqueeze(-1)], dim=-1)
         r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
-                          recompute=cfg.activation_checkpointing)
+                          recompute=cfg.recompute)
         x_t = x_a.reshape(b * a, t_h, -1)[rows, -span:]
         # polygons of the scene near the anchor
         x_pl_flat = pl_idx = pl_valid = r_pl = None
@@ -100,7 +100,7 @@ class DecoderRelations(nn.Module):
                                      batch.polygon_position.reshape(b * p, 2)[pl_idx],
                                      batch.polygon_orientation.reshape(b * p)[pl_idx])
             r_pl = embed_pairs(self.r_pl_emb, r_pl, pl_valid, compact=compact,
-                               recompute=cfg.activation_checkpointing)
+                               recompute=cfg.recompute)
             x_pl_flat = x_pl.reshape(b * p, -1)
         # other agents of the scene near the anchor (their features come from the same world)
         agents = torch.arange(a, device=dev)
@@ -111,7 +111,7 @@ class DecoderRelations(nn.Module):
         a_src = torch.gather(cand, 1, idx)
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), p0[a_src], h0[a_src])
         r_a = embed_pairs(self.r_a_emb, r_a, a_valid, compact=compact,
-                          recompute=cfg.activation_checkpointing)
+                          recompute=cfg.recompute)
         # who the world scorer reads: scored agents, else predicted, else anyone present
         now_ba = now.view(b, a)
         scorer_mask = batch.score_mask & now_ba

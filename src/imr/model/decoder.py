@@ -12,9 +12,7 @@ world_logits = scorer(F_prev); mode_logits = mode_head(F_prev)
 ```
 ``base`` is the origin (the agent at ``T_h - 1``) in the paper form, or the world's kinematic
 anchor (`imr.model.anchors`); the re-encoder sees the whole trajectory ``y`` either way.
-`share_iterations` uses one block for every iteration (heads stay per iteration and
-segment). K-independent keys/values are prepared once per block (once per forward when
-shared) and reused by all its segments.
+K-independent keys/values are prepared once per block and reused by all its segments.
 """
 
 from __future__ import annotations
@@ -52,9 +50,8 @@ class IterativeDecoder(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        n_blocks = 1 if cfg.share_iterations else cfg.num_iterations
         self.query_init = QueryInit(cfg)
-        self.blocks = nn.ModuleList(InteractionBlock(cfg) for _ in range(n_blocks))
+        self.blocks = nn.ModuleList(InteractionBlock(cfg) for _ in range(cfg.num_iterations))
         self.heads = nn.ModuleList(
             nn.ModuleList(SegmentHead(cfg, cfg.segment_length) for _ in range(cfg.num_segments))
             for _ in range(cfg.num_iterations)
@@ -68,21 +65,17 @@ class IterativeDecoder(nn.Module):
         cfg = self.cfg
         f = self.query_init(ctx)  # [M, K, D]
         locs, scales = [], []
-        prepared = [None] * len(self.blocks)
         f_prev, y = None, None
         for i in range(iterations):
-            bi = 0 if cfg.share_iterations else i
-            block = self.blocks[bi]
-            if prepared[bi] is None:
-                prepared[bi] = block.prepare(ctx)
+            block = self.blocks[i]
+            prepared = block.prepare(ctx)
             if i > 0:
-                f = f_prev + maybe_checkpoint(cfg.activation_checkpointing, self.traj_encoder,
-                                              y.detach())
+                f = f_prev + maybe_checkpoint(cfg.recompute, self.traj_encoder, y.detach())
             h = f
             deltas, incs = [], []
             for head in self.heads[i]:
                 h = maybe_checkpoint(cfg.recompute_decoder_blocks,
-                                     lambda h_, blk=block, p=prepared[bi]: blk(h_, ctx, p), h)
+                                     lambda h_, blk=block, p=prepared: blk(h_, ctx, p), h)
                 delta, inc = head(h)  # [M, K, T_f/S, 2]
                 deltas.append(delta)
                 incs.append(inc)

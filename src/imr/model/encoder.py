@@ -75,7 +75,7 @@ class MapEncoder(nn.Module):
         r_pt = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1),
                                  batch.point_position, batch.point_orientation)  # [B, P, V, 3]
         r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=compact,
-                           recompute=cfg.activation_checkpointing)
+                           recompute=cfg.recompute)
         seg = None
         if compact:  # [N] flat polygon of each valid point (row-major, the order of r_pt)
             nz = pt_valid.nonzero()
@@ -89,7 +89,7 @@ class MapEncoder(nn.Module):
         r_pl = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1), nb_pos, nb_ori)
         rel_type = torch.gather(batch.polygon_relation, 2, idx)  # [B, P, E]
         r_pl = embed_pairs(self.r_pl2pl_emb, r_pl, nb_valid, self.relation_type(rel_type),
-                           compact=compact, recompute=cfg.activation_checkpointing)
+                           compact=compact, recompute=cfg.recompute)
         for pt2pl, pl2pl in zip(self.pt2pl, self.pl2pl):
             k, v = pt2pl.kv_senders(x_pt)  # [N, H*d] | [B, P, V, H*d]
             if compact:
@@ -173,7 +173,7 @@ class AgentEncoder(nn.Module):
                                 tok_head[t_src])
         r_t = torch.cat([r_t, (-gaps).to(pos.dtype).expand(r_t.shape[:-1]).unsqueeze(-1)], -1)
         r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
-                          recompute=cfg.activation_checkpointing)
+                          recompute=cfg.recompute)
         # map -> agent: polygons of the token's scene near it
         pl_idx = pl_valid = r_pl = None
         if cfg.use_map:
@@ -188,7 +188,7 @@ class AgentEncoder(nn.Module):
             r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), pl_pos[pl_flat],
                                      pl_ori[pl_flat])
             r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact,
-                               recompute=cfg.activation_checkpointing)
+                               recompute=cfg.recompute)
         # social: other agents of the scene at the same step
         agents = torch.arange(a, device=dev)
         cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [R, A] flat rows
@@ -200,7 +200,7 @@ class AgentEncoder(nn.Module):
         r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[a_src],
                                 tok_head[a_src])
         r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact,
-                          recompute=cfg.activation_checkpointing)
+                          recompute=cfg.recompute)
 
         table = rows  # flat rows of the table x holds
         for i in range(cfg.num_agent_layers):
@@ -234,7 +234,7 @@ class AgentEncoder(nn.Module):
                 return a2a.forward_relation(y, take_rows(k, a_pos), take_rows(v, a_pos), ra,
                                             pick(a_valid))
 
-            x = maybe_checkpoint(cfg.activation_checkpointing, layer, x)  # [R_i, D]
+            x = maybe_checkpoint(cfg.recompute, layer, x)  # [R_i, D]
             table = sub
         out = x.new_zeros(n, x.shape[-1]).index_copy_(0, table, x)
         return out.view(b, a, t, -1)

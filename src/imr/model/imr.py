@@ -87,8 +87,8 @@ def sanitize_batch(batch: Batch) -> Batch:
 class IMR(nn.Module):
     """``IMR(cfg)(batch, iterations=None) -> Prediction`` (shapes in `imr.batch`).
 
-    ``iterations``: how many decoder iterations to run and return (early exit); default
-    ``cfg.inference_iterations`` in eval mode when set, else all ``cfg.num_iterations``.
+    ``iterations``: how many decoder iterations to run and return (early exit, e.g.
+    ``imr predict --iterations``); default all ``cfg.num_iterations``.
     The propose-and-refine decoder always has two (proposal, refinement).
     """
 
@@ -117,10 +117,7 @@ class IMR(nn.Module):
 
     def resolve_iterations(self, iterations: int | None) -> int:
         """The number of decoder iterations a forward call runs."""
-        n = iterations
-        if n is None and not self.training and self.cfg.decoder == "iterative":
-            n = self.cfg.inference_iterations
-        n = self.max_iterations if n is None else n
+        n = self.max_iterations if iterations is None else iterations
         if not 1 <= n <= self.max_iterations:
             raise ValueError(f"IMR: iterations={n} must be in [1, {self.max_iterations}]")
         return n
@@ -143,7 +140,7 @@ class IMR(nn.Module):
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
             anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future,
                                           cfg.anchor_min_step)
-            base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2] (K = 1: constant velocity)
+            base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2]
         loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base)  # [I, B, A, K, T_f, 2]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
