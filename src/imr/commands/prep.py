@@ -46,7 +46,13 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.merge:
-            summary = merge_caches(args.merge, args.out)
+            given = [opt for opt, value in (("--source", args.source), ("--raw", args.raw), ("--shard", args.shard))
+                     if value is not None]
+            if given:
+                return fail("prep", f"{given[0]}: not used with --merge (the parts already name their inputs)")
+            summary = merge_caches(args.merge, args.out, overwrite=args.overwrite)
+            if args.strict and summary.num_failed:
+                raise PrepError(f"{summary.num_failed} inputs failed (--strict)", summary)
         else:
             if args.source is None or args.raw is None:
                 return fail("prep", "--source and --raw are required (or use --merge PART...)")

@@ -64,6 +64,23 @@ def read_json(path: Path) -> Any:
         raise CacheError(f"{path}: unreadable JSON ({e}); delete it and rerun `imr prep`") from e
 
 
+def read_index(path: Path) -> dict:
+    """The index of the cache folder ``path``, checked for format and version."""
+    file = path / INDEX_NAME
+    try:
+        index = read_json(file)
+    except FileNotFoundError:
+        if any(path.glob("shard-*.json")):
+            raise CacheError(f"{path}: no {INDEX_NAME}: an `imr prep` run into it was interrupted or is running; "
+                             "rerun the same command to finish it (finished shards are reused)") from None
+        raise CacheError(f"{path}: no {INDEX_NAME}; not a scene cache (build one with `imr prep`)") from None
+    if not isinstance(index, dict) or index.get("format") != FORMAT_NAME:
+        raise CacheError(f"{file}: not an {FORMAT_NAME} index")
+    if index.get("version") != FORMAT_VERSION:
+        raise CacheError(f"{file}: cache version {index.get('version')}, this code reads {FORMAT_VERSION}; rerun `imr prep`")
+    return index
+
+
 # --- encode ------------------------------------------------------------------------------
 
 

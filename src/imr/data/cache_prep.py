@@ -270,7 +270,7 @@ class CacheLock:
         self._f.close()
 
 
-def _remove_stale_chunks(out: Path, num_chunks: int) -> None:
+def remove_stale_chunks(out: Path, num_chunks: int) -> None:
     """Delete shard and status files of chunks ``>= num_chunks`` (left by a run on more inputs)."""
     for path in out.glob("shard-*.*"):
         if CHUNK_FILE_RE.fullmatch(path.name) and int(path.name[6:12]) >= num_chunks:
@@ -351,7 +351,7 @@ def prep(
         reused = sum(len(chunks[c]) for c in statuses)
         if len(statuses) < len(mine):  # the old index would no longer describe the shards
             (out / INDEX_NAME).unlink(missing_ok=True)
-        _remove_stale_chunks(out, len(chunks))
+        remove_stale_chunks(out, len(chunks))
         jobs = [
             {"reader": _reader or READERS[source], "source": source, "raw": str(raw), "raw_id": raw_id,
              "out": str(out), "chunk": c, "inputs": chunks[c]}
