@@ -117,7 +117,7 @@ def test_bad_inputs_are_reported_skipped_and_strict_fails(tmp_path, raw, av2_dir
                  "--no-progress"]) == 0
     captured = capsys.readouterr()
     assert str(truncated) in captured.err and str(no_map) in captured.err
-    assert "3 scenes, 2 failed, 3 reused, 0 re-read (0 changed), 2 retried" in captured.out  # failed: read again
+    assert "3 scenes, 2 failed, 3 reused, 0 changed (re-read), 2 retried" in captured.out  # failed: read again
 
     with pytest.raises(PrepError) as err:
         prep("av2", raw, out, shard_size=2, progress=False, strict=True)

@@ -10,7 +10,16 @@ from pathlib import Path
 import pytest
 
 from imr.cli import main
+from imr.data.av2 import read_scenario
 from imr.data.cache import CacheError, PrepError, SceneCache, prep
+
+READ: list[str] = []  # inputs the counting reader was asked for (one worker: this process)
+COUNTING_READER = f"{__name__}:counting_reader"
+
+
+def counting_reader(path: Path):
+    READ.append(path.name)
+    return read_scenario(path)
 
 
 @pytest.fixture
@@ -42,6 +51,30 @@ def test_replaced_corrupt_input_is_retried_not_replayed(tmp_path, raw):
     assert (second.num_failed, second.num_retried, second.num_skipped_done, second.num_scenes) == (0, 1, 2, 3)
 
 
+def _cache_files(cache: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(cache.iterdir()) if p.name != ".lock"}
+
+
+def test_only_the_failed_or_changed_input_of_a_chunk_is_read_again(tmp_path, raw):
+    target = _parquet(raw)
+    good = target.read_bytes()
+    target.write_bytes(good[: len(good) // 3])
+    out = tmp_path / "out"
+    assert prep("av2", raw, out, shard_size=3, progress=False).num_failed == 1  # one chunk of three
+    target.write_bytes(good)
+    READ.clear()
+    summary = prep("av2", raw, out, shard_size=3, progress=False, _reader=COUNTING_READER)
+    assert READ == [target.parent.name], "only the failed input is read again"
+    assert (summary.num_retried, summary.num_skipped_done, summary.num_failed, summary.num_scenes) == (1, 2, 0, 3)
+    prep("av2", raw, tmp_path / "fresh", shard_size=3, progress=False)
+    assert _cache_files(out) == _cache_files(tmp_path / "fresh")  # the copied scenes are exact
+    target.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))  # changed (and now unreadable)
+    READ.clear()
+    summary = prep("av2", raw, out, shard_size=3, progress=False, _reader=COUNTING_READER)
+    assert READ == [target.parent.name], "only the changed input is read again"
+    assert (summary.num_changed, summary.num_skipped_done, summary.num_failed) == (1, 2, 1)
+
+
 def test_changed_input_is_reread_and_touched_one_reused(tmp_path, raw):
     out = tmp_path / "out"
     prep("av2", raw, out, shard_size=1, progress=False)
@@ -54,6 +87,7 @@ def test_changed_input_is_reread_and_touched_one_reused(tmp_path, raw):
     summary = prep("av2", raw, out, shard_size=1, progress=False)
     assert (summary.num_skipped_done, summary.num_changed, summary.num_failed) == (2, 1, 1)
     assert "1 changed" in summary.line() and "2 reused" in summary.line()
+
 
 
 def test_folder_of_other_files_is_refused_and_kept(tmp_path, raw, capsys):

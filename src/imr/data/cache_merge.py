@@ -24,7 +24,8 @@ from pathlib import Path
 
 from imr.data.cache_format import INDEX_NAME, CacheError, read_index, status_path, write_json
 from imr.data.cache_inputs import check_out_folder, duplicate_scenario_id
-from imr.data.cache_prep import CacheLock, PrepSummary, build_index, finished_status, remove_stale_chunks
+from imr.data.cache_chunk import finished_status
+from imr.data.cache_prep import CacheLock, PrepSummary, build_index, remove_stale_chunks
 
 MERGE_KEYS = ("source", "shard_size", "num_inputs", "inputs_sha256", "num_chunks")
 """Index fields every part must share (one split, one --shard-size)."""

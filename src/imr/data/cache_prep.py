@@ -7,12 +7,12 @@ source and inputs, and its shard file has the recorded size and scenario ids; a 
 keeps finished chunks untouched (not even rewritten) and builds only the others, so a
 killed run continues where it stopped and ends with the same cache as an uninterrupted one.
 ``shard=(I, N)`` builds only chunks ``c`` with ``c % N == I``; `merge_caches` joins parts.
+One chunk (building it, checking a finished one): `imr.data.cache_chunk`.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
 import multiprocessing
 import os
 import sys
@@ -21,30 +21,11 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Iterator
 
-from imr.data.cache_format import (
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    INDEX_NAME,
-    CacheError,
-    ShardReader,
-    ShardWriter,
-    read_json,
-    shard_path,
-    status_path,
-    write_json,
-)
-from imr.data.cache_inputs import (
-    CHUNK_FILE_RE,
-    PREP_VERSION,
-    TMP_FILE_RE,
-    check_out_folder,
-    duplicate_scenario_id,
-    fingerprint,
-    unchanged,
-)
-from imr.data.scene import Scene, SceneError
+from imr.data.cache_format import FORMAT_NAME, FORMAT_VERSION, INDEX_NAME, write_json
+from imr.data.cache_chunk import build_chunk, finished_status, stale_inputs
+from imr.data.cache_inputs import CHUNK_FILE_RE, TMP_FILE_RE, check_out_folder, duplicate_scenario_id
 from imr.io import TMP_SUFFIX
 
 # source -> "module:function" reading one input into a Scene or a list of Scenes.
@@ -76,14 +57,14 @@ class PrepSummary:
     elapsed: float = 0.0  # seconds
     num_chunks: int = 0
     num_chunks_reused: int = 0
-    num_reread: int = 0  # inputs read again: changed ones, and the others of their chunk
-    num_changed: int = 0  # inputs whose size, mtime and contents differ from the cache's record
+    num_reread: int = 0  # changed inputs read again (the others of their chunk are copied, not read)
+    num_changed: int = 0  # inputs whose contents differ from the cache's record (= num_reread)
     num_retried: int = 0  # inputs that had failed before and were read again
 
     def line(self) -> str:
         return (
             f"{self.num_inputs} inputs -> {self.num_scenes} scenes, {self.num_failed} failed, "
-            f"{self.num_skipped_done} reused, {self.num_reread} re-read ({self.num_changed} changed), "
+            f"{self.num_skipped_done} reused, {self.num_changed} changed (re-read), "
             f"{self.num_retried} retried ({self.num_chunks_reused}/{self.num_chunks} shards reused) "
             f"in {self.elapsed:.1f} s"
         )
@@ -118,100 +99,6 @@ def list_inputs(source: str, raw: Path) -> list[str]:
 
 def chunk_inputs(inputs: list[str], shard_size: int) -> list[list[str]]:
     return [inputs[i : i + shard_size] for i in range(0, len(inputs), shard_size)]
-
-
-def _load_reader(spec: str) -> Callable[[Path], Any]:
-    module, _, name = spec.partition(":")
-    return getattr(importlib.import_module(module), name)
-
-
-def build_chunk(job: dict) -> dict:
-    """Read one chunk's inputs, write its shard and then its status; return the status.
-
-    Runs in a worker process. A failing input is recorded with its reason and skipped.
-    """
-    reader = _load_reader(job["reader"])
-    raw, out, chunk = Path(job["raw"]), Path(job["out"]), job["chunk"]
-    writer, failures, ids = ShardWriter(chunk), [], []
-    fingerprints, input_ids = [], []
-    for rel in job["inputs"]:
-        path = raw / rel
-        fingerprints.append(fingerprint(path))  # before reading: a later change is seen next run
-        input_ids.append([])
-        try:
-            got = reader(path)
-            scenes = [got] if isinstance(got, Scene) else list(got)
-            for s in scenes:
-                if not isinstance(s, Scene):
-                    raise SceneError(f"{path}: reader returned {type(s).__name__}, not a Scene")
-            writer.add_all(scenes)
-        except (SceneError, CacheError) as e:
-            failures.append([rel, str(e)])
-        except Exception as e:  # an unexpected reader bug: keep going, name the input
-            failures.append([rel, f"{type(e).__name__}: {e}"])
-        else:
-            ids.extend(s.scenario_id for s in scenes)
-            input_ids[-1] = [s.scenario_id for s in scenes]
-    status = {
-        "format": FORMAT_NAME,
-        "version": FORMAT_VERSION,
-        "prep_version": PREP_VERSION,
-        "source": job["source"],
-        "raw": job["raw_id"],
-        "fingerprints": fingerprints,
-        "input_ids": input_ids,
-        "chunk": chunk,
-        "inputs": job["inputs"],
-        "num_scenes": len(ids),
-        "scenario_ids": ids,
-        "failures": failures,
-        "shard": None,
-        "shard_bytes": 0,
-    }
-    if ids:
-        size = writer.write(shard_path(out, chunk))
-        status["shard"], status["shard_bytes"] = shard_path(out, chunk).name, size
-    write_json(status_path(out, chunk), status)  # the commit marker, after the shard
-    return status
-
-
-def stale_inputs(st: dict, raw: Path) -> tuple[int, int]:
-    """(changed, failed) inputs of a finished chunk status: it is reused only if both are 0."""
-    if st.get("prep_version") != PREP_VERSION:
-        return len(st["inputs"]), 0  # written by older code: no record of what it was made from
-    failed = {rel for rel, _ in st["failures"]}
-    changed = sum(1 for rel, fp in zip(st["inputs"], st["fingerprints"])
-                  if rel not in failed and not unchanged(raw / rel, fp))
-    return changed, len(failed)
-
-
-def finished_status(out: Path, chunk: int, source: str | None, inputs: list[str] | None) -> dict | None:
-    """The status of a finished, valid chunk in ``out``, or None if it must be (re)built.
-
-    Checks the shard only; whether its inputs changed since is `stale_inputs`."""
-    try:
-        st = read_json(status_path(out, chunk))
-    except (FileNotFoundError, CacheError):
-        return None
-    ok = (
-        isinstance(st, dict)
-        and st.get("format") == FORMAT_NAME
-        and st.get("version") == FORMAT_VERSION
-        and st.get("chunk") == chunk
-        and (source is None or st.get("source") == source)
-        and (inputs is None or st.get("inputs") == inputs)
-    )
-    if not ok:
-        return None
-    if st["shard"] is None:
-        return st if st["num_scenes"] == 0 else None
-    path = out / st["shard"]
-    try:
-        if path.stat().st_size != st["shard_bytes"] or ShardReader(path).scenario_ids != st["scenario_ids"]:
-            return None
-    except (OSError, CacheError):
-        return None
-    return st
 
 
 # --- index ---------------------------------------------------------------------------------
@@ -317,7 +204,8 @@ def prep(
 
     ``workers`` processes build chunks of ``shard_size`` inputs; ``shard=(I, N)`` builds
     only this machine's part. A finished chunk is reused if its inputs are unchanged
-    (`imr.data.cache_inputs`) and none of them failed; otherwise it is rebuilt. Failing
+    (`imr.data.cache_inputs`) and none of them failed; otherwise it is rebuilt, reading only
+    the changed and failed inputs again (`imr.data.cache_chunk`). Failing
     inputs are skipped and listed in the summary; with ``strict`` a `PrepError` is raised
     after the cache is written. A `PrepError` without summary (nothing written to the index)
     when every input fails or two inputs hold one scenario id. ``out`` must be new, empty or
@@ -338,23 +226,25 @@ def prep(
     mine = [c for c in range(len(chunks)) if shard is None or c % shard[1] == shard[0]]
     out.mkdir(parents=True, exist_ok=True)
     with CacheLock(out):
-        statuses, changed, retried, reread = {}, 0, 0, 0
+        statuses, old, changed, retried, reused = {}, {}, 0, 0, 0
         for c in mine:
             st = finished_status(out, c, source, chunks[c])
             if st is None:
                 continue
-            n_changed, n_failed = stale_inputs(st, raw)
-            if n_changed or n_failed:
-                changed, retried, reread = changed + n_changed, retried + n_failed, reread + len(chunks[c]) - n_failed
+            stale, failed_before = stale_inputs(st, raw)
+            changed, retried = changed + len(stale), retried + len(failed_before)
+            reused += len(chunks[c]) - len(stale) - len(failed_before)
+            if stale or failed_before:  # rebuilt, reading only these inputs again
+                old[c] = (st, [rel for rel in chunks[c] if rel not in stale and rel not in failed_before])
             else:
                 statuses[c] = st
-        reused = sum(len(chunks[c]) for c in statuses)
         if len(statuses) < len(mine):  # the old index would no longer describe the shards
             (out / INDEX_NAME).unlink(missing_ok=True)
         remove_stale_chunks(out, len(chunks))
         jobs = [
             {"reader": _reader or READERS[source], "source": source, "raw": str(raw), "raw_id": raw_id,
-             "out": str(out), "chunk": c, "inputs": chunks[c]}
+             "out": str(out), "chunk": c, "inputs": chunks[c], "old": old.get(c, (None, []))[0],
+             "keep": old.get(c, (None, []))[1]}
             for c in mine if c not in statuses
         ]
         from tqdm import tqdm
@@ -365,7 +255,7 @@ def prep(
         try:
             for n_done, st in enumerate(_run_jobs(jobs, workers), start=1):
                 statuses[st["chunk"]] = st
-                bar.update(len(st["inputs"]))
+                bar.update(len(st["inputs"]) - len(old.get(st["chunk"], (None, []))[1]))
                 failed += len(st["failures"])
                 bar.set_postfix(failed=failed, refresh=False)
                 if _stop_after is not None and n_done >= _stop_after:
@@ -387,7 +277,7 @@ def prep(
         elapsed=time.perf_counter() - t0,
         num_chunks=len(mine),
         num_chunks_reused=len(mine) - len(jobs),
-        num_reread=reread,
+        num_reread=changed,
         num_changed=changed,
         num_retried=retried,
     )
