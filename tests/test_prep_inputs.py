@@ -3,6 +3,7 @@ an output folder that is not its own cache is refused (and never loses a file)."
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -142,3 +143,42 @@ def test_demo_marker_is_a_known_companion():
     from imr.pipeline.markers import MARKER
 
     assert MARKER in COMPANION_FILES  # the demo keeps its marker inside the cache folder
+
+
+def test_edit_keeping_size_and_mtime_is_reread(tmp_path, raw):
+    out = tmp_path / "out"
+    prep("av2", raw, out, shard_size=1, progress=False)
+    target = _parquet(raw)
+    before, data = target.stat(), target.read_bytes()
+    target.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    os.utime(target, ns=(before.st_atime_ns, before.st_mtime_ns))  # size and mtime as before the edit
+    assert (target.stat().st_size, target.stat().st_mtime_ns) == (before.st_size, before.st_mtime_ns)
+    summary = prep("av2", raw, out, shard_size=1, progress=False)
+    assert (summary.num_changed, summary.num_skipped_done) == (1, 2), "a stale shard was reused"
+
+
+def _edit_status(out: Path, chunk: int, edit) -> None:
+    path = out / f"shard-{chunk:06d}.json"
+    status = json.loads(path.read_text())
+    edit(status)
+    path.write_text(json.dumps(status))
+
+
+def test_verify_hashes_inputs_whose_stat_is_unchanged_and_old_records_are_hashed(tmp_path, raw, capsys):
+    out = tmp_path / "out"
+    prep("av2", raw, out, shard_size=1, progress=False)
+    # a filesystem whose ctime cannot be trusted: the record's stat matches, its hash does not
+    _edit_status(out, 0, lambda st: st["fingerprints"][0][0].__setitem__(-1, "0" * 64))
+    assert prep("av2", raw, out, shard_size=1, progress=False).num_changed == 0  # the stat is trusted
+    argv = ["prep", "--source", "av2", "--raw", str(raw), "--out", str(out), "--shard-size", "1", "--no-progress",
+            "--verify"]
+    assert main(argv) == 0 and "1 changed" in capsys.readouterr().out
+    # a record of the previous status format (no ctime) is compared by hash: reused, not re-read
+    def to_v2(st):
+        st["prep_version"] = 2
+        st["fingerprints"] = [[[n, size, mtime, sha] for n, size, mtime, _, sha in fp] for fp in st["fingerprints"]]
+
+    for chunk in range(3):
+        _edit_status(out, chunk, to_v2)
+    summary = prep("av2", raw, out, shard_size=1, progress=False)
+    assert (summary.num_changed, summary.num_skipped_done) == (0, 3)

@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="write into an --out that holds other files or another cache (only cache files "
                              "are ever replaced or deleted)")
+    parser.add_argument("--verify", action="store_true",
+                        help="hash every input of the existing cache to find changes (default: only inputs whose "
+                             "size, mtime or ctime changed)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
                 return fail("prep", "--source and --raw are required (or use --merge PART...)")
             summary = prep(args.source, args.raw, args.out, workers=args.workers, strict=args.strict,
                            shard=args.shard, shard_size=args.shard_size, progress=not args.no_progress,
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, verify=args.verify)
         code = 0
     except PrepError as e:
         if e.summary is None:

@@ -25,7 +25,7 @@ from imr.data.cache_format import (
     status_path,
     write_json,
 )
-from imr.data.cache_inputs import PREP_VERSION, fingerprint, unchanged
+from imr.data.cache_inputs import PREP_VERSION, READABLE_PREP_VERSIONS, fingerprint, unchanged
 from imr.data.scene import Scene, SceneError
 
 
@@ -107,13 +107,15 @@ def build_chunk(job: dict) -> dict:
     return status
 
 
-def stale_inputs(st: dict, raw: Path) -> tuple[list[str], list[str]]:
-    """(changed, failed) inputs of a finished chunk status: it is reused only if both are empty."""
-    if st.get("prep_version") != PREP_VERSION:
+def stale_inputs(st: dict, raw: Path, verify: bool = False) -> tuple[list[str], list[str]]:
+    """(changed, failed) inputs of a finished chunk status: it is reused only if both are empty.
+
+    ``verify``: hash every input instead of trusting an unchanged stat (`unchanged`)."""
+    if st.get("prep_version") not in READABLE_PREP_VERSIONS:
         return list(st["inputs"]), []  # written by older code: no record of what it was made from
     failed = [rel for rel, _ in st["failures"]]
     changed = [rel for rel, fp in zip(st["inputs"], st["fingerprints"])
-               if rel not in failed and not unchanged(raw / rel, fp)]
+               if rel not in failed and not unchanged(raw / rel, fp, verify=verify)]
     return changed, failed
 
 

@@ -1,9 +1,13 @@
 """What a cache was made from, and whose a cache folder is: the checks behind `imr prep` reuse.
 
 - `fingerprint` records, per input (a scenario folder or one file), every file's name, size,
-  mtime and SHA-256. `unchanged` compares an input with its record: equal sizes and mtimes
-  are trusted (as make and rsync do); if either differs the contents are hashed, so a file
-  that was only touched is still reused and any edit, replacement or truncation is re-read.
+  mtime, ctime and SHA-256. `unchanged` compares an input with its record: equal sizes, mtimes
+  and ctimes are trusted; if any differs the contents are hashed, so a file that was only
+  touched (or copied, moved, chmod-ed) is still reused and any edit, replacement or truncation
+  is re-read. The ctime is what catches an edit that keeps size and mtime (``touch -r``,
+  ``os.utime``, an editor or tool that restores the mtime): no user call can set it back.
+  ``verify=True`` (``imr prep --verify``) hashes every input, for filesystems whose ctime
+  cannot be trusted (some network or FUSE mounts).
 - `check_out_folder` refuses an output folder that holds anything but a cache of the same
   source and raw folder (its own, to resume or update), unless ``overwrite``; even then only
   cache files are ever replaced or deleted (`is_cache_file`).
@@ -19,8 +23,11 @@ from pathlib import Path
 from imr.data.cache_format import FORMAT_NAME, INDEX_NAME, CacheError, read_json
 from imr.io import TMP_SUFFIX
 
-PREP_VERSION = 2
-"""What a chunk status records about its inputs (2: fingerprints and per-input scenario ids)."""
+PREP_VERSION = 3
+"""What a chunk status records about its inputs (2: fingerprints and per-input scenario ids;
+3: fingerprints with the ctime)."""
+READABLE_PREP_VERSIONS = (2, 3)
+"""Status versions whose record `unchanged` can compare (2: by hash only, it has no ctime)."""
 HASH_BLOCK_BYTES = 1 << 20
 LOCK_NAME = ".lock"
 CHUNK_FILE_RE = re.compile(r"shard-\d{6}\.(json|safetensors)")
@@ -54,30 +61,31 @@ def _stats(path: Path) -> list[list]:
     out = []
     for f in _files(path):
         st = f.stat()
-        out.append([f.name, st.st_size, st.st_mtime_ns])
+        out.append([f.name, st.st_size, st.st_mtime_ns, st.st_ctime_ns])
     return out
 
 
 def fingerprint(path: Path) -> list[list]:
-    """``[[name, size, mtime_ns, sha256], ...]`` of the input at ``path`` ([] if it is gone)."""
+    """``[[name, size, mtime_ns, ctime_ns, sha256], ...]`` of the input at ``path`` ([] if it is gone)."""
     try:
-        return [[name, size, mtime, _sha256(path / name if path.is_dir() else path)]
-                for name, size, mtime in _stats(path)]
+        return [[*stat, _sha256(path / stat[0] if path.is_dir() else path)] for stat in _stats(path)]
     except OSError:
         return []
 
 
-def unchanged(path: Path, recorded: list[list] | None) -> bool:
-    """True if the input at ``path`` still has the contents of ``recorded`` (see module doc)."""
+def unchanged(path: Path, recorded: list[list] | None, verify: bool = False) -> bool:
+    """True if the input at ``path`` still has the contents of ``recorded`` (see module doc).
+
+    A record of `PREP_VERSION` 2 (no ctime) is always compared by hash."""
     if not recorded:
         return False
     try:
-        if _stats(path) == [r[:3] for r in recorded]:
+        if not verify and all(len(r) == 5 for r in recorded) and _stats(path) == [r[:4] for r in recorded]:
             return True
         now = fingerprint(path)
     except OSError:
         return False
-    return [[n, h] for n, _, _, h in now] == [[r[0], r[3]] for r in recorded]
+    return [[f[0], f[-1]] for f in now] == [[r[0], r[-1]] for r in recorded]
 
 
 def _cache_identity(out: Path, name: str) -> tuple[str | None, str | None] | None:

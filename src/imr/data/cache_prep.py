@@ -197,6 +197,7 @@ def prep(
     progress: bool = True,
     *,
     overwrite: bool = False,
+    verify: bool = False,
     _reader: str | None = None,
     _stop_after: int | None = None,
 ) -> PrepSummary:
@@ -209,7 +210,8 @@ def prep(
     inputs are skipped and listed in the summary; with ``strict`` a `PrepError` is raised
     after the cache is written. A `PrepError` without summary (nothing written to the index)
     when every input fails or two inputs hold one scenario id. ``out`` must be new, empty or
-    a cache of the same source and raw folder, unless ``overwrite``. ``_reader``
+    a cache of the same source and raw folder, unless ``overwrite``. ``verify``: hash every
+    input of a finished chunk, not only those whose size, mtime or ctime changed. ``_reader``
     ("module:function") and ``_stop_after`` (raise after that many chunks, simulating a
     kill) are for tests.
     """
@@ -231,7 +233,7 @@ def prep(
             st = finished_status(out, c, source, chunks[c])
             if st is None:
                 continue
-            stale, failed_before = stale_inputs(st, raw)
+            stale, failed_before = stale_inputs(st, raw, verify)
             changed, retried = changed + len(stale), retried + len(failed_before)
             reused += len(chunks[c]) - len(stale) - len(failed_before)
             if stale or failed_before:  # rebuilt, reading only these inputs again
