@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import os
 import random
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,9 @@ import yaml
 
 from imr.inference.checkpoint import safe_torch_load
 from imr.config import to_dict
-from imr.training.run_log import BACKUP_PATTERN, RunCSVLogger
+from imr.training import module, run_log
+from imr.training.run_log import BACKUP_PATTERN, LOG_ROWS_KEY, RunCSVLogger
+from imr.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import synth_cache, tiny_config  # noqa: E402
@@ -28,6 +31,7 @@ TOTAL_STEPS = STEPS_PER_EPOCH * EPOCHS
 SIGKILL_EXIT = -9
 SUBPROCESS_TIMEOUT_S = 300
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+RUN_LOG_SOURCES = [Path(run_log.__file__), Path(module.__file__)]
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +45,8 @@ def _run(argv: list[str]) -> subprocess.CompletedProcess:
                           env=env)
 
 
-def _rows(run_dir: Path) -> list[dict[str, str]]:
-    with open(run_dir / "csv" / "metrics.csv", newline="") as f:
+def _rows(run_dir: Path, name: str = "metrics.csv") -> list[dict[str, str]]:
+    with open(run_dir / "csv" / name, newline="") as f:
         return list(csv.DictReader(f))
 
 
@@ -75,6 +79,29 @@ def test_sigkill_mid_step_then_resume_matches_uninterrupted_run(cache, tmp_path)
     assert steps == set(range(TOTAL_STEPS))
     assert rows_resumed == rows_ref, f"log differs after a kill at step {kill_at}"
     assert not (killed / "config.resume-1.yaml").exists()  # same config: nothing new recorded
+
+
+def test_every_step_checkpoint_counts_the_row_of_its_own_step(cache, tmp_path, one_torch_thread):
+    """The row of the batch a step checkpoint is written after is on disk and counted in it."""
+    steps = 3
+    cfg = tiny_config(cache, tmp_path, [f"trainer.max_steps={steps}", "trainer.max_epochs=-1",
+                                        "trainer.limit_val_batches=0", "trainer.checkpoint_every_n_steps=1",
+                                        "trainer.keep_step_checkpoints=true"])
+    run = train(cfg, run_dir=tmp_path / "run")
+    rows = _rows(run)
+    for n in range(1, steps + 1):
+        kept = rows[: safe_torch_load(run / "checkpoints" / f"step={n}.ckpt")[LOG_ROWS_KEY]]
+        assert [int(r["step"]) for r in kept if r.get("train/loss")] == list(range(n)), n
+    assert all(r["epoch"] for r in rows if r.get("train/loss"))
+
+
+def test_the_training_log_uses_no_lightning_internals():
+    private = re.compile(r"\b(trainer|pl_module|self\.trainer|loop|connector)\._\w+|_logger_connector|fit_loop|"
+                         r"epoch_loop|_batches_that_stepped|lightning\.fabric\.utilities")
+    for path in RUN_LOG_SOURCES:
+        found = [line.strip() for line in path.read_text().splitlines()
+                 if private.search(line) and not line.strip().startswith(("#", "-", "``"))]
+        assert not found, f"{path.name}: {found}"
 
 
 def _write_log(path: Path, rows: list[dict[str, object]], torn: str = "") -> None:
@@ -111,7 +138,7 @@ def test_logger_of_a_fresh_run_never_deletes_an_old_log(tmp_path):
 
 
 def test_resume_with_a_new_length_records_it_beside_the_old_config(cache, tmp_path):
-    from imr.training.train import CONFIG_NAME, RESUME_CONFIG_PATTERN, train
+    from imr.training.train import CONFIG_NAME, RESUME_CONFIG_PATTERN
 
     base = ["trainer.limit_val_batches=0", "trainer.max_epochs=-1"]
     run = train(tiny_config(cache, tmp_path, [*base, "trainer.max_steps=1"]), run_dir=tmp_path / "run")

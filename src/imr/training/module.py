@@ -1,7 +1,9 @@
 """`IMRModule`: the thin LightningModule around `IMR`, `compute_loss` and `ForecastMetrics`.
 
 One step function (`IMRModule.step`) serves train and val: forward, loss, logs, and
-(val) metric updates. Choices:
+(val) metric updates. The training row of the log (``train/*``) is collected in
+``train_row`` and written by `imr.training.run_log.LogRowsCallback` through the public logger
+API, before a step checkpoint is saved. Choices:
 
 - **Schedule**: AdamW over `imr.training.optim.param_groups`; cosine annealing to ``eta_min`` either
   per optimiser step over the whole run (``optim.interval = "step"``, the default; total steps
@@ -55,6 +57,9 @@ class IMRModule(pl.LightningModule):
         self.skipped_batches = 0
         self._rng_to_restore: dict | None = None
         self._current_ids: list[str] = []
+        self.train_row: dict[str, float] = {}
+        """The training batch's log row (loss terms, skip count), reset at each batch start;
+        `imr.training.run_log.LogRowsCallback` hands it to the loggers."""
 
     # --- one step for every stage -----------------------------------------------------------
     def forward(self, batch: Batch) -> Prediction:
@@ -74,14 +79,17 @@ class IMRModule(pl.LightningModule):
             return None
         if not training:
             self.val_metrics.update(pred, batch)
+        values = {f"{stage}/{k}": v.detach() for k, v in losses.items() if v.ndim == 0}
         self.log_dict(
-            {f"{stage}/{k}": v.detach() for k, v in losses.items() if v.ndim == 0},
+            values,
             batch_size=b,
             on_step=training,
             on_epoch=not training,
             sync_dist=not training,  # reduced once at epoch end, not per step
+            logger=not training,  # the training row is `train_row`, written by imr.training.run_log
         )
         if training:
+            self.train_row.update({k: float(v) for k, v in values.items()})
             self.log("loss", losses["loss"].detach(), prog_bar=True, logger=False, batch_size=b)
         return losses
 
@@ -101,7 +109,8 @@ class IMRModule(pl.LightningModule):
                 f"Set nonfinite_loss: skip to skip such batches, or lower optim.lr."
             )
         self.skipped_batches += 1
-        self.log("train/skipped_batches", float(self.skipped_batches), on_step=True, batch_size=1)
+        self.train_row["train/skipped_batches"] = float(self.skipped_batches)
+        self.log("train/skipped_batches", float(self.skipped_batches), on_step=True, batch_size=1, logger=False)
         return False
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor | None:
@@ -149,6 +158,7 @@ class IMRModule(pl.LightningModule):
         self._rng_to_restore = checkpoint.get(_RNG_KEY)
 
     def on_train_batch_start(self, batch: Batch, batch_idx: int) -> None:
+        self.train_row = {}
         if self._rng_to_restore is not None:  # first batch after a resume
             rng, self._rng_to_restore = self._rng_to_restore, None
             torch.set_rng_state(rng["torch"])

@@ -8,12 +8,13 @@ one, and rewrites ``hparams.yaml``; a resumed run would start its log at the res
   written after that checkpoint (steps the resumed run trains again) are dropped from
   ``metrics.csv`` only after the whole file was copied to ``metrics.before-resume-<k>.csv``,
   so no row is ever lost. An existing ``hparams.yaml`` is left as it is.
-- `LogRowsCallback` flushes the log right before each checkpoint is written and stores the
-  number of rows on disk in the checkpoint (``imr_log_rows``, a plain int), so the resumed
-  log is exactly the uninterrupted one, also after a SIGKILL. Lightning writes a step
-  checkpoint in ``on_train_batch_end`` but logs that batch's row only afterwards, and a resume
-  does not run the batch again; so such a checkpoint also carries that row
-  (``imr_log_pending``: step and plain floats), which the resumed log writes first.
+- `LogRowsCallback` writes each training row itself (the module's ``train_row``, through the
+  public ``Logger.log_metrics``) before any step checkpoint of that batch is saved, flushes
+  the log right before each checkpoint is written and stores the number of rows on disk in
+  the checkpoint (``imr_log_rows``, a plain int), so the resumed log is exactly the
+  uninterrupted one, also after a SIGKILL. (Lightning's own logging writes the row only after
+  the checkpoint; checkpoints of an older version carry that row as ``imr_log_pending``, which
+  the resumed log writes first.)
 """
 
 from __future__ import annotations
@@ -28,12 +29,11 @@ import lightning.pytorch as pl
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 from lightning.pytorch.loggers.logger import rank_zero_experiment
-from lightning.fabric.utilities.apply_func import convert_tensors_to_scalars
 
 from imr.io import atomic_output
 
 LOG_ROWS_KEY = "imr_log_rows"  # rows of csv/metrics.csv on disk when a checkpoint was written
-LOG_PENDING_KEY = "imr_log_pending"  # the row of the batch a step checkpoint was written after
+LOG_PENDING_KEY = "imr_log_pending"  # older checkpoints: the row Lightning logged after a step checkpoint
 METRICS_NAME = ExperimentWriter.NAME_METRICS_FILE
 HPARAMS_NAME = ExperimentWriter.NAME_HPARAMS_FILE
 BACKUP_PATTERN = "metrics.before-resume-{k}.csv"
@@ -123,45 +123,42 @@ class RunCSVLogger(CSVLogger):
         return self._experiment
 
 
-def _row_logged_after_this_batch(trainer: pl.Trainer) -> dict | None:
-    """The row Lightning will log for the current training batch right after its
-    ``on_train_batch_end`` (as `update_train_step_metrics` builds it), or None."""
-    connector, epoch_loop = trainer._logger_connector, trainer.fit_loop.epoch_loop
-    if epoch_loop._should_accumulate() or not connector.should_update_logs:
-        return None
-    metrics = convert_tensors_to_scalars(connector.metrics["log"])
-    if not metrics:
-        return None
-    metrics.setdefault("epoch", trainer.current_epoch)
-    plain = {k: v if isinstance(v, int) else float(v) for k, v in metrics.items()}  # weights_only-loadable
-    return {"step": int(epoch_loop._batches_that_stepped), "metrics": plain}
+def _should_log(trainer: pl.Trainer, step: int) -> bool:
+    """Lightning's rule for step rows: every ``log_every_n_steps`` (0: never), and the last."""
+    n = trainer.log_every_n_steps
+    return n > 0 and ((step + 1) % n == 0 or trainer.should_stop)
 
 
 class LogRowsCallback(pl.Callback):
-    """Flush the CSV log before each checkpoint and record its row count in the checkpoint."""
+    """Writes each training batch's row and keeps the log whole in every checkpoint.
+
+    Only public API: the row is the module's ``train_row`` (what it logged for the batch),
+    written to every logger at the step ``trainer.global_step`` had when the batch started,
+    once per optimiser step (a batch that stepped, or was skipped for a non-finite loss), plus
+    ``epoch``. It is written in ``on_train_batch_end``, which Lightning runs before any
+    `ModelCheckpoint`'s, so a step checkpoint counts it in ``imr_log_rows``: the CSV log is
+    flushed right before each checkpoint and its row count stored in it.
+    """
 
     def __init__(self) -> None:
-        self._in_batch_end = False  # between a training batch's end hooks and its logging
-
-    def on_train_batch_end(self, trainer: pl.Trainer, *args: Any) -> None:
-        self._in_batch_end = True  # runs before ModelCheckpoint's (Lightning puts those last)
+        self._step_at_start = 0
 
     def on_train_batch_start(self, trainer: pl.Trainer, *args: Any) -> None:
-        self._in_batch_end = False
+        self._step_at_start = trainer.global_step
 
-    def on_validation_start(self, trainer: pl.Trainer, *args: Any) -> None:
-        self._in_batch_end = False
-
-    def on_train_epoch_end(self, trainer: pl.Trainer, *args: Any) -> None:
-        self._in_batch_end = False
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, *args: Any) -> None:
+        row = dict(getattr(pl_module, "train_row", None) or {})
+        stepped = trainer.global_step > self._step_at_start or "train/skipped_batches" in row
+        if not row or not stepped or not _should_log(trainer, self._step_at_start):
+            return
+        row.setdefault("epoch", trainer.current_epoch)
+        for logger in trainer.loggers:
+            logger.log_metrics(row, step=self._step_at_start)
 
     def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict) -> None:
         if not trainer.is_global_zero:  # only rank 0 logs (and writes checkpoints)
             return
         for logger in trainer.loggers:
             if isinstance(logger, RunCSVLogger):
-                writer = logger.experiment
-                writer.save()
-                checkpoint[LOG_ROWS_KEY] = writer.rows_written
-                if self._in_batch_end:
-                    checkpoint[LOG_PENDING_KEY] = _row_logged_after_this_batch(trainer)
+                logger.save()
+                checkpoint[LOG_ROWS_KEY] = logger.experiment.rows_written
