@@ -16,8 +16,9 @@ import pytest
 import torch
 import yaml
 
-from imr.inference.checkpoint import safe_torch_load
+from imr.cli import main
 from imr.config import to_dict
+from imr.inference.checkpoint import safe_torch_load
 from imr.training import module, run_log
 from imr.training.run_log import BACKUP_PATTERN, LOG_ROWS_KEY, RunCSVLogger
 from imr.training.train import train
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import synth_cache, tiny_config  # noqa: E402
 
 FAULT_SCRIPT = Path(__file__).parent / "fault_train.py"
-STEPS_PER_EPOCH, EPOCHS = 2, 3  # 2 scenes at batch 1
+STEPS_PER_EPOCH, EPOCHS = 2, 2  # 2 scenes at batch 1: the kill can land in either epoch
 TOTAL_STEPS = STEPS_PER_EPOCH * EPOCHS
 SIGKILL_EXIT = -9
 SUBPROCESS_TIMEOUT_S = 300
@@ -54,7 +55,9 @@ def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return safe_torch_load(run_dir / "checkpoints" / "last.ckpt")["state_dict"]
 
 
-def test_sigkill_mid_step_then_resume_matches_uninterrupted_run(cache, tmp_path):
+def test_sigkill_mid_step_then_resume_matches_uninterrupted_run(cache, tmp_path, one_torch_thread):
+    """One subprocess is killed (SIGKILL, mid optimiser step); the resume and the reference
+    run in this process, on the same single thread."""
     kill_at = int(os.environ.get("KILL_AT", 0)) or random.randrange(1, TOTAL_STEPS)  # any step but the first
     cfg = tiny_config(cache, tmp_path, [f"trainer.max_epochs={EPOCHS}", "trainer.checkpoint_every_n_steps=1",
                                         "model.dropout=0.2"])
@@ -65,18 +68,17 @@ def test_sigkill_mid_step_then_resume_matches_uninterrupted_run(cache, tmp_path)
     first = _run([str(FAULT_SCRIPT), str(config), str(killed), str(kill_at)])
     assert first.returncode == SIGKILL_EXIT, (kill_at, first.stderr[-2000:])
     assert safe_torch_load(killed / "checkpoints" / "last.ckpt")["global_step"] == kill_at
-    resumed = _run(["-m", "imr.cli", "train", "--resume", str(killed)])
-    assert resumed.returncode == 0, (kill_at, resumed.stderr[-2000:])
-    full = _run([str(FAULT_SCRIPT), str(config), str(ref)])
-    assert full.returncode == 0, full.stderr[-2000:]
+    assert main(["train", "--resume", str(killed)]) == 0, kill_at
+    train(cfg, run_dir=ref)
 
     a, b = _weights(ref), _weights(killed)
     assert safe_torch_load(killed / "checkpoints" / "last.ckpt")["global_step"] == TOTAL_STEPS
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a), f"weights differ after a kill at step {kill_at}"
     rows_ref, rows_resumed = _rows(ref), _rows(killed)
-    steps = {int(r["step"]) for r in rows_ref if r.get("train/loss")}
-    assert steps == set(range(TOTAL_STEPS))
+    steps = [int(r["step"]) for r in rows_ref if r.get("train/loss")]
+    assert steps == list(range(TOTAL_STEPS))
+    assert sum(1 for r in rows_ref if r.get("val/minFDE6")) == EPOCHS
     assert rows_resumed == rows_ref, f"log differs after a kill at step {kill_at}"
     assert not (killed / "config.resume-1.yaml").exists()  # same config: nothing new recorded
 
