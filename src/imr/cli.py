@@ -28,6 +28,13 @@ COMMANDS: dict[str, str] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line ``imr <cmd>: error: <problem> (see --help)``."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="imr", description="IMR trajectory prediction toolkit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -48,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     module = importlib.import_module(f"imr.commands.{name}")
-    cmd_parser = argparse.ArgumentParser(prog=f"imr {name}", description=COMMANDS[name])
+    cmd_parser = _Parser(prog=f"imr {name}", description=COMMANDS[name])
     module.add_arguments(cmd_parser)
     args = cmd_parser.parse_args(rest)
     try:
