@@ -83,11 +83,11 @@ def test_second_run_reuses_everything(quick_runs):
 def test_failed_stage_names_itself_and_what_to_do(quick_runs, tmp_path):
     out = quick_runs[0]
     proc, _ = _demo(out, "--config", str(tmp_path / "missing.yaml"))
-    assert proc.returncode == 1
-    assert "stage 5/11 'train' failed" in proc.stderr and "missing.yaml" in proc.stderr
-    assert "what to do:" in proc.stderr
-    with pytest.raises(DemoError, match="'train' failed"):
+    assert proc.returncode == 2  # `imr demo` checks the config before any stage runs
+    assert proc.stderr.strip().startswith("imr demo: error: ") and "missing.yaml" in proc.stderr
+    with pytest.raises(DemoError, match="stage 5/11 'train' failed") as e:  # a stage that fails names itself
         run_demo(replace(QUICK, config=str(tmp_path / "missing.yaml"), progress=False), out, log=io.StringIO())
+    assert "missing.yaml" in str(e.value) and "what to do:" in str(e.value)
 
 
 def test_synth_split_resumes_and_redoes_on_new_parameters(tmp_path):

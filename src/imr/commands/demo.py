@@ -27,20 +27,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # lazy: the demo pulls in torch, lightning and matplotlib; `imr --help` stays fast
+    from imr.commands._errors import USER_ERRORS, fail
     from imr.demo.config import DemoError, demo_config
-    from imr.demo.run import run_demo
+    from imr.demo.run import run_demo, train_config
 
+    if args.out.exists() and not args.out.is_dir():
+        return fail("demo", f"--out {args.out}: not a folder")
     try:
         cfg = demo_config(args.quick, config=args.config, overrides=tuple(args.overrides),
                           num_train=args.num_train, num_val=args.num_val, workers=args.workers, threads=args.threads,
                           progress=False if args.no_progress else None)
-    except ValueError as e:
-        print(f"imr demo: error: {e}", file=sys.stderr)
-        return 2
+        train_config(cfg, args.out)  # the training config and --set are checked before anything is created
+    except USER_ERRORS as e:
+        return fail("demo", e)
     try:
         report = run_demo(cfg, args.out)
     except DemoError as e:
         print(f"\nimr demo: error: {e}", file=sys.stderr)
         return 1
+    except OSError as e:  # --out cannot be created
+        return fail("demo", e)
     print(report)
     return 0

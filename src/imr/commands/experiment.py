@@ -7,7 +7,6 @@ A second run into the same ``--out`` reuses every finished sub-run and only rebu
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from imr.experiments.budgets import BUDGETS
@@ -33,13 +32,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from imr.commands._errors import fail
+    from imr.data.cache import PrepError
     from imr.experiments import run_experiment
 
+    if args.out.exists() and not args.out.is_dir():
+        return fail("experiment", f"--out {args.out}: not a folder")
+    if args.seeds is not None and (bad := [s for s in args.seeds if s < 0]):
+        return fail("experiment", f"--seeds {bad[0]}: seeds must be >= 0")
     try:
         report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes,
                                 protocol=args.protocol)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"imr experiment: error: {e}", file=sys.stderr)
-        return 2
+    except (OSError, ValueError, PrepError) as e:  # bad options, unwritable --out, a cache in use
+        return fail("experiment", e)
     print(report)
     return 0
