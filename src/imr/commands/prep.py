@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="write into an --out that holds other files or another cache (only cache files "
                              "are ever replaced or deleted)")
+    parser.add_argument("--verify", action="store_true",
+                        help="hash every input of the existing cache to find changes (default: only inputs whose "
+                             "size, mtime or ctime changed)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -46,13 +49,19 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.merge:
-            summary = merge_caches(args.merge, args.out)
+            given = [opt for opt, value in (("--source", args.source), ("--raw", args.raw), ("--shard", args.shard))
+                     if value is not None]
+            if given:
+                return fail("prep", f"{given[0]}: not used with --merge (the parts already name their inputs)")
+            summary = merge_caches(args.merge, args.out, overwrite=args.overwrite)
+            if args.strict and summary.num_failed:
+                raise PrepError(f"{summary.num_failed} inputs failed (--strict)", summary)
         else:
             if args.source is None or args.raw is None:
                 return fail("prep", "--source and --raw are required (or use --merge PART...)")
             summary = prep(args.source, args.raw, args.out, workers=args.workers, strict=args.strict,
                            shard=args.shard, shard_size=args.shard_size, progress=not args.no_progress,
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, verify=args.verify)
         code = 0
     except PrepError as e:
         if e.summary is None:
