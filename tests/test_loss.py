@@ -4,11 +4,11 @@ import pytest
 import torch
 
 from batch_factory import stub_batch, stub_prediction
+from imr.evaluation.metrics_torch import final_displacement
 from imr.training.loss import (
     LossConfig,
     compute_loss,
     displacement_cost,
-    final_displacement,
     laplace_nll,
     softmax_focal_loss,
 )

@@ -8,7 +8,8 @@ from av2.datasets.motion_forecasting.eval import metrics as av2m
 from batch_factory import stub_batch, stub_prediction
 from imr.batch import Batch, Prediction
 from imr.geometry import to_global
-from imr.evaluation.metrics_torch import ForecastMetrics
+from imr.evaluation import metrics as np_metrics
+from imr.evaluation.metrics_torch import ForecastMetrics, displacement_errors
 
 
 SCENE_ORIGIN = 1000.0  # metrics subtract the scene origin: keep it away from 0
@@ -201,3 +202,58 @@ def test_no_cases_is_nan():
     m = ForecastMetrics()
     m.update(pred, batch)
     assert all(math.isnan(v) for v in computed(m).values())
+
+
+def partially_valid(seed, b=4, a=5, t=12):
+    """``random_case(seed)`` with holes: steps missing inside futures, some final steps missing."""
+    pred, batch = random_case(seed, b=b, a=a, t=t)
+    g = torch.Generator().manual_seed(100 + seed)
+    valid = torch.rand(b, a, t, generator=g) > 0.3
+    valid[..., 0] = True  # every agent keeps a valid step
+    valid[:, 0, -1] = True  # agent 0 (focal, scored) is scorable in every scene
+    valid[0, 2, -1] = False  # and one scored agent is not
+    target = torch.where(valid[..., None], batch.target, torch.full_like(batch.target, 1e4))
+    frames = dict(score_mask=batch.score_mask, focal_index=batch.focal_index, agent_origin=batch.agent_origin,
+                  agent_theta=batch.agent_theta, scene_origin=SCENE_ORIGIN)
+    return pred, stub_batch(target, valid, **frames)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_displacements_equal_numpy_on_partial_futures(seed):
+    pred, batch = partially_valid(seed)
+    loc, target, valid = pred.loc[-1].double(), batch.target.double(), batch.target_valid
+    ade, fde = displacement_errors(loc, target, valid)
+    ade_np, fde_np = np_metrics.displacement_errors(loc.numpy(), target.numpy(), valid.numpy())
+    np.testing.assert_allclose(ade.numpy(), ade_np, rtol=1e-12)
+    np.testing.assert_allclose(fde.numpy(), fde_np, rtol=1e-12)
+    # not vacuous: FDE at the last valid step differs from the final step's where that is missing
+    final = torch.linalg.vector_norm(loc[..., -1, :] - target[..., None, -1, :], dim=-1)
+    assert not torch.allclose(fde, final)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_forecast_metrics_equal_numpy_on_partial_futures(seed):
+    """ForecastMetrics = the numpy metrics on the cases it scores (final step observed)."""
+    pred, batch = partially_valid(seed)
+    m = ForecastMetrics()
+    m.update(pred, batch)
+    ours = computed(m)
+    loc, target = pred.loc[-1].double().numpy(), batch.target.double().numpy()
+    valid = batch.target_valid.numpy()
+    pm = pred.mode_logits.double().softmax(-1).numpy()
+    pw = pred.world_logits.double().softmax(-1).numpy()
+    scorable = valid[..., -1]
+    cases, worlds = [], []
+    for s in range(batch.num_scenes):
+        scored = np.flatnonzero(batch.score_mask[s].numpy() & scorable[s])
+        f = int(batch.focal_index[s])
+        cases += [(s, i) for i in ([f] if f >= 0 else scored) if scorable[s, i]]
+        worlds.append(np_metrics.world_errors(loc[s, scored], target[s, scored], pw[s], valid[s, scored]))
+    s_idx, a_idx = map(np.array, zip(*cases))
+    single = np_metrics.single_agent_metrics(loc[s_idx, a_idx], target[s_idx, a_idx], pm[s_idx, a_idx],
+                                             valid[s_idx, a_idx])
+    multi = np_metrics.aggregate_world_errors(worlds, 6)
+    ref = {k: v for k, v in (single | multi).items() if not k.startswith(("num_", "actorCR"))}
+    ref["brierMinFDE6"] = ref.pop("brier-minFDE6")
+    for key, value in ref.items():
+        assert ours[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key

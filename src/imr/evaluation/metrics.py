@@ -1,11 +1,22 @@
 """Argoverse 2 motion-forecasting metrics in numpy (single- and multi-agent).
 
-Shapes: ``N`` agents (single-agent), ``M`` scored actors of one scene (multi-agent),
-``K`` predicted modes / worlds, ``T`` future steps. Metric names carry ``K`` the way the
-leaderboard does (``minFDE6`` for K = 6); the ``1`` variants use the most likely mode/world.
+This docstring is the one statement of the metric definitions; `imr.evaluation.metrics_torch`
+(training-time, torch) implements the same ones and `tests/test_metrics_torch.py` checks that the
+two agree on random inputs with partially observed futures.
 
-Definitions (equal to ``av2.datasets.motion_forecasting.eval.metrics`` on full futures, which
-``tests/test_metrics.py`` checks):
+Shapes: ``N`` agents (single-agent), ``M`` scored actors of one scene (multi-agent),
+``K`` predicted modes / worlds, ``T`` future steps. Metric names are the AV2 leaderboard's with
+``K`` appended (``minFDE6``, ``brier-minFDE6``, ``avgBrierMinFDE6``, ``actorMR6`` for K = 6);
+the ``1`` variants use the most likely mode/world.
+
+**Displacements** (the rule every metric, the torch twin and the loss's winner selection use):
+``ADE`` is the mean distance over the valid future steps; ``FDE`` is the distance at the **last
+valid** future step, which is the final step whenever the final step is observed (AV2's scored
+tracks always are). On full futures this equals ``av2.datasets.motion_forecasting.eval.metrics``
+(``tests/test_metrics.py``); on partial ones it equals the av2 functions applied to the valid
+prefix. An agent without any valid future step gets NaN and must be left out by the caller.
+
+Definitions:
 
 - single-agent, per agent: ``minFDE_K = min_k FDE[k]``; ``minADE_K`` = ADE at the minFDE mode
   (``ade_of="fde"``, the convention of the AV1/AV2 challenges and QCNet) or ``min_k ADE[k]``
@@ -20,10 +31,6 @@ Definitions (equal to ``av2.datasets.motion_forecasting.eval.metrics`` on full f
   actors that come within 1 m of another scored actor at the same step in world k*. Both are
   pooled over all actors of the dataset (``pooling="actor"``, default) or averaged per scene
   first (``pooling="scene"``); the official server's choice is not published.
-
-Partially observed futures (``valid`` given): ADE averages the valid steps and FDE is taken at
-the last valid step, which equals the av2 functions applied to the valid prefix. Agents without
-any valid future step get NaN and must be left out by the caller.
 """
 
 from __future__ import annotations
@@ -41,10 +48,10 @@ Pooling = Literal["actor", "scene"]
 def displacement_errors(
     traj: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """ADE and FDE ``[..., K]`` of ``traj [..., K, T, 2]`` against ``gt [..., T, 2]``.
+    """ADE and FDE ``[..., K]`` of ``traj [..., K, T, 2]`` against ``gt [..., T, 2]`` (module doc).
 
-    ``valid [..., T]`` (optional) masks ground-truth steps: ADE over valid steps, FDE at the last
-    valid one; NaN where an agent has no valid step.
+    ``valid [..., T]`` (optional, None = all valid) masks ground-truth steps; NaN where an agent
+    has no valid step.
     """
     dist = np.linalg.norm(traj - gt[..., None, :, :], axis=-1)  # [..., K, T]
     if valid is None:

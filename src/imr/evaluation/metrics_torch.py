@@ -1,27 +1,23 @@
 """Training / validation metrics in torch (a `torchmetrics.Metric`, DDP-ready).
 
+The definitions, the displacement rule (ADE over the valid steps, FDE at the last valid step)
+and the names are `imr.evaluation.metrics`'s, stated once in its docstring; this module
+implements them in torch (`displacement_errors`, `final_displacement`, which the loss reuses).
+`tests/test_metrics_torch.py` checks them against that module and the official ``av2`` functions.
+
 `ForecastMetrics` scores the final decoder iteration (``pred.loc[-1]``) against the targets.
 Distances are computed in agent frames (they do not depend on the frame); collisions, which
-compare agents with each other, in each scene's frame via `imr.geometry.to_global`.
-
-Conventions (the AV2 challenge's, checked against the official ``av2`` package functions):
+compare agents with each other, in each scene's frame via `imr.geometry.to_global`. Which cases
+count:
 
 - **single-agent** cases are focal agents (``batch.focal_index``); a scene without a focal
-  track (e.g. ETH/UCY) contributes every scored agent as its own single-agent case. Each case
-  ranks its own K modes with ``softmax(mode_logits)``. The best mode is the one of lowest FDE,
-  and minADE, MR and brier-minFDE are read at that same mode (``ade_criterion="fde"``, AV2's
-  definition); ``ade_criterion="ade"`` takes minADE at its own argmin instead.
-  brier-minFDE = FDE + (1 - p)^2 at the best mode. Averages are over cases.
+  track (e.g. ETH/UCY) contributes every scored agent as its own single-agent case, ranking its
+  K modes with ``softmax(mode_logits)``.
 - **multi-agent** cases are scenes; their actors are the scored agents (``score_mask``), sharing
-  the K worlds ranked by ``softmax(world_logits)``. Per world, FDE / ADE are averaged over the
-  actors; the best world has the lowest mean FDE. avgMinFDE, avgMinADE (at the best world, or
-  at its own argmin with ``ade_criterion="ade"``) and avgBrierMinFDE (+ (1 - p_world)^2, once per
-  scene) are averaged over scenes; actorMR (FDE > threshold) and actorCR (within the collision
-  threshold of another actor of the scene at some step, predicted trajectories of the best
-  world) are pooled over all actors of the dataset.
-- K = 1 variants use the most probable mode / world.
+  the K worlds ranked by ``softmax(world_logits)``; actorMR / actorCR are pooled over all actors
+  of the dataset.
 - Only agents whose **final** future step is observed are scored (AV2's scored tracks always
-  are); others are skipped by every metric, and ADE averages over the observed steps.
+  are, and then the last valid step is the final one); others are skipped by every metric.
 - If a prediction has more than ``num_modes`` outputs, the ``num_modes`` most probable are kept
   and their probabilities renormalised.
 - A metric without any case (e.g. no focal agent seen) is NaN.
@@ -59,17 +55,38 @@ def top_k_modes(
     return top_loc, top_p / top_p.sum(-1, keepdim=True).clamp(min=1e-12)
 
 
+def last_valid_index(valid: torch.Tensor) -> torch.Tensor:
+    """Index of the last True along the last axis. valid [..., T] -> [...] int64 (0 if none)."""
+    t = valid.shape[-1]
+    steps = torch.arange(t, device=valid.device).expand_as(valid)
+    return torch.where(valid, steps, torch.zeros_like(steps)).amax(-1)
+
+
+def final_displacement(
+    loc: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """FDE at each agent's last valid step (step 0 where none is valid).
+
+    loc [..., K, T, 2], target [..., T, 2], valid [..., T] -> [..., K].
+    """
+    idx = last_valid_index(valid)  # [...]
+    k = loc.shape[-3]
+    g = target.gather(-2, idx[..., None, None].expand(*idx.shape, 1, 2))[..., 0, :]  # [..., 2]
+    y = loc.gather(-2, idx[..., None, None, None].expand(*idx.shape, k, 1, 2))[..., 0, :]
+    return torch.linalg.vector_norm(y - g[..., None, :], dim=-1)  # [..., K]
+
+
 def displacement_errors(
     loc: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """ADE over valid steps and FDE at the final step.
+    """ADE over the valid steps (0 where none is) and FDE at the last valid step.
 
     loc [..., K, T, 2], target [..., T, 2], valid [..., T] -> (ade [..., K], fde [..., K]).
     """
     d = torch.linalg.vector_norm(loc - target[..., None, :, :], dim=-1)  # [..., K, T]
     v = valid[..., None, :]
     ade = torch.where(v, d, torch.zeros_like(d)).sum(-1) / v.sum(-1).clamp(min=1)
-    return ade, d[..., -1]
+    return ade, final_displacement(loc, target, valid)
 
 
 def _pick(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -22,8 +22,10 @@ Classification (final iteration only, as the logits come from it): softmax focal
 ``world_logits [B, K]`` with target = the world of lowest mean FDE over the scene's scored
 agents (AV2's multi-agent criterion; all predicted agents if none is scored), averaged over
 scenes that have a predicted agent; and on ``mode_logits [B, A, K]`` with each predicted
-agent's lowest-FDE mode, averaged over predicted agents. FDE is taken at the final future
-step; for an agent whose final step is missing, at its last valid step.
+agent's lowest-FDE mode, averaged over predicted agents. FDE is the metrics' rule
+(`imr.evaluation.metrics_torch.final_displacement`: at the last valid step, the final one when
+observed). The regression winners differ on purpose: they use the paper's whole-path cost ``c``
+above, so that every step of a path, not only its end, decides which mode is trained.
 
 Everything numerical runs in float32 with autocast disabled, whatever the caller's precision.
 Padded / missing values in the target are never read (they are replaced before use), so they
@@ -39,6 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from imr.batch import Batch, Prediction
+from imr.evaluation.metrics_torch import final_displacement
 
 
 @dataclass(frozen=True)
@@ -102,25 +105,6 @@ def displacement_cost(
     ade = d.sum(-1) / v.sum(-1).clamp(min=1)
     mde = d.amax(-1) if d.shape[-1] > 0 else d.sum(-1)  # d >= 0, so 0-filled max is the masked max
     return 0.5 * ade + 0.5 * mde
-
-
-def last_valid_index(valid: torch.Tensor) -> torch.Tensor:
-    """Index of the last True along the last axis. valid [..., T] -> [...] int64 (0 if none)."""
-    t = valid.shape[-1]
-    steps = torch.arange(t, device=valid.device).expand_as(valid)
-    return torch.where(valid, steps, torch.zeros_like(steps)).amax(-1)
-
-
-def final_displacement(
-    loc: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
-) -> torch.Tensor:
-    """FDE at each agent's last valid step. loc [..., K, T, 2], target [..., T, 2], valid [..., T]
-    -> [..., K]."""
-    idx = last_valid_index(valid)  # [...]
-    k = loc.shape[-3]
-    g = target.gather(-2, idx[..., None, None].expand(*idx.shape, 1, 2))[..., 0, :]  # [..., 2]
-    y = loc.gather(-2, idx[..., None, None, None].expand(*idx.shape, k, 1, 2))[..., 0, :]
-    return torch.linalg.vector_norm(y - g[..., None, :], dim=-1)  # [..., K]
 
 
 def scene_agent_weights(batch: Batch) -> torch.Tensor:
