@@ -63,7 +63,7 @@ def av2_reference(pred: Prediction, batch: Batch) -> dict[str, float]:
         ma.append([w_ade[k], w_fde[k], w_brier[k], w_ade[k1], w_fde[k1]])
         actors += list(zip(w_miss[:, k], w_coll[:, k], w_miss[:, k1]))
     sa, ma, actors = np.mean(sa, 0), np.mean(ma, 0), np.mean(actors, 0)
-    names_sa = ["minADE6", "minFDE6", "MR6", "brierMinFDE6", "minADE1", "minFDE1", "MR1"]
+    names_sa = ["minADE6", "minFDE6", "MR6", "brier-minFDE6", "minADE1", "minFDE1", "MR1"]
     names_ma = ["avgMinADE6", "avgMinFDE6", "avgBrierMinFDE6", "avgMinADE1", "avgMinFDE1"]
     out = dict(zip(names_sa, sa)) | dict(zip(names_ma, ma))
     return out | dict(zip(["actorMR6", "actorCR6", "actorMR1"], actors))
@@ -115,7 +115,7 @@ def test_hand_made_scene():
     m.update(pred, batch)
     out = computed(m)
     assert out["minFDE2"] == pytest.approx(1.0) and out["minADE2"] == pytest.approx(0.5)
-    assert out["brierMinFDE2"] == pytest.approx(1.0 + (1 / 5) ** 2)
+    assert out["brier-minFDE2"] == pytest.approx(1.0 + (1 / 5) ** 2)
     assert out["MR2"] == 0.0
     # worlds: mean FDE (3, 2) -> world 1; mean ADE there (2.5 + 0.5) / 2
     assert out["avgMinFDE2"] == pytest.approx(2.0) and out["avgMinADE2"] == pytest.approx(1.5)
@@ -127,7 +127,7 @@ def test_hand_made_scene():
     m3 = ForecastMetrics(num_modes=2, collision_threshold=2.5)
     m3.update(pred, batch)
     assert computed(m3)["actorCR2"] == pytest.approx(1.0)
-    m2 = ForecastMetrics(num_modes=2, ade_criterion="ade")
+    m2 = ForecastMetrics(num_modes=2, ade_of="own")
     m2.update(pred, batch)
     assert computed(m2)["avgMinADE2"] == pytest.approx(1.5)  # world ADEs (1.5, 1.5)
 
@@ -254,6 +254,5 @@ def test_forecast_metrics_equal_numpy_on_partial_futures(seed):
                                              valid[s_idx, a_idx])
     multi = np_metrics.aggregate_world_errors(worlds, 6)
     ref = {k: v for k, v in (single | multi).items() if not k.startswith(("num_", "actorCR"))}
-    ref["brierMinFDE6"] = ref.pop("brier-minFDE6")
     for key, value in ref.items():
         assert ours[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key

@@ -67,7 +67,7 @@ def displacement_errors(
     return ade, fde
 
 
-def _check_choice(name: str, value: str, choices: Any) -> None:
+def check_choice(name: str, value: str, choices: Any) -> None:
     """Raise ``ValueError`` unless ``value`` is one of the ``Literal`` type ``choices``."""
     allowed = get_args(choices)
     if value not in allowed:
@@ -93,7 +93,7 @@ def single_agent_errors(
     miss_threshold: float = AV2_MISS_THRESHOLD_M,
 ) -> dict[str, np.ndarray]:
     """Per-agent single-agent metrics ``[N]`` of ``traj [N, K, T, 2]``, ``gt [N, T, 2]``, ``prob [N, K]``."""
-    _check_choice("ade_of", ade_of, AdeOf)
+    check_choice("ade_of", ade_of, AdeOf)
     K = traj.shape[1]
     ade, fde = displacement_errors(traj, gt, valid)  # [N, K]
     p = _normalise(prob)  # [N, K]
@@ -152,7 +152,7 @@ def world_errors(
 
     Returns scene values (floats) and per-actor ``missed`` / ``collided`` ``[M]`` at the best world.
     """
-    _check_choice("ade_of", ade_of, AdeOf)
+    check_choice("ade_of", ade_of, AdeOf)
     K = traj.shape[1]
     ade, fde = displacement_errors(traj, gt, valid)  # [M, K]
     world_ade, world_fde = ade.mean(0), fde.mean(0)  # [K]
@@ -171,7 +171,7 @@ def world_errors(
 
 def aggregate_world_errors(scenes: Iterable[dict], num_worlds: int, pooling: Pooling = "actor") -> dict[str, float]:
     """Dataset multi-agent metrics from per-scene `world_errors` results."""
-    _check_choice("pooling", pooling, Pooling)
+    check_choice("pooling", pooling, Pooling)
     scenes = list(scenes)
     K = num_worlds
     if not scenes:

@@ -25,13 +25,12 @@ count:
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 from torchmetrics import Metric
 
 from imr import constants
 from imr.batch import Batch, Prediction
+from imr.evaluation.metrics import AdeOf, check_choice
 from imr.geometry import to_global
 
 _SINGLE = ("sa_cases", "sa_ade", "sa_fde", "sa_miss", "sa_brier", "sa_ade1", "sa_fde1", "sa_miss1")
@@ -107,18 +106,15 @@ class ForecastMetrics(Metric):
         num_modes: int = constants.AV2_MAX_WORLDS,
         miss_threshold: float = constants.AV2_MISS_THRESHOLD_M,
         collision_threshold: float = constants.AV2_COLLISION_THRESHOLD_M,
-        ade_criterion: Literal["fde", "ade"] = "fde",
+        ade_of: AdeOf = "fde",
         **kwargs,
     ) -> None:
         super().__init__(**kwargs)
-        if ade_criterion not in ("fde", "ade"):
-            raise ValueError(
-                f"ForecastMetrics: ade_criterion must be 'fde' or 'ade', got {ade_criterion!r}"
-            )
+        check_choice("ForecastMetrics: ade_of", ade_of, AdeOf)
         self.num_modes = int(num_modes)
         self.miss_threshold = float(miss_threshold)
         self.collision_threshold = float(collision_threshold)
-        self.ade_criterion = ade_criterion
+        self.ade_of = ade_of
         for name in _SINGLE + _MULTI:
             self.add_state(name, default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
@@ -157,7 +153,7 @@ class ForecastMetrics(Metric):
         best = fde.argmin(-1)  # [C]
         top = prob.argmax(-1)
         min_fde = _pick(fde, best)
-        min_ade = _pick(ade, best) if self.ade_criterion == "fde" else ade.amin(-1)
+        min_ade = _pick(ade, best) if self.ade_of == "fde" else ade.amin(-1)
         self._add("sa_cases", torch.ones_like(min_fde))
         self._add("sa_fde", min_fde)
         self._add("sa_ade", min_ade)
@@ -193,7 +189,7 @@ class ForecastMetrics(Metric):
         self._add("ma_scenes", torch.ones_like(min_fde))
         self._add("ma_actors", n)
         self._add("ma_fde", min_fde)
-        by_fde = self.ade_criterion == "fde"
+        by_fde = self.ade_of == "fde"
         self._add("ma_ade", _pick(world_ade, best) if by_fde else world_ade.amin(-1))
         self._add("ma_brier", min_fde + (1.0 - _pick(prob, best)) ** 2)
         self._add("ma_fde1", _pick(world_fde, top))
@@ -223,7 +219,7 @@ class ForecastMetrics(Metric):
             f"minADE{k}": div(self.sa_ade, c),
             f"minFDE{k}": div(self.sa_fde, c),
             f"MR{k}": div(self.sa_miss, c),
-            f"brierMinFDE{k}": div(self.sa_brier, c),
+            f"brier-minFDE{k}": div(self.sa_brier, c),
             "minADE1": div(self.sa_ade1, c),
             "minFDE1": div(self.sa_fde1, c),
             "MR1": div(self.sa_miss1, c),

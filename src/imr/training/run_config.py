@@ -22,8 +22,8 @@ from imr.model.config import ModelConfig
 
 # Validation metrics (lower is better) a run can pick best.ckpt by: "val/<name><K>" with K
 # the model's num_modes or 1, as logged by imr.evaluation.metrics_torch.ForecastMetrics.
-MONITOR_NAMES = ("avgBrierMinFDE", "avgMinFDE", "avgMinADE", "actorMR", "brierMinFDE", "minFDE", "minADE", "MR")
-_MONITOR_RE = re.compile(r"val/(" + "|".join(MONITOR_NAMES) + r")(\d+)")
+MONITOR_NAMES = ("avgBrierMinFDE", "avgMinFDE", "avgMinADE", "actorMR", "brier-minFDE", "minFDE", "minADE", "MR")
+_MONITOR_RE = re.compile(r"val/(" + "|".join(map(re.escape, MONITOR_NAMES)) + r")(\d+)")
 
 
 @dataclass(frozen=True)
