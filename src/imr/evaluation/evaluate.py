@@ -45,7 +45,7 @@ from imr.evaluation.metrics import (
     Pooling,
     aggregate_world_errors,
     collisions,
-    single_agent_errors,
+    single_agent_metrics,
     world_errors,
 )
 from imr.inference.predictions import PredictionSet, ScenePrediction
@@ -293,12 +293,11 @@ class _Plausibility:
 
 
 def _aggregate_single(rows: list[tuple], ade_of: AdeOf) -> dict:
-    """Single-agent metrics of the focal tracks ``rows = [(traj [K,T,2], gt [T,2], valid [T], prob [K])]``."""
+    """`single_agent_metrics` of the focal tracks ``rows = [(traj [K,T,2], gt [T,2], valid [T], prob [K])]``."""
     if not rows:
         return {"num_agents": 0}
     traj, gt, valid, prob = (np.stack(x) for x in zip(*rows))
-    errs = single_agent_errors(traj, gt, prob, valid, ade_of)
-    return {k: float(v.mean()) for k, v in errs.items()} | {"num_agents": len(rows)}
+    return single_agent_metrics(traj, gt, prob, valid, ade_of)
 
 
 def evaluate_paths(

@@ -26,6 +26,7 @@ import numpy as np
 
 from imr.constants import SCORED_CATEGORIES
 from imr.data.eth_ucy import PROTOCOLS, keep_window
+from imr.evaluation.metrics import displacement_errors, single_agent_errors
 
 BOOTSTRAP_LEVEL = 0.95
 BOOTSTRAP_CHUNK = 64  # resamples drawn at once (memory: chunk x pedestrians indices)
@@ -76,15 +77,15 @@ def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
 
 def errors(traj: np.ndarray, gt: np.ndarray, prob: np.ndarray, window: np.ndarray) -> dict[str, np.ndarray]:
     """Per-pedestrian errors ``[N]`` of ``traj [N, K, T, 2]`` against ``gt [N, T, 2]`` (module doc);
-    the joint ones are spread over the window's pedestrians so that their mean is the metric."""
+    the joint ones are spread over the window's pedestrians so that their mean is the metric.
+    Displacements and the per-agent metrics are `imr.evaluation.metrics`'s."""
     K = traj.shape[1]
-    dist = np.linalg.norm(traj - gt[:, None], axis=-1)  # [N, K, T]
-    ade, fde = dist.mean(-1), dist[..., -1]  # [N, K]
+    own = single_agent_errors(traj, gt, prob, ade_of="own")
+    av2 = single_agent_errors(traj, gt, prob, ade_of="fde")
+    out = {f"minADE{K}": own[f"minADE{K}"], f"minADE{K}_av2": av2[f"minADE{K}"], f"minFDE{K}": av2[f"minFDE{K}"],
+           "minADE1": av2["minADE1"], "minFDE1": av2["minFDE1"]}
+    ade, fde = displacement_errors(traj, gt)  # [N, K]
     rows = np.arange(len(gt))
-    best = fde.argmin(-1)
-    top = prob.argmax(-1)
-    out = {f"minADE{K}": ade.min(-1), f"minADE{K}_av2": ade[rows, best], f"minFDE{K}": fde[rows, best],
-           "minADE1": ade[rows, top], "minFDE1": fde[rows, top]}
     _, inv = np.unique(window, return_inverse=True)
     for name, e in (("ADE", ade), ("FDE", fde)):
         per_world = np.zeros((inv.max() + 1, K))
