@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 
 import pytest
 import torch
@@ -14,15 +15,11 @@ from imr.bench import neighbors as bench_nb
 from imr.bench.common import model_config
 from imr.cli import main
 from imr.model.config import ModelConfig
+from imr.training.model_size import TINY_MODEL, model_overrides
 
 # small enough to run the whole model on the real scenes in a second or two
-TINY = [
-    "model.hidden_dim=16", "model.num_heads=2", "model.head_dim=8", "model.num_freq_bands=4",
-    "model.ffn_ratio=1", "model.num_agent_layers=1", "model.num_iterations=2",
-    "model.num_segments=2", "model.num_layers_per_block=1", "model.pl2pl_neighbors=8",
-    "model.pl2a_neighbors=8", "model.a2a_neighbors=8", "model.pl2m_neighbors=8",
-    "model.a2m_neighbors=8",
-]
+TINY = list(replace(TINY_MODEL, ffn_ratio=1).overrides() + model_overrides(
+    num_segments=2, pl2pl_neighbors=8, pl2a_neighbors=8, a2a_neighbors=8, pl2m_neighbors=8, a2m_neighbors=8))
 RELATIONS = ["pt2pl", "pl2pl", "temporal", "pl2a", "a2a", "t2m", "pl2m", "a2m"]
 
 
@@ -207,8 +204,7 @@ def test_fit_cli_memorises_two_scenes(capsys, tmp_path):
     """``imr bench fit`` on 2 scenes with a tiny model: the curve is written at every report
     step and training lowers the training minFDE6 (the diagnosis the bench exists for)."""
     out = tmp_path / "fit.json"
-    tiny = ["model.hidden_dim=16", "model.num_heads=2", "model.head_dim=8", "model.num_freq_bands=4",
-            "model.num_iterations=2", "model.anchor=none", "optim.lr=0.01"]
+    tiny = [*TINY_MODEL.overrides(), "model.anchor=none", "optim.lr=0.01"]
     args = ["bench", "fit", "--scenes", "2", "--batch-size", "2", "--steps", "30", "--every", "15",
             "--json", str(out)] + [a for s in tiny for a in ("--set", s)]
     assert main(args) == 0

@@ -29,7 +29,7 @@ class _RunsCode:
 
 
 def _fake_ckpt(tmp_path: Path) -> dict:
-    cfg = ModelConfig(**TINY_MODEL)
+    cfg = ModelConfig(**TINY_MODEL.fields())
     model = IMR(cfg)
     return {"state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
             "imr_config": {"model": to_dict(cfg)}, "epoch": 0, "global_step": 1}
@@ -58,7 +58,7 @@ def test_export_writes_weights_only_and_reloads_the_same_model(tmp_path):
     a, b = load_model(path), load_model(out)
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
-    assert a.cfg == b.cfg == ModelConfig(**TINY_MODEL)
+    assert a.cfg == b.cfg == ModelConfig(**TINY_MODEL.fields())
 
 
 def test_failed_atomic_save_keeps_the_previous_file(tmp_path):

@@ -23,9 +23,10 @@ from imr.data.cache_prep import build_index
 from imr.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import TINY_MODEL, synth_cache, tiny_config  # noqa: E402
+from imr.training.model_size import TINY_MODEL  # noqa: E402
+from train_helpers import synth_cache, tiny_config  # noqa: E402
 
-WRONG_HIDDEN_DIM = 2 * TINY_MODEL["hidden_dim"]
+WRONG_HIDDEN_DIM = 2 * TINY_MODEL.hidden_dim
 
 
 def _truncate(path: Path) -> None:
@@ -87,7 +88,7 @@ CASES = {
     "resume-empty-ckpt": (["train", "--resume", "{dir}/run_empty"], "train", "{dir}/run_empty/checkpoints/last.ckpt",
                           "empty file"),
     "resume-shape-change": (["train", "--resume", "{dir}/run", "--set", f"model.hidden_dim={WRONG_HIDDEN_DIM}"],
-                            "train", f"model.hidden_dim {TINY_MODEL['hidden_dim']} -> {WRONG_HIDDEN_DIM}",
+                            "train", f"model.hidden_dim {TINY_MODEL.hidden_dim} -> {WRONG_HIDDEN_DIM}",
                             "changes the model's shapes"),
     "resume-no-run": (["train", "--resume", "{dir}/norun", "--config", "{dir}/run.yaml"], "train", "{dir}/norun",
                       "nothing to resume"),

@@ -13,6 +13,7 @@ import torch
 
 from batch_factory import pad_batch, random_batch, transform_batch
 from imr.model import IMR, ModelConfig
+from imr.training.model_size import TINY_MODEL
 
 T_H, T_F = 8, 6
 
@@ -21,11 +22,10 @@ T_H, T_F = 8, 6
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def tiny(**kw) -> ModelConfig:
-    base = dict(hidden_dim=16, num_heads=2, head_dim=8, num_freq_bands=4, num_history=T_H,
-                num_future=T_F, num_modes=3, num_iterations=3, num_segments=2,
-                num_layers_per_block=1, num_agent_layers=1, time_span=3,
-                decoder_history_span=4, pl2pl_neighbors=4, pl2a_neighbors=4, a2a_neighbors=3,
-                pl2m_neighbors=5, a2m_neighbors=3, dropout=0.0)
+    base = TINY_MODEL.fields() | dict(
+        num_history=T_H, num_future=T_F, num_modes=3, num_iterations=3, num_segments=2, time_span=3,
+        decoder_history_span=4, pl2pl_neighbors=4, pl2a_neighbors=4, a2a_neighbors=3, pl2m_neighbors=5,
+        a2m_neighbors=3, dropout=0.0)
     base.update(kw)
     return ModelConfig(**base)
 

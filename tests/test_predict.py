@@ -18,14 +18,15 @@ from imr.model.config import ModelConfig
 from imr.model.imr import IMR
 from imr.inference.predict import PredictError, iteration_path, open_scenes, predict
 from imr.inference.predictions import read_predictions
+from imr.training.model_size import TINY_MODEL
 
 T_F = 12  # a short horizon keeps the tiny model fast
 
 
 def tiny_model(num_iterations: int = 3) -> IMR:
-    cfg = ModelConfig(hidden_dim=16, num_heads=2, head_dim=8, num_freq_bands=4, num_future=T_F, num_iterations=num_iterations,
-                      num_layers_per_block=1, pl2pl_neighbors=4, pl2a_neighbors=4, a2a_neighbors=4, pl2m_neighbors=4,
-                      a2m_neighbors=4, dropout=0.0)
+    cfg = ModelConfig(**TINY_MODEL.fields() | dict(
+        num_future=T_F, num_iterations=num_iterations, pl2pl_neighbors=4, pl2a_neighbors=4, a2a_neighbors=4,
+        pl2m_neighbors=4, a2m_neighbors=4, dropout=0.0))
     torch.manual_seed(0)
     return IMR(cfg).eval()
 

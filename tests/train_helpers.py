@@ -5,13 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from imr.config import apply_overrides, from_dict, load_yaml
+from imr.training.model_size import TINY_MODEL
 from imr.training.run_config import RunConfig
-
-# A model small enough for a CPU step in well under a second.
-TINY_MODEL = {
-    "hidden_dim": 16, "num_heads": 2, "head_dim": 8, "num_freq_bands": 4, "ffn_ratio": 2,
-    "num_iterations": 2, "num_layers_per_block": 1, "num_agent_layers": 1,
-}
 
 
 def make_cache(raw: Path, out: Path, source: str = "av2") -> Path:
@@ -33,7 +28,7 @@ def synth_cache(tmp: Path, num: int = 2, seed: int = 0) -> Path:
 def tiny_config(cache: Path, run_root: Path, overrides: list[str] = (), base: Path | None = None) -> RunConfig:
     """A CPU, float32, deterministic config on ``cache`` (train = val), built on ``base``
     (a YAML file) or the dataclass defaults with the tiny model."""
-    data = load_yaml(base) if base is not None else {"model": dict(TINY_MODEL)}
+    data = load_yaml(base) if base is not None else {"model": TINY_MODEL.fields()}
     fixed = [
         f"data.train_cache={cache}", f"data.val_cache={cache}", "data.batch_size=1",
         "data.val_batch_size=2", "data.num_workers=0", f"run_root={run_root}",

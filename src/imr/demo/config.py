@@ -5,10 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-TINY_MODEL = (  # --quick: a model that takes a CPU step in well under a second
-    "model.hidden_dim=16", "model.num_heads=2", "model.head_dim=8", "model.num_freq_bands=4",
-    "model.ffn_ratio=2", "model.num_iterations=2", "model.num_layers_per_block=1", "model.num_agent_layers=1",
-)
+from imr.training.model_size import TINY_MODEL
 
 
 @dataclass(frozen=True)
@@ -52,15 +49,12 @@ class DemoConfig:
 # --quick: a few scenes and a few training steps of a tiny model (what tests/test_demo.py runs)
 QUICK = DemoConfig(
     num_train=6, num_val=3, num_gallery=2, predict_batch_size=4, threads=1,
-    overrides=TINY_MODEL + (
+    overrides=TINY_MODEL.overrides() + (
         "trainer.max_epochs=1", "trainer.max_steps=3", "trainer.limit_val_batches=1", "trainer.val_check_interval=1.0",
         "trainer.num_sanity_val_steps=0", "trainer.accelerator=cpu", "trainer.devices=1",
         "trainer.log_every_n_steps=1", "data.batch_size=2", "data.val_batch_size=2", "data.num_workers=0",
     ),
 )
-
-
-
 
 
 class DemoError(RuntimeError):

@@ -26,6 +26,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from imr.training.model_size import FULL_MODEL, SMALL_MODEL, TINY_MODEL, model_overrides
+
 
 @dataclass(frozen=True)
 class Budget:
@@ -100,49 +102,43 @@ class Budget:
             raise ValueError(f"budget {self.name}: eth_protocol must be 'peers' or 'sgan', got {self.eth_protocol!r}")
 
 
-SMALL_NEIGHBOURS = ("model.pl2pl_neighbors=32", "model.pl2a_neighbors=16", "model.a2a_neighbors=8",
-                    "model.pl2m_neighbors=32", "model.a2m_neighbors=16")
-TINY_WIDTH = ("model.hidden_dim=16", "model.num_heads=2", "model.head_dim=8", "model.num_freq_bands=4",
-              "model.ffn_ratio=2", "model.num_layers_per_block=1", "model.num_agent_layers=1")
-SMALL_WIDTH = ("model.hidden_dim=32", "model.num_heads=4", "model.head_dim=8", "model.num_freq_bands=16",
-               "model.ffn_ratio=2", "model.num_layers_per_block=1", "model.num_agent_layers=1")
-FULL_WIDTH = ("model.hidden_dim=64", "model.num_heads=4", "model.head_dim=16", "model.num_freq_bands=32",
-              "model.ffn_ratio=4", "model.num_layers_per_block=2", "model.num_agent_layers=1")
+SMALL_NEIGHBOURS = model_overrides(pl2pl_neighbors=32, pl2a_neighbors=16, a2a_neighbors=8, pl2m_neighbors=32,
+                                   a2m_neighbors=16)
 
 TINY = Budget(
     name="tiny", num_train=8, num_val=4, max_steps=2, batch_size=2,
-    model=TINY_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=2",), lr=1e-3,
+    model=TINY_MODEL.overrides() + SMALL_NEIGHBOURS, lr=1e-3,
     seeds=(0,), ensemble_seeds=(0, 1), val_batches=1, num_figure_scenes=1, latency_repeats=1, latency_batches=1,
     eth_scenes=("zara1",), eth_max_rows=400, eth_max_steps=2, eth_batch_size=2, eth_val_every=1,
-    eth_model=TINY_WIDTH + ("model.num_iterations=2",), predict_batch_size=4, eth_val_batches=2, eth_bootstrap=50,
+    eth_model=TINY_MODEL.overrides(), predict_batch_size=4, eth_val_batches=2, eth_bootstrap=50,
 )
 SMALL = Budget(
     name="small", num_train=800, num_val=200, max_steps=120, batch_size=8,
-    model=SMALL_WIDTH + SMALL_NEIGHBOURS + ("model.num_iterations=3",), lr=2e-3,
+    model=SMALL_MODEL.overrides() + SMALL_NEIGHBOURS, lr=2e-3,
     seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=2, num_figure_scenes=3,
     latency_repeats=3, latency_batches=4,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=300,
-    eth_batch_size=8, eth_val_every=100, eth_model=SMALL_WIDTH + ("model.num_iterations=3",), eth_val_batches=20,
+    eth_batch_size=8, eth_val_every=100, eth_model=SMALL_MODEL.overrides(), eth_val_batches=20,
 )
 FULL = Budget(
     name="full", num_train=2000, num_val=400, max_steps=600, batch_size=8,
-    model=FULL_WIDTH + ("model.num_iterations=6",), lr=5e-4,
+    model=FULL_MODEL.overrides(), lr=5e-4,
     seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=10, num_figure_scenes=4,
     latency_repeats=5, latency_batches=8,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None, eth_max_steps=2000,
-    eth_batch_size=16, eth_val_every=250, eth_model=FULL_WIDTH + ("model.num_iterations=6",), eth_val_batches=100,
+    eth_batch_size=16, eth_val_every=250, eth_model=FULL_MODEL.overrides(), eth_val_batches=100,
 )
 # ETH/UCY converged plan: an epoch is ~150-200 batches of 16 training windows per scene;
 # ``eth_val_every`` larger than an epoch is capped to one epoch by the runner (one val per epoch).
 CONVERGED_EPOCHS = 30
 CONVERGED = Budget(
     name="converged", num_train=2000, num_val=400, max_steps=600, batch_size=8,
-    model=FULL_WIDTH + ("model.num_iterations=6",), lr=1e-3,
+    model=FULL_MODEL.overrides(), lr=1e-3,
     seeds=(0, 1, 2), ensemble_seeds=(0, 1, 2, 3, 4), val_batches=10, num_figure_scenes=4,
     latency_repeats=5, latency_batches=8,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None,
     eth_max_steps=CONVERGED_EPOCHS * 200, eth_epochs=CONVERGED_EPOCHS, eth_batch_size=16,
-    eth_val_every=10**9, eth_model=SMALL_WIDTH + ("model.num_iterations=3",),
+    eth_val_every=10**9, eth_model=SMALL_MODEL.overrides(),
     eth_seeds=(0, 1, 2), eth_val_batches=None, predict_batch_size=16,
 )
 # The learning curve's budget: >= 4000 training scenes and about an hour of training per run
