@@ -80,9 +80,10 @@ def _constants_from_stats(pf: pq.ParquetFile) -> dict | None:
     """The per-scenario columns (`_CONSTANT_COLUMNS`) from the footer statistics, or None.
 
     They repeat one value on every row, so where every row group's statistics say
-    ``min == max`` with no nulls the value is known without decoding the column (saves ~40 %
-    of the parquet read). Values of 64 bytes or more are not trusted (some writers truncate
-    long statistics); files without statistics (fastparquet) fall back to reading the columns.
+    ``min == max`` with no nulls the value is known without decoding the column (what that
+    saves: docs/benchmarks.md, "Measurements behind defaults"). Values of 64 bytes or more are
+    not trusted (some writers truncate long statistics); files without statistics (fastparquet)
+    fall back to reading the columns.
     """
     md = pf.metadata
     if md.num_rows == 0 or md.num_row_groups == 0:

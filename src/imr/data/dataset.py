@@ -4,7 +4,7 @@
 tensors; `to_global` / `to_agent_frame` are the one place where agent-frame trajectories
 go back to (or come from) the city frame.
 
-Choices the design leaves open (see DESIGN.md "Batch"):
+Choices made here (the paper and AV2 leave them open):
 
 - **Scene origin**: the focal track's position at ``t = T_h - 1`` if it has one there, else
   the mean of the agents valid at ``T_h - 1``, else the mean of every valid history

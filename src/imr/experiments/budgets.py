@@ -4,21 +4,22 @@ Three frozen budgets (`BUDGETS`); every experiment reads its sizes from the one 
 a table is always "this budget", never a mix:
 
 - ``tiny``: the CI check (tests/test_experiments.py): a handful of scenes, 2 training steps of
-  a 16-wide model, one seed (two for the ensemble). Numbers are meaningless; it proves the
+  `TINY_MODEL`, one seed (two for the ensemble). Numbers are meaningless; it proves the
   pipeline runs end to end.
-- ``small``: what a shared 2-core CPU affords: ~5 min of training per run (the demo's 32-wide
-  model, N = 3 decoder iterations, reduced neighbour sets, 120 steps of 8 scenes on 800
-  synthetic scenes). Far from the paper's recipe: compare rows with each other, not with the paper.
-- ``full``: ~10 min a run on a free multi-core CPU or any GPU (64-wide model, N = 6, 600 steps
+- ``small``: sized for a shared 2-core CPU (`SMALL_MODEL`, the demo's 32-wide model with N = 3
+  decoder iterations, reduced neighbour sets, 120 steps of 8 scenes on 800 synthetic scenes).
+  Far from the paper's recipe: compare rows with each other, not with the paper.
+- ``full``: sized for a free multi-core CPU or any GPU (`FULL_MODEL`, 64-wide, N = 6, 600 steps
   of 8 scenes on 2000 scenes).
-- ``converged``: the ETH/UCY training plan of issue 11 (synthetic sizes as ``full``): every
+- ``converged``: the ETH/UCY training plan (synthetic sizes as ``full``): every
   scene trained for ``CONVERGED_EPOCHS`` epochs of the peers' training windows, validated on
   the whole val/ split every epoch (the learning curve, and best.ckpt selected on it), three
   seeds, a bootstrap interval over test pedestrians. Hours of CPU: run it scene by scene
   (``--scenes``); every finished run is reused by the next invocation.
 
-Every run trains on one torch thread by default: on a machine whose cores are busy, two
-threads were ~10x slower per step than one here (thread oversubscription).
+Every run trains on one torch thread by default (``Budget.threads``), against thread
+oversubscription on a machine whose cores are busy; the run lengths and thread timings behind
+these choices are in docs/benchmarks.md ("Measurements behind defaults").
 """
 
 from __future__ import annotations

@@ -213,7 +213,7 @@ def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Exp
             from threadpoolctl import threadpool_limits
 
             t0 = time.perf_counter()
-            with threadpool_limits(1):  # k-means on a busy CPU: one OpenMP thread is ~15x faster here
+            with threadpool_limits(1):  # one OpenMP thread for k-means on a busy CPU (docs/benchmarks.md)
                 write_predictions(ensemble(psets, mode=mode), path)
             write_marker(path, {"key": key, "done": True, "seconds": time.perf_counter() - t0})
         ens = read_predictions(path)

@@ -1,6 +1,6 @@
 """IMR's mode-world weighted regression loss and the confidence (focal) losses.
 
-Per decoder iteration ``i`` (DESIGN.md, "Loss"), with ``d[a,k,t] = ||y - g||`` on valid
+Per decoder iteration ``i``, with ``d[a,k,t] = ||y - g||`` on valid
 future steps:
 
 - ``ADE[a,k]`` = masked mean of ``d``, ``MDE[a,k]`` = masked max of ``d``,
