@@ -148,3 +148,27 @@ def test_viz_cli_iteration_panels(av2_dirs, tmp_path):
     assert main(["viz", "--pred", str(pred), "--data", str(train), "--scenario", av2_dirs[0].name, "--iterations",
                  "--out", str(out), "--dpi", "40"]) == 0
     assert out.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_draw_scene_output_is_unchanged_on_a_fixed_synthetic_scene(tmp_path):
+    """What draw_scene puts on the axes for one fixed scene (synth seed 3, cv_multi, routes): the
+    artists by kind, the lines by colour and layer, the labels and the drawn coordinates, as
+    recorded before draw_scene was split into helpers."""
+    from collections import Counter
+
+    from imr.data.synth import generate_dataset, read_sidecar
+    from imr.inference.predict import open_scenes
+
+    (sid,) = generate_dataset(tmp_path / "syn", 1, seed=3, progress=False)
+    scene = open_scenes(tmp_path / "syn")[0]
+    ax = Figure().add_subplot()
+    draw_scene(ax, scene, baseline_predictions(scene), routes=read_sidecar(tmp_path / "syn" / sid))
+    kinds = Counter(type(c).__name__ for c in ax.get_children())
+    assert kinds == {"Line2D": 92, "Rectangle": 16, "LineCollection": 7, "Annotation": 7, "Spine": 4, "Text": 3,
+                     "PatchCollection": 2, "Circle": 1, "AnchoredSizeBar": 1, "XAxis": 1, "YAxis": 1, "Legend": 1}
+    lines = Counter((line.get_color(), line.get_zorder()) for line in ax.get_lines())
+    assert lines == {("#1f5fbf", 4): 60, ("#8fbf8f", 5): 11, ("#ff7f0e", 4.5): 10, ("#8e44ad", 4.6): 6,
+                     ("#2ca02c", 5): 4, ("#d62728", 5): 1}
+    assert [t.get_text() for t in ax.texts] == ["0.35", "0.15", "0.15", "0.15", "0.10", "0.10", "focal"]
+    drawn = sum(np.asarray(line.get_xydata()).sum() for line in ax.get_lines())
+    assert drawn == pytest.approx(31143220.2, abs=0.5)

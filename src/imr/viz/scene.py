@@ -132,76 +132,150 @@ def draw_scene(ax: Axes, scene: Scene, pred: ScenePrediction | None = None, benc
     ``agents``: draw predictions of the scored/focal agents only (default) or of every predicted agent.
     ``routes``: synthetic route alternatives (``read_sidecar``), drawn dashed in purple: the
     futures the agent would have driven on each open route (probability > 0).
+    Layers, bottom to top, each one helper: map, predictions, routes, tracks, focal marker,
+    then the frame (crop, scale bar), the legend and the title.
     """
     check_prediction(scene, pred)
     box = crop_box(scene, pred, routes=routes) if box is None else box
-    ag, H = scene.agents, scene.num_history
     draw_map(ax, scene.map, box)
     scored = set(_scored(scene).tolist())
-    now = ag.valid[:, H - 1]
-    dynamic = np.isin(ag.type, [int(t) for t in DYNAMIC_OBJECT_TYPES])
-    # predictions
     if pred is not None:
-        prob = pred.world_probability[None].repeat(pred.num_agents, 0) if benchmark == "multi" else pred.mode_probability  # [A_s, K]
-        rows = {str(t): i for i, t in enumerate(ag.track_id)}
-        for a, tid in enumerate(pred.track_id):
-            i = rows[str(tid)]
-            if agents == "scored" and i not in scored:
-                continue
-            p = prob[a] / max(prob[a].max(), 1e-12)  # [K] relative to the most likely world
-            start = ag.position[i, H - 1] if now[i] else pred.trajectory[a, 0, 0]
-            labelled: list[np.ndarray] = []  # endpoints already carrying a label
-            for k in np.argsort(-prob[a], kind="stable"):
-                end = pred.trajectory[a, k, -1]
-                if label_probabilities and (i == scene.focal_index or (scene.focal_index < 0 and a == 0)) and all(
-                    np.linalg.norm(end - e) > LABEL_SPACING * (box[1] - box[0]) for e in labelled
-                ):  # most likely first; a label that would cover another is left out
-                    labelled.append(end)
-                    ax.annotate(f"{prob[a, k]:.2f}", end, xytext=(4, 3), textcoords="offset points", fontsize=7,
-                                color=PREDICTED, zorder=7, clip_on=True,
-                                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75))
-            for k in np.argsort(prob[a], kind="stable"):  # most likely drawn last (on top)
-                xy = np.vstack([start, pred.trajectory[a, k]])  # [T_f + 1, 2]
-                ax.plot(xy[:, 0], xy[:, 1], color=PREDICTED, alpha=0.25 + 0.75 * p[k], lw=0.8 + 1.6 * p[k],
-                        zorder=4, solid_capstyle="round")
-                ax.plot(*xy[-1], "o", color=PREDICTED, ms=2.5 + 2.5 * p[k], alpha=0.35 + 0.65 * p[k], zorder=4)
-    # route alternatives (synthetic ground-truth multimodality)
-    for tid, alt in (routes or {}).items():
-        rows_ = np.flatnonzero(ag.track_id.astype(str) == str(tid))
-        if not len(rows_) or not now[rows_[0]]:
+        _draw_predictions(ax, scene, pred, benchmark, scored if agents == "scored" else None,
+                          box if label_probabilities else None)
+    _draw_routes(ax, scene, routes or {})
+    _draw_tracks(ax, scene, scored)
+    _draw_focal_marker(ax, scene, box)
+    _frame(ax, box)
+    if legend:
+        _legend(ax, scene, pred, benchmark, bool(routes))
+    if title is not None:
+        ax.set_title(title, fontsize=9)
+    return box
+
+
+def _now(scene: Scene) -> np.ndarray:
+    """``[A]`` bool: the agent is observed at ``t = T_h - 1`` (its box is drawn)."""
+    return scene.agents.valid[:, scene.num_history - 1]
+
+
+def _draw_predictions(ax: Axes, scene: Scene, pred: ScenePrediction, benchmark: Benchmark, only: set[int] | None,
+                      label_box: tuple[float, float, float, float] | None) -> None:
+    """Every predicted agent's K trajectories (``only``: scene agent indices to draw, None = all);
+    the focal agent's (else the first predicted agent's) endpoints get probability labels
+    unless ``label_box`` (the crop, which sets the label spacing) is None."""
+    ag, H = scene.agents, scene.num_history
+    now = _now(scene)
+    prob = pred.world_probability[None].repeat(pred.num_agents, 0) if benchmark == "multi" else pred.mode_probability  # [A_s, K]
+    rows = {str(t): i for i, t in enumerate(ag.track_id)}
+    for a, tid in enumerate(pred.track_id):
+        i = rows[str(tid)]
+        if only is not None and i not in only:
             continue
-        start = ag.position[rows_[0], H - 1]
+        start = ag.position[i, H - 1] if now[i] else pred.trajectory[a, 0, 0]
+        if label_box is not None and (i == scene.focal_index or (scene.focal_index < 0 and a == 0)):
+            _label_endpoints(ax, pred.trajectory[a, :, -1], prob[a], label_box)
+        _draw_modes(ax, start, pred.trajectory[a], prob[a])
+
+
+def _label_endpoints(ax: Axes, ends: np.ndarray, prob: np.ndarray, box: tuple[float, float, float, float]) -> None:
+    """Probability labels at the endpoints ``ends [K, 2]``, most likely first; a label that would
+    cover another (closer than `LABEL_SPACING` of the box width) is left out."""
+    labelled: list[np.ndarray] = []
+    for k in np.argsort(-prob, kind="stable"):
+        end = ends[k]
+        if all(np.linalg.norm(end - e) > LABEL_SPACING * (box[1] - box[0]) for e in labelled):
+            labelled.append(end)
+            ax.annotate(f"{prob[k]:.2f}", end, xytext=(4, 3), textcoords="offset points", fontsize=7,
+                        color=PREDICTED, zorder=7, clip_on=True,
+                        bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75))
+
+
+def _draw_modes(ax: Axes, start: np.ndarray, traj: np.ndarray, prob: np.ndarray) -> None:
+    """One agent's K trajectories ``traj [K, T_f, 2]`` from ``start [2]``; opacity and width grow
+    with ``prob [K]`` relative to the most likely, which is drawn last (on top)."""
+    p = prob / max(prob.max(), 1e-12)  # [K]
+    for k in np.argsort(prob, kind="stable"):
+        xy = np.vstack([start, traj[k]])  # [T_f + 1, 2]
+        ax.plot(xy[:, 0], xy[:, 1], color=PREDICTED, alpha=0.25 + 0.75 * p[k], lw=0.8 + 1.6 * p[k],
+                zorder=4, solid_capstyle="round")
+        ax.plot(*xy[-1], "o", color=PREDICTED, ms=2.5 + 2.5 * p[k], alpha=0.35 + 0.65 * p[k], zorder=4)
+
+
+def _draw_routes(ax: Axes, scene: Scene, routes: dict) -> None:
+    """The synthetic route alternatives (track id -> `RouteAlternatives`) with probability > 0,
+    from the agent's position at ``T_h - 1``, dashed."""
+    ag, H = scene.agents, scene.num_history
+    now = _now(scene)
+    for tid, alt in routes.items():
+        rows = np.flatnonzero(ag.track_id.astype(str) == str(tid))
+        if not len(rows) or not now[rows[0]]:
+            continue
+        start = ag.position[rows[0], H - 1]
         for fut, p_r in zip(alt.futures, alt.probabilities):
             if p_r > 0:
                 xy = np.vstack([start, fut])
                 ax.plot(xy[:, 0], xy[:, 1], color=ROUTE, lw=1.5, ls=(0, (3, 2)), alpha=0.95, zorder=4.6)
-    # ground truth future and history
+
+
+def _draw_tracks(ax: Axes, scene: Scene, scored: set[int]) -> None:
+    """History of every observed moving or scored agent; ground-truth future of the scored ones;
+    boxes at ``T_h - 1``. One agent after the other (the draw order of equal layers)."""
+    ag, H = scene.agents, scene.num_history
+    now = _now(scene)
+    dynamic = np.isin(ag.type, [int(t) for t in DYNAMIC_OBJECT_TYPES])
     for i in range(ag.num_agents):
         hist = ag.valid[i, :H]
         if not hist.any() or not (dynamic[i] or i in scored):
             continue
         main = i in scored
-        color = FOCAL if i == scene.focal_index else HISTORY
-        h = ag.position[i, :H][hist]
-        ax.plot(h[:, 0], h[:, 1], color=color if main else OTHER, lw=2.2 if main else 1.0, alpha=1.0 if main else 0.8,
-                zorder=5, solid_capstyle="round")
-        fut = ag.valid[i, H:]
-        if main and fut.any():
-            f = np.vstack([ag.position[i, H - 1:H], ag.position[i, H:][fut]]) if now[i] else ag.position[i, H:][fut]
-            ax.plot(f[:, 0], f[:, 1], color=FUTURE, lw=2.0, zorder=4.5, solid_capstyle="round")
-            ax.plot(*f[-1], "*", color=FUTURE, ms=10, mec="black", mew=0.5, zorder=4.5)
+        _draw_history(ax, scene, i, main)
+        if main and ag.valid[i, H:].any():
+            _draw_future(ax, scene, i)
         if now[i]:
-            size = BOX_SIZE.get(int(ag.type[i]), DEFAULT_BOX)
-            face = FOCAL if i == scene.focal_index else EGO if i == scene.av_index else (HISTORY if main else "#b8d8b8")
-            _box(ax, ag.position[i, H - 1], float(ag.heading[i, H - 1]), size, facecolor=face, edgecolor="black",
-                 lw=0.6, zorder=3, alpha=0.8)
-    f_i = scene.focal_index
-    if 0 <= f_i < ag.num_agents and now[f_i]:
-        ax.add_patch(Circle(tuple(ag.position[f_i, H - 1]), 0.025 * (box[1] - box[0]), facecolor="none",
-                            edgecolor=FOCAL, lw=1.6, zorder=6))  # halo: the focal box can hide under lines
-        ax.annotate("focal", ag.position[f_i, H - 1], xytext=(-10, 10), textcoords="offset points", fontsize=8,
-                    color=FOCAL, weight="bold", zorder=7, ha="right", clip_on=True,
-                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=FOCAL, lw=0.6, alpha=0.85))
+            _draw_box(ax, scene, i, main)
+
+
+def _draw_history(ax: Axes, scene: Scene, i: int, main: bool) -> None:
+    """Agent ``i``'s observed positions: bold (focal red, else green) if ``main``, else faint."""
+    ag, H = scene.agents, scene.num_history
+    color = FOCAL if i == scene.focal_index else HISTORY
+    h = ag.position[i, :H][ag.valid[i, :H]]
+    ax.plot(h[:, 0], h[:, 1], color=color if main else OTHER, lw=2.2 if main else 1.0, alpha=1.0 if main else 0.8,
+            zorder=5, solid_capstyle="round")
+
+
+def _draw_future(ax: Axes, scene: Scene, i: int) -> None:
+    """Agent ``i``'s valid ground-truth future (joined to ``T_h - 1`` if observed there) and its end star."""
+    ag, H = scene.agents, scene.num_history
+    fut = ag.valid[i, H:]
+    f = np.vstack([ag.position[i, H - 1:H], ag.position[i, H:][fut]]) if _now(scene)[i] else ag.position[i, H:][fut]
+    ax.plot(f[:, 0], f[:, 1], color=FUTURE, lw=2.0, zorder=4.5, solid_capstyle="round")
+    ax.plot(*f[-1], "*", color=FUTURE, ms=10, mec="black", mew=0.5, zorder=4.5)
+
+
+def _draw_box(ax: Axes, scene: Scene, i: int, main: bool) -> None:
+    """Agent ``i``'s box at ``T_h - 1``, sized by its type: focal red, ego dark grey, others green."""
+    ag, H = scene.agents, scene.num_history
+    size = BOX_SIZE.get(int(ag.type[i]), DEFAULT_BOX)
+    face = FOCAL if i == scene.focal_index else EGO if i == scene.av_index else (HISTORY if main else "#b8d8b8")
+    _box(ax, ag.position[i, H - 1], float(ag.heading[i, H - 1]), size, facecolor=face, edgecolor="black",
+         lw=0.6, zorder=3, alpha=0.8)
+
+
+def _draw_focal_marker(ax: Axes, scene: Scene, box: tuple[float, float, float, float]) -> None:
+    """A halo and a ``focal`` label on the focal agent at ``T_h - 1`` (its box can hide under lines)."""
+    ag, f_i = scene.agents, scene.focal_index
+    if not (0 <= f_i < ag.num_agents and _now(scene)[f_i]):
+        return
+    xy = ag.position[f_i, scene.num_history - 1]
+    ax.add_patch(Circle(tuple(xy), 0.025 * (box[1] - box[0]), facecolor="none", edgecolor=FOCAL, lw=1.6, zorder=6))
+    ax.annotate("focal", xy, xytext=(-10, 10), textcoords="offset points", fontsize=8,
+                color=FOCAL, weight="bold", zorder=7, ha="right", clip_on=True,
+                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=FOCAL, lw=0.6, alpha=0.85))
+
+
+def _frame(ax: Axes, box: tuple[float, float, float, float]) -> None:
+    """Crop to ``box`` in equal aspect, no ticks, white background, and a scale bar."""
     x0, x1, y0, y1 = box
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
@@ -212,26 +286,26 @@ def draw_scene(ax: Axes, scene: Scene, pred: ScenePrediction | None = None, benc
     bar = _nice_length(x1 - x0)
     ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", "lower left", pad=0.5, sep=3, frameon=True,
                                   size_vertical=(y1 - y0) / 250, fontproperties={"size": 8}))
-    if legend:
-        handles = [
-            Line2D([], [], color=HISTORY, lw=2.2, label="history (scored)"),
-            Line2D([], [], color=OTHER, lw=1.0, label="history (others)"),
-        ]
-        if scene.num_future > 0:
-            handles.append(Line2D([], [], color=FUTURE, lw=2.0, marker="*", ms=8, mec="black", mew=0.5, label="ground truth"))
-        if routes:
-            handles.append(Line2D([], [], color=ROUTE, lw=1.4, ls=(0, (3, 2)), label="possible routes"))
-        if pred is not None:
-            handles.append(Line2D([], [], color=PREDICTED, lw=2.0, marker="o", ms=4,
-                                  label="predicted worlds" if benchmark == "multi" else "predicted modes"))
-        if scene.focal_index >= 0:
-            handles.append(Line2D([], [], color=FOCAL, lw=2.2, marker="s", mec="black", mew=0.5, ms=6, label="focal agent"))
-        if scene.av_index >= 0 and now[scene.av_index]:
-            handles.append(Patch(facecolor=EGO, edgecolor="black", label="ego (AV)"))
-        ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
-    if title is not None:
-        ax.set_title(title, fontsize=9)
-    return box
+
+
+def _legend(ax: Axes, scene: Scene, pred: ScenePrediction | None, benchmark: Benchmark, routes: bool) -> None:
+    """A legend with an entry for each kind of thing drawn."""
+    handles = [
+        Line2D([], [], color=HISTORY, lw=2.2, label="history (scored)"),
+        Line2D([], [], color=OTHER, lw=1.0, label="history (others)"),
+    ]
+    if scene.num_future > 0:
+        handles.append(Line2D([], [], color=FUTURE, lw=2.0, marker="*", ms=8, mec="black", mew=0.5, label="ground truth"))
+    if routes:
+        handles.append(Line2D([], [], color=ROUTE, lw=1.4, ls=(0, (3, 2)), label="possible routes"))
+    if pred is not None:
+        handles.append(Line2D([], [], color=PREDICTED, lw=2.0, marker="o", ms=4,
+                              label="predicted worlds" if benchmark == "multi" else "predicted modes"))
+    if scene.focal_index >= 0:
+        handles.append(Line2D([], [], color=FOCAL, lw=2.2, marker="s", mec="black", mew=0.5, ms=6, label="focal agent"))
+    if scene.av_index >= 0 and _now(scene)[scene.av_index]:
+        handles.append(Patch(facecolor=EGO, edgecolor="black", label="ego (AV)"))
+    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
 
 
 def _title(scene: Scene, pred: ScenePrediction | None, extra: str = "") -> str:
