@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr ensemble --help` and argument errors stay fast
     from imr.inference.ensemble import ensemble
     from imr.inference.predictions import PredictionFormatError, read_predictions, write_predictions
 

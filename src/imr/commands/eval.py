@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from imr.commands._errors import USER_ERRORS, fail
+from imr.io import atomic_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,13 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def write_json(obj: dict, path: Path) -> None:
     """``obj`` as indented JSON at ``path``, atomically."""
-    from imr.io import atomic_output
-
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr eval --help` and argument errors stay fast
     from imr.evaluation.evaluate import evaluate_paths, format_results
 
     try:

@@ -9,6 +9,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from imr.commands._errors import fail
+from imr.data.cache import PrepError
+from imr.experiments import run_experiment
 from imr.experiments.budgets import BUDGETS
 
 NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "learning_curve", "eth_ucy")
@@ -32,10 +35,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.commands._errors import fail
-    from imr.data.cache import PrepError
-    from imr.experiments import run_experiment
-
     if args.out.exists() and not args.out.is_dir():
         return fail("experiment", f"--out {args.out}: not a folder")
     if args.seeds is not None and (bad := [s for s in args.seeds if s < 0]):

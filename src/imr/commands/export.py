@@ -14,6 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr export --help` and argument errors stay fast
     from imr.inference.checkpoint import UnsafeCheckpointError, export_weights, sidecar_path
 
     try:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from imr.commands._errors import USER_ERRORS, fail
+from imr.constants import AV2_NUM_FUTURE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,28 +37,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.constants import AV2_NUM_FUTURE
+    # lazy: the library loads torch / pyarrow; `imr predict --help` and argument errors stay fast
+    from imr.inference.baselines import Baseline
+    from imr.inference.checkpoint import UnsafeCheckpointError, load_model
+    from imr.inference.oracle import MissingSidecarError, predict_oracle
     from imr.inference.predict import num_future_of, open_scenes, predict, resolve_device
 
     errors: tuple[type[BaseException], ...] = USER_ERRORS
     try:
         scenes = open_scenes(args.data)
         if args.baseline == "oracle":
-            from imr.inference.oracle import MissingSidecarError, predict_oracle
-
             errors = (*USER_ERRORS, MissingSidecarError)
             pset = predict_oracle(scenes, args.out, args.num_modes, args.oracle, limit=args.limit)
             print(f"imr predict: {len(pset)} scenes, {pset.source} -> {args.out}", file=sys.stderr)
             return 0
         if args.baseline:
-            from imr.inference.baselines import Baseline
-
             t_f, dt = num_future_of(scenes, AV2_NUM_FUTURE)
             model = Baseline(args.baseline, args.num_future or t_f, args.num_modes, dt)
             source = repr(model)
         else:
-            from imr.inference.checkpoint import UnsafeCheckpointError, load_model  # torch, only when a model is used
-
             errors = (*USER_ERRORS, UnsafeCheckpointError)
             model = load_model(args.ckpt, map_location=resolve_device(args.device))
             source = f"imr:{args.ckpt}"

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from imr.commands._errors import fail
+from imr.data.cache_prep import DEFAULT_SHARD_SIZE
 
 MAX_LISTED_FAILURES = 20
 
@@ -22,8 +23,6 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from imr.data.cache_prep import DEFAULT_SHARD_SIZE
-
     parser.add_argument("--source", choices=["av2", "synth", "eth_ucy"], help="raw data format")
     parser.add_argument("--raw", type=Path, help="folder of scenario folders (av2, synth) or *.txt files (eth_ucy)")
     parser.add_argument("--out", type=Path, required=True, help="cache folder (created; reused to resume)")
@@ -45,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr prep --help` and argument errors stay fast
     from imr.data.cache import CacheError, PrepError, merge_caches, prep
 
     try:

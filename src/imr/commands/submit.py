@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr submit --help` and argument errors stay fast
     from imr.inference.predictions import read_predictions
     from imr.inference.submission import check_with_av2, required_tracks, write_submission
 
@@ -26,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
         pset = read_predictions(args.pred)
         required = None
         if args.data is not None:
-            from imr.inference.predict import open_scenes
+            from imr.inference.predict import open_scenes  # lazy: torch, only with --data
 
             required = required_tracks(iter(open_scenes(args.data)), args.benchmark)
         out = write_submission(pset, args.benchmark, args.out, required=required)

@@ -51,6 +51,7 @@ def _check_out(out: Path | None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr synth --help` and argument errors stay fast
     from imr.data.synth import dataset_stats, generate_dataset
 
     for option, value, low in (("--num", args.num, 0), ("--split-offset", args.split_offset, 0),

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from imr.commands._errors import fail
+from imr.config import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,8 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads torch / pyarrow; `imr train --help` and argument errors stay fast
     from imr.inference.checkpoint import CheckpointError, UnsafeCheckpointError
-    from imr.config import ConfigError
     from imr.data.cache_format import CacheError
     from imr.training.datamodule import EmptyCacheError, MissingCacheError
     from imr.training.run_config import load_run_config

@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _iteration_sets(pred: Path):
     """The per-iteration prediction sets beside ``pred``, in iteration order."""
+    # lazy: the library loads matplotlib / torch; `imr viz --help` and argument errors stay fast
     from imr.inference.predict import iteration_path
     from imr.inference.predictions import read_predictions
 
@@ -47,6 +48,7 @@ def _iteration_sets(pred: Path):
 
 def _routes(scenes, sid: str):
     """The synthetic route sidecar of scenario ``sid`` when the data are scenario folders that have one."""
+    # lazy: the library loads matplotlib / torch; `imr viz --help` and argument errors stay fast
     from imr.inference.predict import ScenarioFolders
 
     if not isinstance(scenes, ScenarioFolders):
@@ -60,6 +62,7 @@ def _routes(scenes, sid: str):
 
 
 def _draw(scenes, sid, pset, iter_sets, args):
+    # lazy: the library loads matplotlib / torch; `imr viz --help` and argument errors stay fast
     from imr.viz.scene import iterations_figure, scene_figure
 
     scene = scenes[scenes.index_of(sid)]
@@ -73,6 +76,7 @@ def _draw(scenes, sid, pset, iter_sets, args):
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the library loads matplotlib / torch; `imr viz --help` and argument errors stay fast
     from imr.inference.predict import open_scenes
     from imr.inference.predictions import read_predictions
     from imr.viz.scene import save_figure

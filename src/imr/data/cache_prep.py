@@ -23,6 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): CacheLock does not lock
+    fcntl = None
+
+from tqdm import tqdm
+
 from imr.data.cache_format import FORMAT_NAME, FORMAT_VERSION, INDEX_NAME, write_json
 from imr.data.cache_chunk import build_chunk, finished_status, stale_inputs
 from imr.data.cache_inputs import CHUNK_FILE_RE, TMP_FILE_RE, check_out_folder, duplicate_scenario_id
@@ -140,11 +147,8 @@ class CacheLock:
     def __enter__(self) -> "CacheLock":
         self._f = open(self.path, "a+b")
         try:
-            import fcntl
-
-            fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except ImportError:  # not POSIX: no lock
-            pass
+            if fcntl is not None:  # not POSIX: no lock
+                fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
             self._f.close()
             raise PrepError(f"{self.path.parent}: another `imr prep` is writing this cache ({e})") from e
@@ -249,8 +253,6 @@ def prep(
              "keep": old.get(c, (None, []))[1]}
             for c in mine if c not in statuses
         ]
-        from tqdm import tqdm
-
         bar = tqdm(total=sum(len(chunks[c]) for c in mine), initial=reused, unit="input", desc=f"prep {source}",
                    file=sys.stderr, disable=not progress, dynamic_ncols=True)
         failed = sum(len(st["failures"]) for st in statuses.values())

@@ -38,6 +38,7 @@ import numpy as np
 
 from imr.constants import AV2_MISS_THRESHOLD_M, SCORED_CATEGORIES
 from imr.data.av2 import read_scenario, scenario_folders
+from imr.data.cache import SceneCache
 from imr.data.scene import Scene
 from imr.evaluation.drivable import ROAD_VEHICLE_TYPES, drivable_compliance, path_ratio
 from imr.evaluation.metrics import (
@@ -48,7 +49,7 @@ from imr.evaluation.metrics import (
     single_agent_metrics,
     world_errors,
 )
-from imr.inference.predictions import PredictionSet, ScenePrediction
+from imr.inference.predictions import PredictionSet, ScenePrediction, read_predictions
 
 Benchmark = Literal["multi", "single", "both"]
 
@@ -73,8 +74,6 @@ class GroundTruth:
 
     def __iter__(self) -> Iterator[tuple[Scene, dict | None]]:
         if self.kind == "cache":
-            from imr.data.cache import SceneCache
-
             cache = SceneCache(self.path)
             for i in range(len(cache)):
                 yield cache[i], None
@@ -85,7 +84,7 @@ class GroundTruth:
 
 def _read_routes(folder: Path) -> dict | None:
     """The synthetic route sidecar of a scenario folder, or None where there is none."""
-    try:
+    try:  # lazy: imr.data.synth loads torch, which scoring does not need otherwise
         from imr.data.synth import read_sidecar
     except ImportError:
         return None
@@ -304,8 +303,6 @@ def evaluate_paths(
     predictions: str | os.PathLike, data: str | os.PathLike, benchmark: Benchmark = "both", **kwargs
 ) -> dict:
     """`evaluate` of a prediction file on a data folder or cache (what ``imr eval`` calls)."""
-    from imr.inference.predictions import read_predictions
-
     return evaluate(read_predictions(predictions), load_ground_truth(data), benchmark, **kwargs)
 
 

@@ -28,14 +28,25 @@ The published rows are read from the shared data README (not copied into the cod
 
 from __future__ import annotations
 
+import csv
 import math
 import re
+import shutil
 import time
 from pathlib import Path
 
-
+from imr.config import apply_overrides, from_dict, load_yaml
+from imr.constants import ETH_UCY_FREQ_HZ, ETH_UCY_NUM_FUTURE
+from imr.data.cache import SceneCache, prep
+from imr.experiments.eth_metrics import protocol_metrics
+from imr.experiments.eth_report import add_sections
 from imr.experiments.runner import CPU_TRAINER, REPO_ROOT, Workspace
 from imr.experiments.specs import ExperimentResult
+from imr.inference.baselines import Baseline
+from imr.inference.checkpoint import load_model
+from imr.paths import shared_data_dir
+from imr.pipeline.markers import done, stage_key, write_marker
+from imr.training.run_config import RunConfig
 
 ETH_CONFIG = REPO_ROOT / "configs" / "eth_ucy.yaml"
 # The protocol (8 -> 12 steps, K = 20, no map, selection on val/minFDE20) is configs/eth_ucy.yaml;
@@ -46,8 +57,6 @@ ETH_FIXED = ("data.source=eth_ucy", "model.num_modes=20", "model.use_map=false")
 def eth_raw(ws: Workspace, scene: str, split: str) -> Path:
     """The raw folder of ``scene/split``: the shared data itself, or (``eth_max_rows``) copies of
     the first rows of every file under the workspace (never inside the repository)."""
-    from imr.paths import shared_data_dir
-
     src = shared_data_dir() / "eth_ucy" / scene / split
     if not src.is_dir():
         raise FileNotFoundError(f"{src}: ETH/UCY split not found; set IMR_SHARED_DATA to the shared data folder")
@@ -67,11 +76,6 @@ def eth_raw(ws: Workspace, scene: str, split: str) -> Path:
 
 def eth_cache(ws: Workspace, scene: str, split: str) -> tuple[Path, dict]:
     """``imr prep --source eth_ucy`` of ``scene/split`` into the workspace: (cache, marker)."""
-    import shutil
-
-    from imr.data.cache import prep
-    from imr.pipeline.markers import done, stage_key, write_marker
-
     raw = eth_raw(ws, scene, split)
     files = [(f.name, f.stat().st_size) for f in sorted(raw.glob("*.txt"))]
     key = stage_key("eth_prep", scene, split, ws.budget.eth_max_rows, files)
@@ -91,16 +95,11 @@ def eth_cache(ws: Workspace, scene: str, split: str) -> tuple[Path, dict]:
 
 def batches_per_epoch(ws: Workspace, train_cache: Path) -> int:
     """Training batches in one epoch of ``train_cache`` at the budget's batch size."""
-    from imr.data.cache import SceneCache
-
     return max(1, math.ceil(len(SceneCache(train_cache)) / ws.budget.eth_batch_size))
 
 
 def eth_config(ws: Workspace, scene: str, caches: dict[str, Path], seed: int = 0):
     """The RunConfig of the ``scene`` leave-one-out run with ``seed``."""
-    from imr.config import apply_overrides, from_dict, load_yaml
-    from imr.training.run_config import RunConfig
-
     b = ws.budget
     n_batches = batches_per_epoch(ws, caches["train"])
     steps = b.eth_max_steps if b.eth_epochs is None else b.eth_epochs * n_batches
@@ -133,8 +132,6 @@ def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:
 
 def learning_curve(run_dir: Path, steps_per_epoch: int) -> list[dict[str, float]]:
     """``[{"epoch", "step", "minADE20", "minFDE20"}]``: the validations ``run_dir/csv/metrics.csv`` logged."""
-    import csv
-
     path = run_dir / "csv" / "metrics.csv"
     if not path.is_file():
         return []
@@ -150,13 +147,6 @@ def learning_curve(run_dir: Path, steps_per_epoch: int) -> list[dict[str, float]
 
 def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
     """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``."""
-    from imr.inference.baselines import Baseline
-    from imr.inference.checkpoint import load_model
-    from imr.constants import ETH_UCY_FREQ_HZ, ETH_UCY_NUM_FUTURE
-    from imr.data.cache import SceneCache
-    from imr.pipeline.markers import stage_key
-    from imr.experiments.eth_metrics import protocol_metrics
-
     b = ws.budget
     caches, markers = {}, {}
     for split in ("train", "val", "test"):
@@ -185,9 +175,6 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
 
 def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
     """Leave-one-out training (one run per seed) and K = 20 test metrics per scene, both protocols."""
-    from imr.experiments.eth_report import add_sections
-    from imr.paths import shared_data_dir
-
     res = ExperimentResult("eth_ucy")
     per_scene = {scene: scene_runs(ws, scene, tuple(seeds)) for scene in ws.budget.eth_scenes}
     add_sections(res, out, per_scene, published_rows(shared_data_dir() / "README.md"), ws.budget.eth_protocol)

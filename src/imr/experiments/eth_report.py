@@ -14,6 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from imr.data.eth_ucy import ETH_UCY_SCENES, PROTOCOLS
+from imr.experiments.plots import eth_bar_plot, eth_curve_plot
 from imr.experiments.specs import ExperimentResult
 
 K = 20  # the benchmark's samples per pedestrian
@@ -87,8 +88,6 @@ def curve_table(per_scene: Mapping[str, dict]) -> str:
 def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict],
                  published: Mapping[str, Mapping[str, tuple[float, float]]], headline: str) -> None:
     """Fill ``res`` (sections, data, figures) from the runs; ``headline`` protocol first."""
-    from imr.experiments.plots import eth_bar_plot, eth_curve_plot
-
     scenes = list(per_scene)
     cols = scenes + (["avg"] if len(scenes) == len(ETH_UCY_SCENES) else [])
     ours = {proto: main_rows(per_scene, proto) for proto in PROTOCOLS}

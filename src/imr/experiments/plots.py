@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping, Sequence
 
+import numpy as np
 from matplotlib.figure import Figure
 
 from imr.viz.scene import crop_box, draw_scene, save_figure
@@ -55,8 +56,6 @@ def iterations_plot(path: Path, rows: Sequence[Mapping], metrics: Sequence[str],
 
 def eth_bar_plot(path: Path, table: Mapping[str, Mapping[str, float]], scenes: Sequence[str], title: str) -> Path:
     """minFDE20 per ETH/UCY scene: one bar group per scene, one bar per method of ``table``."""
-    import numpy as np
-
     fig = Figure(figsize=(8.0, 4.0), layout="constrained")
     ax = fig.add_subplot()
     methods = list(table)

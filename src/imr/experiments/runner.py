@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+import torch
+
 from imr.constants import AV2_NUM_FUTURE
 from imr.evaluation.evaluate import evaluate
 from imr.experiments.budgets import Budget
@@ -139,8 +141,6 @@ class Workspace:
 
     def train(self, run_cfg, train_marker: dict, val_marker: dict, label: str) -> TrainedRun:
         """Train ``run_cfg`` into ``run_root/<key>`` (resuming a killed run) unless it is finished."""
-        import torch
-
         self.say(f"train {label}: start")
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)
@@ -156,8 +156,6 @@ class Workspace:
 
     def predict(self, model, scenes, key: str, source: str = "", iterations: int | None = None):
         """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key)."""
-        import torch
-
         path = self.root / "predictions" / f"{key}.parquet"
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)

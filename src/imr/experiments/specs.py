@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import torch
+from threadpoolctl import threadpool_limits
+
 from imr.data.dataset import collate
 from imr.evaluation.evaluate import evaluate
 from imr.experiments.plots import iterations_plot, loss_figure
@@ -117,8 +120,6 @@ def _loss_overrides(loss: str) -> tuple[str, ...]:
 def forward_latency(model, scenes, batch_size: int, num_batches: int, iterations: int, repeats: int) -> float:
     """Median over ``repeats`` of the model's forward time, ms per scene, on the first
     ``num_batches`` batches of ``scenes`` (collated once; one untimed warm-up pass)."""
-    import torch
-
     n = min(len(scenes), batch_size * num_batches)
     batches = [collate([scenes[j] for j in range(i, min(i + batch_size, n))]) for i in range(0, n, batch_size)]
     model.eval()
@@ -138,8 +139,6 @@ def decoder_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experi
     3-step trajectory tokens (``model.traj_patch=3``, what configs/av2.yaml runs for speed),
     plus accuracy and latency vs the number of inference iterations of the seed-``seeds[0]``
     model of each."""
-    import torch
-
     res = ExperimentResult("decoder_ablation")
     variants = {"iterative": (IMR_DEFAULT, "IMR, iterative decoder"),
                 "propose_refine": (PROPOSE_REFINE, "IMR, propose_refine decoder"),
@@ -210,8 +209,6 @@ def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Exp
         key = stage_key("ensemble", mode, keys)
         path = ws.root / "predictions" / f"ensemble_{mode}_{key}.parquet"
         if done(path, key) is None or not path.is_file():
-            from threadpoolctl import threadpool_limits
-
             t0 = time.perf_counter()
             with threadpool_limits(1):  # one OpenMP thread for k-means on a busy CPU (docs/benchmarks.md)
                 write_predictions(ensemble(psets, mode=mode), path)

@@ -32,6 +32,7 @@ from safetensors.torch import save_file
 from imr.config import from_dict, to_dict
 from imr.io import atomic_output, write_text
 from imr.model.config import ModelConfig
+from imr.model.imr import IMR
 
 if TYPE_CHECKING:
     from lightning.pytorch.plugins.io import TorchCheckpointIO
@@ -92,6 +93,7 @@ LAZY_CHECKPOINT_IO = "AtomicCheckpointIO"  # the module attribute built on first
 @functools.cache
 def _atomic_checkpoint_io_class() -> type[TorchCheckpointIO]:
     """Build `AtomicCheckpointIO` (once): the only place this module imports Lightning."""
+    # lazy: Lightning takes seconds to import and only training needs it (predict/export do not)
     from lightning.pytorch.plugins.io import TorchCheckpointIO
 
     class AtomicCheckpointIO(TorchCheckpointIO):
@@ -198,8 +200,6 @@ def _load_safetensors(path: Path) -> tuple[ModelConfig, dict[str, torch.Tensor]]
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> torch.nn.Module:
     """An `imr.model.imr.IMR` in eval mode from a ``.ckpt`` or ``.safetensors`` file."""
-    from imr.model.imr import IMR
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: weights not found")

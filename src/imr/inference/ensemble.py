@@ -53,7 +53,7 @@ def weighted_kmeans(
     if len(first) <= num_clusters or w.sum() <= 0:
         rank = np.argsort(np.argsort(first, kind="stable"), kind="stable")  # distinct row -> order of first appearance
         return rank[inverse]
-    from sklearn.cluster import KMeans
+    from sklearn.cluster import KMeans  # lazy: scikit-learn is slow to import, needed only here
 
     with warnings.catch_warnings():  # zero-weight duplicates can leave a cluster empty; handled by the caller
         warnings.simplefilter("ignore")

@@ -25,6 +25,8 @@ import numpy as np
 
 from imr.constants import AV2_NUM_FUTURE, TrackCategory
 from imr.data.synth import RouteAlternatives, read_sidecar
+from imr.inference.baselines import Baseline
+from imr.inference.predict import ScenarioFolders, num_future_of, predict
 from imr.inference.predictions import PredictionSet, ScenePrediction, write_predictions
 
 OracleKind = Literal["single", "multi"]
@@ -130,9 +132,6 @@ def predict_oracle(scenes, out: str | Path | None, num_worlds: int = 6, kind: Or
     """``imr predict --baseline oracle``: the oracle of ``kind`` on ``scenes`` (scenario folders,
     `imr.inference.predict.open_scenes`), over a constant-velocity base for the agents without
     alternatives; written to ``out`` when given."""
-    from imr.inference.baselines import Baseline
-    from imr.inference.predict import ScenarioFolders, num_future_of, predict
-
     if not isinstance(scenes, ScenarioFolders):
         raise MissingSidecarError(
             "the oracle reads the route sidecars of scenario folders; give --data the `imr synth` "

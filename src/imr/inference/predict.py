@@ -24,9 +24,11 @@ from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
 
 from imr.batch import Prediction
 from imr.data.av2 import read_scenario, scenario_folders
+from imr.data.cache import SceneCache
 from imr.data.dataset import SceneDataset, collate
 from imr.data.scene import Scene
 from imr.inference.predictions import PredictionSet, concatenate, from_model_output, write_predictions
@@ -79,8 +81,6 @@ def open_scenes(path: str | os.PathLike):
     if not path.is_dir():
         raise PredictError(f"{path}: is a file; give a scenario folder, a folder of them, or an `imr prep` cache")
     if (path / "index.json").is_file():
-        from imr.data.cache import SceneCache
-
         return SceneCache(path)
     folders = scenario_folders(path)
     if not folders:
@@ -132,8 +132,6 @@ def predict(
     iteration to ``iteration_path(out, i)``. ``limit``: only the first ``limit`` scenes.
     Returns the final-iteration `PredictionSet`.
     """
-    from tqdm import tqdm
-
     if batch_size < 1:
         raise PredictError(f"batch_size={batch_size} must be >= 1")
     dev = resolve_device(device)

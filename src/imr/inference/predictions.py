@@ -259,6 +259,7 @@ def from_model_output(batch: "Batch", pred: "Prediction", iteration: int = -1, s
     ``softmax(world_logits) [B, K]`` and ``softmax(mode_logits) [B, A, K]`` in float64.
     Scenes without a predicted agent are left out.
     """
+    # lazy: prediction files are read and written without torch (imr eval, submit, ensemble)
     import torch
 
     from imr.data.dataset import to_global

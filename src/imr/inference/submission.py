@@ -181,6 +181,7 @@ def _table(chunk: list[ScenePrediction], rows: list[tuple], schema: pa.Schema) -
 
 def check_with_av2(path: str | os.PathLike):
     """Read ``path`` back with the official ``ChallengeSubmission.from_parquet`` (validates it)."""
+    # lazy: av2 is an optional extra (pip install imr[av2]); only this check needs it
     from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
     return ChallengeSubmission.from_parquet(Path(path))

@@ -23,6 +23,7 @@ import lightning.pytorch as pl
 import torch
 from torch.utils.data import DataLoader, Sampler
 
+from imr.data.cache import SceneCache
 from imr.data.dataset import SceneDataset, collate
 from imr.data.scene import Scene
 from imr.training.run_config import DataConfig
@@ -46,8 +47,6 @@ def _make_hint(source: str, split: str, path: Path) -> str:
 
 def open_cache(path: str | Path, source: str, split: str) -> Sequence[Scene]:
     """`SceneCache` at ``path``; a clear error that says how to build it if it is missing."""
-    from imr.data.cache import SceneCache
-
     path = Path(path)
     if not (path / "index.json").is_file():
         raise MissingCacheError(

@@ -31,6 +31,7 @@ from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 from imr.constants import DYNAMIC_OBJECT_TYPES, SCORED_CATEGORIES, ObjectType
 from imr.data.scene import Scene
 from imr.inference.predictions import ScenePrediction
+from imr.io import atomic_output
 from imr.viz.map import draw_map
 
 HISTORY, FUTURE, PREDICTED, FOCAL, EGO, OTHER = "#2ca02c", "#ff7f0e", "#1f5fbf", "#d62728", "#444444", "#8fbf8f"
@@ -344,7 +345,5 @@ def iterations_figure(scene: Scene, preds: Sequence[ScenePrediction], iterations
 
 def save_figure(fig: Figure, path, dpi: int = 130) -> None:
     """Write ``fig`` as PNG at ``path`` atomically (temp file in the same folder, then replace)."""
-    from imr.io import atomic_output
-
     with atomic_output(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import orjson
+from tqdm import tqdm
 
 from imr.constants import AV2_NUM_FUTURE
 from imr.data.synth.scenario import generate_scenario, scenario_id
@@ -76,8 +77,6 @@ def generate_dataset(out_dir: str | Path, num: int, seed: int, workers: int = 1,
                      index_offset: int = 0, progress: bool = True) -> list[str]:
     """Write scenarios ``index_offset .. index_offset + num - 1`` of dataset ``seed`` into
     ``out_dir``; returns their ids in index order. Output bytes do not depend on ``workers``."""
-    from tqdm import tqdm
-
     jobs = [(seed, index_offset + k, str(out_dir)) for k in range(num)]
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     bar = dict(total=num, desc="synth", unit="scene", file=sys.stderr, disable=not progress)
