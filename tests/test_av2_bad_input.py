@@ -38,6 +38,13 @@ def _rewrite(d: Path, fn) -> Path:
     return path
 
 
+def _with_value(t: pa.Table, column: str, row: int, value, type: pa.DataType | None = None) -> pa.Table:
+    """``t`` with ``column[row]`` replaced by ``value`` (the column rebuilt as ``type``)."""
+    values = t.column(column).to_pylist()
+    values[row] = value
+    return t.set_column(t.schema.get_field_index(column), column, pa.array(values, type))
+
+
 def test_good_copy_reads(scenario):
     assert read_scenario(scenario).agents.num_agents > 0
 
@@ -141,12 +148,7 @@ def test_duplicate_track_timestep(scenario):
 
 
 def test_unknown_object_type(scenario):
-    def rename(t: pa.Table) -> pa.Table:
-        types = t.column("object_type").to_pylist()
-        types[0] = "spaceship"
-        return t.set_column(t.schema.get_field_index("object_type"), "object_type", pa.array(types))
-
-    _rewrite(scenario, rename)
+    _rewrite(scenario, lambda t: _with_value(t, "object_type", 0, "spaceship"))
     with pytest.raises(SceneError, match=r"unknown object_type 'spaceship'"):
         read_scenario(scenario)
 
@@ -164,12 +166,7 @@ def test_map_missing_lane_key(scenario):
 
 
 def test_null_track_id(scenario):
-    def null_first(t: pa.Table) -> pa.Table:
-        ids = t.column("track_id").to_pylist()
-        ids[3] = None
-        return t.set_column(t.schema.get_field_index("track_id"), "track_id", pa.array(ids, pa.string()))
-
-    path = _rewrite(scenario, null_first)
+    path = _rewrite(scenario, lambda t: _with_value(t, "track_id", 3, None, pa.string()))
     with pytest.raises(SceneError, match=r"null values in column\(s\) \['track_id'\]") as e:
         read_scenario(scenario)
     assert str(path) in str(e.value)

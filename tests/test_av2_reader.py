@@ -80,12 +80,16 @@ def test_steps_per_split(av2_dirs):
             assert scene.agents.valid[scene.focal_index].all()  # the focal track spans the scenario
 
 
-def test_lanes_match_official_map(av2_dirs):
+def official_maps(av2_dirs):
+    """``(map JSON path, the official av2 ArgoverseStaticMap, our read_map)`` of every shared scenario."""
     for d in av2_dirs:
         _, json = find_scenario_files(d)
-        ref = av2_map_api.ArgoverseStaticMap.from_json(json)
+        yield json, av2_map_api.ArgoverseStaticMap.from_json(json), read_map(json)
+
+
+def test_lanes_match_official_map(av2_dirs):
+    for json, ref, m in official_maps(av2_dirs):
         raw = orjson.loads(json.read_bytes())["lane_segments"]
-        m = read_map(json)
         lanes = np.flatnonzero(m.polygon_type != PolygonType.PEDESTRIAN)
         assert sorted(m.polygon_id[lanes]) == sorted(ref.vector_lane_segments)
         for p in lanes:
@@ -111,10 +115,7 @@ def test_lanes_match_official_map(av2_dirs):
 
 
 def test_lane_graph_matches_official_map(av2_dirs):
-    for d in av2_dirs:
-        _, json = find_scenario_files(d)
-        ref = av2_map_api.ArgoverseStaticMap.from_json(json)
-        m = read_map(json)
+    for json, ref, m in official_maps(av2_dirs):
         ids = [int(i) for i in m.polygon_id]
         expect = set()
         for lid, ls in ref.vector_lane_segments.items():
@@ -128,10 +129,7 @@ def test_lane_graph_matches_official_map(av2_dirs):
 
 
 def test_crosswalks_match_official_map(av2_dirs):
-    for d in av2_dirs:
-        _, json = find_scenario_files(d)
-        ref = av2_map_api.ArgoverseStaticMap.from_json(json)
-        m = read_map(json)
+    for json, ref, m in official_maps(av2_dirs):
         cw = np.flatnonzero(m.polygon_type == PolygonType.PEDESTRIAN)
         assert len(cw) == 2 * len(ref.vector_pedestrian_crossings)
         for pid, pc in ref.vector_pedestrian_crossings.items():
@@ -163,10 +161,7 @@ def test_crosswalks_match_official_map(av2_dirs):
 
 
 def test_drivable_areas_closed(av2_dirs):
-    for d in av2_dirs:
-        _, json = find_scenario_files(d)
-        ref = av2_map_api.ArgoverseStaticMap.from_json(json)
-        m = read_map(json)
+    for json, ref, m in official_maps(av2_dirs):
         raw = orjson.loads(json.read_bytes())["drivable_areas"].values()
         expect = [da.xyz[:, :2] for da in ref.vector_drivable_areas.values()]  # av2 closes them too
         assert len(m.drivable_areas) == len(expect) == len(raw)

@@ -12,14 +12,9 @@ from imr.data.av2 import read_scenario
 from imr.data.cache import CacheError, SceneCache, prep
 from imr.data.cache_format import ShardReader, ShardWriter, scene_differences, shard_path
 from imr.data.scene import MapFeatures
+from train_helpers import link_raw
 
 
-def link_raw(dirs: list[Path], raw: Path) -> Path:
-    """A raw folder of symlinks ``raw/<split>/<id>`` to the real scenario folders."""
-    for d in dirs:
-        (raw / d.parent.name).mkdir(parents=True, exist_ok=True)
-        (raw / d.parent.name / d.name).symlink_to(d, target_is_directory=True)
-    return raw
 
 
 @pytest.fixture

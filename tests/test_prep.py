@@ -16,13 +16,9 @@ from imr.cli import main
 from imr.data.cache import CacheError, PrepError, SceneCache, merge_caches, prep
 from imr.data.cache_format import scene_differences, shard_path
 from imr.data.eth_ucy import read_file
+from train_helpers import link_raw
 
 
-def link_raw(dirs: list[Path], raw: Path) -> Path:
-    for d in dirs:
-        (raw / d.parent.name).mkdir(parents=True, exist_ok=True)
-        (raw / d.parent.name / d.name).symlink_to(d, target_is_directory=True)
-    return raw
 
 
 def files(cache: Path) -> dict[str, bytes]:

@@ -1,4 +1,4 @@
-"""Helpers shared by the training / checkpoint / config tests: tiny caches and configs."""
+"""Helpers shared by the cache, prep, training, checkpoint and config tests: raw folders, tiny caches, configs."""
 
 from __future__ import annotations
 
@@ -7,6 +7,14 @@ from pathlib import Path
 from imr.config import apply_overrides, from_dict, load_yaml
 from imr.training.model_size import TINY_MODEL
 from imr.training.run_config import RunConfig
+
+
+def link_raw(dirs: list[Path], raw: Path) -> Path:
+    """A raw folder of symlinks ``raw/<split>/<id>`` to the real scenario folders."""
+    for d in dirs:
+        (raw / d.parent.name).mkdir(parents=True, exist_ok=True)
+        (raw / d.parent.name / d.name).symlink_to(d, target_is_directory=True)
+    return raw
 
 
 def make_cache(raw: Path, out: Path, source: str = "av2") -> Path:

@@ -11,6 +11,13 @@ from matplotlib.figure import Figure
 from imr.viz.scene import crop_box, draw_scene, save_figure
 
 
+def _save_titled(fig: Figure, ax, title: str, path: Path) -> Path:
+    """Title ``ax``, write ``fig`` to ``path`` (PNG, atomically) and return ``path``."""
+    ax.set_title(title, fontsize=10)
+    save_figure(fig, path)
+    return path
+
+
 def loss_figure(path: Path, truth: Sequence, indices: Sequence[int], preds: Mapping[str, object],
                 title: str) -> Path:
     """Figure-3 analogue: one row per val scene ``truth[i] = (Scene, routes)``, one panel per
@@ -49,9 +56,7 @@ def iterations_plot(path: Path, rows: Sequence[Mapping], metrics: Sequence[str],
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, loc="upper center", fontsize=8)
-    ax.set_title(title, fontsize=10)
-    save_figure(fig, path)
-    return path
+    return _save_titled(fig, ax, title, path)
 
 
 def eth_bar_plot(path: Path, table: Mapping[str, Mapping[str, float]], scenes: Sequence[str], title: str) -> Path:
@@ -66,9 +71,7 @@ def eth_bar_plot(path: Path, table: Mapping[str, Mapping[str, float]], scenes: S
     ax.set_xticks(x + 0.4 - width / 2, scenes)
     ax.set_ylabel("minFDE20 (m)")
     ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=10)
-    save_figure(fig, path)
-    return path
+    return _save_titled(fig, ax, title, path)
 
 
 def eth_curve_plot(path: Path, curves: Mapping[str, Sequence[Mapping[str, float]]], title: str) -> Path:
@@ -85,9 +88,7 @@ def eth_curve_plot(path: Path, curves: Mapping[str, Sequence[Mapping[str, float]
     ax.set_xlabel("epoch")
     ax.set_ylabel("val error (m)")
     ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=10)
-    save_figure(fig, path)
-    return path
+    return _save_titled(fig, ax, title, path)
 
 
 def curve_plot(path: Path, curves: Mapping[str, Sequence[Mapping[str, float]]],
