@@ -6,6 +6,8 @@ import argparse
 import importlib
 from pathlib import Path
 
+from imr.commands._errors import fail
+
 # name -> (module in imr.bench, purpose); each module defines add_arguments and run.
 BENCHES = {
     "prep": "preprocessing speed: read floor vs full Scene vs imr prep end to end",
@@ -35,8 +37,6 @@ def check_paths(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imr.commands._errors import fail
-
     if problem := check_paths(args):
         return fail(f"bench {args.bench}", problem)
     try:

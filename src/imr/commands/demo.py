@@ -9,6 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from imr.commands._errors import USER_ERRORS, fail
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
@@ -27,7 +29,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # lazy: the demo pulls in torch, lightning and matplotlib; `imr --help` stays fast
-    from imr.commands._errors import USER_ERRORS, fail
     from imr.demo.config import DemoError, demo_config
     from imr.demo.run import run_demo, train_config
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from imr.commands._errors import USER_ERRORS, fail
+from imr.pipeline.markers import MARKER
 
 SCENARIO_DIR_RE = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
 TEMP_DIR_RE = re.compile(r"\." + SCENARIO_DIR_RE.pattern + r"\.\w+")  # a scenario being written (killed run)
@@ -18,8 +19,6 @@ MAX_LISTED = 5
 def foreign_entries(out: Path) -> list[str]:
     """Names in ``out`` that no `imr synth` run wrote (scenario folders, their temp folders, the
     demo's stage marker are ours)."""
-    from imr.pipeline.markers import MARKER
-
     ours = lambda p: (p.is_dir() and (SCENARIO_DIR_RE.fullmatch(p.name) or TEMP_DIR_RE.fullmatch(p.name))) \
         or p.name == MARKER  # noqa: E731
     return sorted(p.name for p in out.iterdir() if not ours(p))
