@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from imr.cli import main
+from cli_helpers import check_bad_input
+
 
 
 @pytest.fixture(scope="module")
@@ -81,23 +82,7 @@ CASES = {
 }
 
 
-def snapshot(folder: Path) -> dict[str, tuple[bytes | None, int]]:
-    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None, p.stat().st_mtime_ns)
-            for p in sorted(folder.rglob("*"))}
-
-
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_bad_input_exits_2_names_the_culprit_and_changes_nothing(case, files, capsys):
     argv, cmd, culprit, problem = CASES[case]
-    before = snapshot(files["dir"])
-    try:
-        rc = main([a.format(**files) for a in argv])
-    except SystemExit as e:  # usage errors exit from argparse
-        rc = e.code
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"imr {cmd}: error: "), err
-    assert culprit.format(**files) in lines[0] and problem in lines[0], err
-    assert "Traceback" not in err
-    assert snapshot(files["dir"]) == before, "a file was created, changed or deleted"
+    check_bad_input(argv, cmd, culprit, problem, files, capsys)

@@ -16,14 +16,14 @@ import pytest
 import yaml
 
 from imr.inference.checkpoint import export_weights, sidecar_path
-from imr.cli import main
 from imr.config import to_dict
 from imr.data.cache_format import INDEX_NAME, write_json
 from imr.data.cache_prep import build_index
+from imr.training.model_size import TINY_MODEL
 from imr.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
-from imr.training.model_size import TINY_MODEL  # noqa: E402
+from cli_helpers import check_bad_input  # noqa: E402
 from train_helpers import synth_cache, tiny_config  # noqa: E402
 
 WRONG_HIDDEN_DIM = 2 * TINY_MODEL.hidden_dim
@@ -125,20 +125,7 @@ CASES = {
 }
 
 
-def snapshot(folder: Path) -> dict[str, tuple[bytes, int]]:
-    """Every file and folder under ``folder``: bytes and mtime (folders: None, mtime)."""
-    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None, p.stat().st_mtime_ns)
-            for p in sorted(folder.rglob("*"))}
-
-
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_bad_input_exits_2_names_the_culprit_and_changes_nothing(case, files, capsys):
     argv, cmd, culprit, problem = CASES[case]
-    before = snapshot(files["dir"])
-    rc = main([a.format(**files) for a in argv] + (["--no-progress"] if cmd == "prep" else []))
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"imr {cmd}: error: "), err
-    assert culprit.format(**files) in lines[0] and problem in lines[0], err
-    assert snapshot(files["dir"]) == before, "a file was created, changed or deleted"
+    check_bad_input(argv + (["--no-progress"] if cmd == "prep" else []), cmd, culprit, problem, files, capsys)
