@@ -78,10 +78,10 @@ def test_relation_counts_hand_computed():
 def test_neighbors_cli_real_scenes(av2_dirs, capsys, tmp_path):
     out = tmp_path / "nb.json"
     rc = main(["bench", "neighbors", "--raw", str(av2_dirs[0].parent.parent),
-               "--config", str(tmp_path / "missing.yaml"), "--json", str(out)])
+               "--config", "defaults", "--json", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "ModelConfig defaults" in text and "does not exist" in text
+    assert "ModelConfig defaults" in text
     for name in RELATIONS:
         assert f"\n{name} " in text
     rows = json.loads(out.read_text())["real"]["rows"]
@@ -95,9 +95,14 @@ def test_neighbors_cli_real_scenes(av2_dirs, capsys, tmp_path):
             assert r["dropped"] == 0.0  # span relations never drop
 
 
-def test_model_config_overrides_and_fallback(tmp_path):
-    cfg, where = model_config(tmp_path / "nope.yaml", ["model.hidden_dim=16"])
-    assert cfg.hidden_dim == 16 and "does not exist" in where
+def test_model_config_overrides_and_fallback(tmp_path, monkeypatch):
+    cfg, where = model_config("defaults", ["model.hidden_dim=16"])
+    assert cfg.hidden_dim == 16 and "ModelConfig defaults" in where
+    with pytest.raises(FileNotFoundError, match="nope.yaml"):  # a typo is never a fallback
+        model_config(tmp_path / "nope.yaml", [])
+    monkeypatch.chdir(tmp_path)  # no configs/av2.yaml here: the default falls back, saying so
+    cfg, where = model_config(None, [])
+    assert cfg.hidden_dim == 128 and "does not exist" in where
     yaml_file = tmp_path / "run.yaml"
     yaml_file.write_text("model:\n  num_iterations: 2\n")
     cfg, where = model_config(yaml_file, ["model.num_heads=2"])
@@ -116,7 +121,7 @@ def test_model_cli_tiny(av2_dirs, capsys, tmp_path):
     out = tmp_path / "model.json"
     train = [d for d in av2_dirs if d.parent.name == "train"]
     rc = main(["bench", "model", "--raw", str(train[0].parent), "--config",
-               str(tmp_path / "missing.yaml"), *_set_args(TINY), "--scenes", "1", "--repeat", "1",
+               "defaults", *_set_args(TINY), "--scenes", "1", "--repeat", "1",
                "--warmup", "0", "--batch-size", "2", "--profile", "5", "--json", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
@@ -143,7 +148,7 @@ def test_matmul_gflops_counts_flops():
 def test_model_cli_bad_raw(tmp_path, capsys):
     rc = main(["bench", "model", "--raw", str(tmp_path), *_set_args(TINY)])
     assert rc == 2
-    assert "no AV2 scenario folders" in capsys.readouterr().out
+    assert "no AV2 scenario folders" in capsys.readouterr().err
 
 
 def test_measure_reads_inference_memory_before_any_grad_pass(av2_dirs, monkeypatch):

@@ -75,6 +75,11 @@ CASES = {
     "bench-fit-json-no-folder": (["bench", "fit", "--json", "{dir}/nodir/f.json"], "bench fit", "{dir}/nodir/f.json",
                                  "folder does not exist"),
     "bench-unknown": (["bench", "nothing"], "bench", "nothing", "invalid choice"),
+    "bench-config-missing": (["bench", "model", "--config", "{dir}/typo.yaml"], "bench model",
+                             "{dir}/typo.yaml", "no such file"),
+    "bench-model-repeat-0": (["bench", "model", "--repeat", "0"], "bench model", "--repeat", ">= 1"),
+    "bench-prep-copies-0": (["bench", "prep", "--copies", "0"], "bench prep", "--copies", ">= 1"),
+    "bench-fit-steps-0": (["bench", "fit", "--steps", "0"], "bench fit", "--steps", ">= 1"),
     # config files, as every command reads them
     "train-not-utf8": (["train", "--config", "{dir}/latin1.yaml"], "train", "{dir}/latin1.yaml", "not UTF-8"),
     "train-bad-yaml": (["train", "--config", "{dir}/bad.yaml"], "train", "{dir}/bad.yaml", "not valid YAML"),

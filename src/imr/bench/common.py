@@ -1,8 +1,10 @@
 """Helpers shared by ``imr bench neighbors`` and ``imr bench model``: the model config, scenes.
 
-- `model_config`: the ``model:`` section of a run config (``configs/av2.yaml``) plus
-  ``--set model.x=...`` overrides, or the `ModelConfig` defaults (the paper values) when the
-  file does not exist, with a line saying which was used.
+- `model_config`: the ``model:`` section of a run config (``--config``, default
+  ``configs/av2.yaml``) plus ``--set model.x=...`` overrides, or the `ModelConfig` defaults
+  (the paper values) for ``--config defaults`` or when the default file is absent (run from
+  outside the repository), with a line saying which was used. A ``--config`` path given and
+  missing is an error, never a silent fallback.
 - `read_scenes`: real AV2 scenario folders under a directory -> Scenes.
 - `synth_scenes`: ``n`` synthetic AV2 scenes (`imr.data.synth`), written to a temporary
   folder and read back with the same reader as real data.
@@ -22,30 +24,41 @@ from imr.data.scene import Scene
 from imr.model.config import ModelConfig
 
 DEFAULT_CONFIG = Path("configs/av2.yaml")
+DEFAULTS = "defaults"
+"""``--config defaults``: the `ModelConfig` defaults (the paper values), no file."""
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """``--config`` and ``--set`` (repeatable ``model.key=value``)."""
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
-                        help=f"run config whose model: section is used (default {DEFAULT_CONFIG}; "
-                             "the paper defaults when the file does not exist)")
+    parser.add_argument("--config", default=None,
+                        help=f"run config whose model: section is used (default {DEFAULT_CONFIG}, "
+                             f"or the paper defaults when it is absent); '{DEFAULTS}' = the "
+                             "ModelConfig defaults")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="override a config value, e.g. model.hidden_dim=32")
 
 
-def model_config(path: Path | None, overrides: list[str]) -> tuple[ModelConfig, str]:
-    """``(ModelConfig, where it came from)``; a missing file falls back to the defaults."""
+def model_config(path: str | Path | None, overrides: list[str]) -> tuple[ModelConfig, str]:
+    """``(ModelConfig, where it came from)`` for ``--config path`` (None: `DEFAULT_CONFIG`, or
+    the defaults when it is absent; `DEFAULTS`: the defaults). A given path that does not
+    exist raises FileNotFoundError."""
     from imr.training.run_config import RunConfig, load_run_config
 
-    if path is not None and Path(path).is_file():
+    if path is not None and str(path) != DEFAULTS and not Path(path).is_file():
+        raise FileNotFoundError(f"--config {path}: no such file (leave --config out for "
+                                f"{DEFAULT_CONFIG}, or give --config {DEFAULTS} for the paper "
+                                "defaults)")
+    if path is None and DEFAULT_CONFIG.is_file():
+        path = DEFAULT_CONFIG
+    if path is not None and str(path) != DEFAULTS:
         return load_run_config(path, overrides).model, str(path)
     try:
         cfg = from_dict(RunConfig, apply_overrides({}, overrides)).model
     except ConfigError as e:
         raise ConfigError(f"--set: {e}") from None
     where = "ModelConfig defaults (paper values)"
-    if path is not None:
-        where += f"; {path} does not exist"
+    if path is None:
+        where += f"; {DEFAULT_CONFIG} does not exist"
     if overrides:
         where += f"; overrides {' '.join(overrides)}"
     return cfg, where

@@ -64,8 +64,7 @@ def fit_metrics(model: IMR, batches) -> tuple[float, float]:
 
 def run(args: argparse.Namespace) -> int:
     if min(args.scenes, args.batch_size, args.steps, args.every) < 1:
-        print("imr bench fit: --scenes, --batch-size, --steps and --every must be >= 1")
-        return 2
+        raise ValueError("--scenes, --batch-size, --steps and --every must be >= 1")
     torch.set_num_threads(args.threads)
     cfg = load_run_config(args.config, args.overrides)
     scenes = synth_scenes(args.scenes)

@@ -236,21 +236,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.repeat < 1 or args.warmup < 0 or any(
             x is not None and x < 1 for x in (args.batch_size, args.scenes)):
-        print("imr bench model: --repeat, --batch-size and --scenes must be >= 1, --warmup >= 0")
-        return 2
+        raise ValueError("--repeat, --batch-size and --scenes must be >= 1, --warmup >= 0")
     if args.device == "cuda" and not torch.cuda.is_available():
-        print("imr bench model: --device cuda but torch sees no CUDA device")
-        return 2
+        raise ValueError("--device cuda but torch sees no CUDA device")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2" / "train"
     cfg, where = model_config(args.config, args.overrides)
-    try:
-        scenes = read_scenes(raw, args.scenes)
-    except FileNotFoundError as e:
-        print(f"imr bench model: {e}")
-        return 2
+    scenes = read_scenes(raw, args.scenes)  # FileNotFoundError: one line (imr.commands.bench)
     batch = fill_batch(scenes, args.batch_size).to(device)
     rss0 = peak_rss_gb()
     torch.manual_seed(args.seed)

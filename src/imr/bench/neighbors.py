@@ -173,11 +173,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2"
     cfg, where = model_config(args.config, args.overrides)
-    try:
-        real = read_scenes(raw)
-    except FileNotFoundError as e:
-        print(f"imr bench neighbors: {e}")
-        return 2
+    real = read_scenes(raw)  # FileNotFoundError: one line (imr.commands.bench)
     print(f"imr bench neighbors: model config from {where}")
     print(f"dropped = in-radius pairs beyond E; trunc = receivers losing >= 1 pair; padding = "
           f"empty slots / all E slots; E_rec = smallest multiple of {E_MULTIPLE} dropping "

@@ -113,11 +113,9 @@ def run(args: argparse.Namespace) -> int:
     raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2"
     dirs = scenario_dirs(raw)
     if not dirs:
-        print(f"imr bench prep: no scenario folders (scenario_*.parquet) under {raw}")
-        return 2
+        raise ValueError(f"no scenario folders (scenario_*.parquet) under {raw}")
     if args.repeat < 1 or args.copies < 1 or args.workers < 1:
-        print("imr bench prep: --repeat, --copies and --workers must be >= 1")
-        return 2
+        raise ValueError("--repeat, --copies and --workers must be >= 1")
     n = len(dirs)
     print(f"imr bench prep: {n} AV2 scenarios under {raw}, {args.repeat} repetitions, medians")
     t = time_read(dirs, args.repeat)

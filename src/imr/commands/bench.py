@@ -26,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def check_paths(args: argparse.Namespace) -> str:
     """Why a path option cannot work ("" if all can), before a benchmark starts: a ``--raw``
-    that is not a folder, a ``--json`` whose folder does not exist. (A missing ``--config``
-    is documented to mean the paper defaults, `imr.bench.common.model_config`.)"""
+    that is not a folder, a ``--json`` whose folder does not exist (a missing ``--config`` is
+    refused by `imr.bench.common.model_config`)."""
     raw, out = getattr(args, "raw", None), getattr(args, "json", None)
     if raw is not None and not Path(raw).is_dir():
         return f"--raw {raw}: not a folder"
