@@ -21,7 +21,9 @@ from imr import io
 from imr.config import ConfigError, apply_overrides, from_dict
 from imr.data.av2 import read_scenario
 from imr.data.scene import Scene
+from imr.data.synth import generate_dataset
 from imr.model.config import ModelConfig
+from imr.training.run_config import RunConfig, load_run_config
 
 DEFAULT_CONFIG = Path("configs/av2.yaml")
 DEFAULTS = "defaults"
@@ -42,8 +44,6 @@ def model_config(path: str | Path | None, overrides: list[str]) -> tuple[ModelCo
     """``(ModelConfig, where it came from)`` for ``--config path`` (None: `DEFAULT_CONFIG`, or
     the defaults when it is absent; `DEFAULTS`: the defaults). A given path that does not
     exist raises FileNotFoundError."""
-    from imr.training.run_config import RunConfig, load_run_config
-
     if path is not None and str(path) != DEFAULTS and not Path(path).is_file():
         raise FileNotFoundError(f"--config {path}: no such file (leave --config out for "
                                 f"{DEFAULT_CONFIG}, or give --config {DEFAULTS} for the paper "
@@ -82,8 +82,6 @@ def synth_scenes(num: int, seed: int = 0) -> list[Scene]:
     """``num`` synthetic AV2 scenes of dataset ``seed`` (empty list if ``num`` is 0)."""
     if num <= 0:
         return []
-    from imr.data.synth import generate_dataset
-
     with tempfile.TemporaryDirectory(prefix="imr_bench_synth_") as tmp:
         generate_dataset(tmp, num, seed, progress=False)
         return [read_scenario(d) for d in scenario_dirs(Path(tmp))]

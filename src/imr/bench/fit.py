@@ -25,7 +25,8 @@ import torch
 from imr.bench.common import add_config_arguments, synth_scenes, write_json
 from imr.data.dataset import collate
 from imr.model.imr import IMR
-from imr.training.loss import compute_loss, final_displacement
+from imr.evaluation.metrics_torch import final_displacement
+from imr.training.loss import compute_loss
 from imr.training.optim import build_optimizer
 from imr.training.run_config import load_run_config
 

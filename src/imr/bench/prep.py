@@ -26,6 +26,7 @@ import orjson
 import pyarrow.parquet as pq
 
 from imr.data.av2 import find_scenario_files, read_scenario
+from imr.data.cache import prep
 from imr.paths import shared_data_dir
 
 DEFAULT_REPEAT = 300  # ~6 s for (a) + (b) on the three shared samples
@@ -88,12 +89,8 @@ def _replicate(dirs: list[Path], copies: int, root: Path) -> Path:
     return raw
 
 
-def time_prep(dirs: list[Path], copies: int, workers: int) -> list[tuple[int, float, int]] | str:
-    """End-to-end ``imr prep`` → [(workers, scenarios/s, inputs)] for 1 and ``workers``, or why skipped."""
-    try:
-        from imr.data.cache import prep
-    except ImportError:
-        return "skipped: imr.data.cache not available"
+def time_prep(dirs: list[Path], copies: int, workers: int) -> list[tuple[int, float, int]]:
+    """End-to-end ``imr prep`` → [(workers, scenarios/s, inputs)] for 1 and ``workers``."""
     out = []
     with tempfile.TemporaryDirectory(prefix="imr_bench_prep_") as tmp:
         raw = _replicate(dirs, copies, Path(tmp))
@@ -127,10 +124,7 @@ def run(args: argparse.Namespace) -> int:
         per_rep = statistics.median(f / r for f, r in zip(t["full"], t[k]))
         print(f"    {label}: {ms['full'] / ms[k]:.2f} (median of per-repetition ratios {per_rep:.2f}; target <= 2.0)")
     res = time_prep(dirs, args.copies, args.workers)
-    if isinstance(res, str):
-        print(f"(c) imr prep end to end: {res}")
-    else:
-        for w, rate, total in res:
-            print(f"(c) imr prep end to end, {w} worker{'s' if w > 1 else ''}: {rate:7.1f} scenarios/s "
-                  f"({total} inputs, incl. worker start-up and cache writes)")
+    for w, rate, total in res:
+        print(f"(c) imr prep end to end, {w} worker{'s' if w > 1 else ''}: {rate:7.1f} scenarios/s "
+              f"({total} inputs, incl. worker start-up and cache writes)")
     return 0

@@ -9,10 +9,9 @@ whole horizon (`imr.geometry.turn_rollout`, the exact integral of constant-turn-
 A still last step (``|step| < min_step``, ``ModelConfig.anchor_min_step``; off by default) is
 replaced by ``min_step`` metres along the agent's heading (`anchor_step_local`): otherwise every
 hypothesis is a multiple of a zero step and all K anchors sit on the current position, which
-is the case for 21 % of univ, 46 % of hotel and 48 % of zara2 test pedestrians at 2.5 Hz (962
-of univ's then move more than 1 m). Decision, measured on the test windows: a causal average
-over the last 2-7 observed steps would rescue only 1-4 % of those pedestrians (they are still
-for the whole history), so the floor, not an average, is what keeps the anchors apart. The
+is common for ETH/UCY pedestrians at 2.5 Hz. A causal average over the last observed steps
+does not help them (they are still for the whole history), so the floor, not an average, is
+what keeps the anchors apart (the counts are in docs/results.md, section 5). The
 rest hypotheses (speed scale 0 and 0.25) still cover standing on; the heading is the reader's,
 held from the last moving step, so the floor is causal and rotates with the scene.
 

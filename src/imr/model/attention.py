@@ -106,8 +106,8 @@ class RelationAttention(nn.Module):
         ``k_r, v_r [..., Q, E, H*d]``: per head, ``q . W_k r = (W_k^T q) . r`` and
         ``sum_e a_e (W_v r_e + b) = W_v (sum_e a_e r_e) + b sum_e a_e``, so the relation
         projections act on ``[..., Q, H, D]`` instead of ``[..., Q, E, H*d]`` (E times
-        fewer rows; on the encoder's neighbour sets 1.6x faster per layer, measured in
-        docs/benchmarks.md). For relations used once per layer; `kv_relation` +
+        fewer rows; docs/benchmarks.md has the timings). For relations used once per layer;
+        `kv_relation` +
         `forward_shared` stay better when the projected keys are reused (the decoder).
         """
         xd = self.norm_dst(x)
@@ -140,8 +140,8 @@ class RelationAttention(nn.Module):
         ``x [Q, D]`` receivers, sender parts ``k, v [N, H*d]`` (`kv_senders` of the senders),
         relation embeddings ``r [N, D]``, ``seg [N]`` the receiver of each sender (the points
         of each polygon) -> ``[Q, D]``. The same numbers as `forward_relation` on the padded
-        ``[Q, V]`` layout up to float rounding, on the N real senders only (21-28 % of the
-        padded point slots of the synthetic and real AV2 maps). A receiver without senders
+        ``[Q, V]`` layout up to float rounding, on the N real senders only (a fraction of the
+        padded slots when polygon lengths vary). A receiver without senders
         gets a zero message, as a fully masked row does."""
         xd = self.norm_dst(x)
         h, d = self.num_heads, self.head_dim
@@ -190,9 +190,8 @@ class RelationAttention(nn.Module):
         ``valid [M, E]`` -> ``[M, K, D]``. Equals `forward` with keys ``kv_senders(x)[senders]
         + k_shared`` (same for values) without gathering ``[M, K, E, H*d]`` sender keys:
         every row is scored against all W rows of its scene with one batched matmul on the
-        dense ``[B, K, H, W, d]`` layout, and the E scores it uses are picked from those.
-        On the two-scene AV2 batch the gathered form saved 334 MB of the 3.4 GB a train step
-        without checkpointing keeps, and one layer's forward + backward took 18.7 vs 13.0 ms.
+        dense ``[B, K, H, W, d]`` layout, and the E scores it uses are picked from those
+        (less memory and time than the gathered form: docs/benchmarks.md).
         """
         xd = self.norm_dst(x)
         m, kk = x.shape[:2]

@@ -6,13 +6,10 @@ radii 50 / 150 m, temporal span 10, decoder history span 30). They live here onc
 ``configs/av2.yaml`` mirrors them and small configs (demo, tests) override fields.
 
 The neighbour-set sizes ``*_neighbors`` (``E`` per relation) keep the E nearest senders inside
-the radius; they were chosen from in-radius counts on the three real AV2 samples in the
-shared data (`imr.model.neighbors.count_in_radius`; ``imr bench neighbors`` reports them).
-Max in-radius counts there: pl2pl 139, pl2a 77, a2a 17, pl2m 142, a2m 24. With the defaults
-everything is kept (pl2a was 64 until `imr bench neighbors` showed it dropping 2.8 % of the
-pl2a pairs of the dense-map test scene, P = 142; 80 drops none); padding is 23-88 % of the
-slots (docs/benchmarks.md, "Neighbour sets"). With ``compact_relations`` the padding costs memory
-traffic only (relation embeddings and projections run on valid pairs).
+the radius, sized above the in-radius counts of the real AV2 samples (``imr bench
+neighbors``; the counts and how the values were chosen are in docs/benchmarks.md,
+"Neighbour sets"). With ``compact_relations`` the padding costs memory traffic only
+(relation embeddings and projections run on valid pairs).
 """
 
 from __future__ import annotations
@@ -94,11 +91,10 @@ class ModelConfig:
     traj_patch: int = 1
     """Future steps per token of the trajectory re-encoder (temporal self-attention + LSTM
     over T_f / traj_patch tokens, each token embedding its steps' positions together). 1 = one
-    token per step (DESIGN.md); the re-encoder then costs about 40 % of the decoder's time
-    (docs/benchmarks.md), and a patch of p steps divides its work by about p while every
-    position still enters. Must divide num_future. configs/av2.yaml uses 3 (20 tokens of
-    0.3 s), a speed deviation checked on the small budget in docs/results.md (decoder
-    ablation); the other configs keep 1."""
+    token per step (the paper's form); a patch of p steps divides the re-encoder's work by
+    about p while every position still enters. Must divide num_future. configs/av2.yaml uses
+    3 (20 tokens of 0.3 s), a speed deviation whose cost and accuracy are in
+    docs/benchmarks.md and docs/results.md (decoder ablation)."""
     min_scale: float = 0.1
     """Floor of the Laplace scale, metres: b_t = sum of the head's per-step increments
     (elu(.) + 1 each) up to t, + min_scale (`imr.model.blocks.accumulate`)."""
@@ -108,8 +104,8 @@ class ModelConfig:
     the ``k``-th fixed (speed scale, turn) hypothesis of `imr.model.anchors` (the first is
     constant velocity), so an untrained model already predicts K distinct worlds. A deviation
     for short CPU budgets: in the paper form the K worlds start identical and the first
-    thousands of steps go to learning speed and breaking that symmetry (measured in
-    docs/results.md); the scales and logits are unchanged. Paper recipe: none."""
+    thousands of steps go to learning speed and breaking that symmetry (docs/results.md);
+    the scales and logits are unchanged. Paper recipe: none."""
     anchor_min_step: float = 0.0
     """Metres per observed step below which an anchor reads ``anchor_min_step`` along the
     agent's heading instead of its last step (`imr.model.anchors.anchor_step_local`), so the K

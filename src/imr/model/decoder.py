@@ -1,4 +1,4 @@
-"""IMR's iterative, segmented decoder (DESIGN.md, "Iterative decoder").
+"""IMR's iterative, segmented decoder (the IMR paper's decoder).
 
 ```
 F = F_0 = mode_embedding[K] + role_embedding[scored?]          # [M, K, D] query rows

@@ -114,7 +114,7 @@ class FourierEmbedding(nn.Module):
             x2 = x.reshape(-1, self.input_dim)  # [N, C]
             for c, mlp in enumerate(self.mlps):
                 # the first Linear of [cos, sin, x] split by input block: no concatenation
-                # and contiguous [N, F] operands (~18 % faster than cat + Linear)
+                # and contiguous [N, F] operands
                 lin, norm, lin2 = mlp.net[0], mlp.net[1], mlp.net[3]
                 xc = x2[:, c:c + 1]  # [N, 1]
                 phase = xc * (self.freqs[c].to(x.dtype) * (2 * math.pi))  # [N, F]
@@ -163,9 +163,8 @@ class Pairs:
             return x
         if self._slots is None:  # flat slot of each valid pair, found once per forward
             self._slots = self.valid.reshape(-1).nonzero().squeeze(1)
-        # index_copy_, not masked_scatter: same values, and its backward is a gather (~4x
-        # faster than masked_scatter's masked_select on the encoder's pl2a pairs); in place
-        # on fresh zeros, so the dense tensor is not cloned (~40 % of its cost)
+        # index_copy_, not masked_scatter: same values, and its backward is a gather (cheaper
+        # than masked_scatter's masked_select); in place on fresh zeros, so no clone
         out = x.new_zeros(self.valid.numel(), x.shape[-1]).index_copy_(0, self._slots, x)
         return out.view(*self.valid.shape, x.shape[-1])
 

@@ -5,9 +5,8 @@
   runs ~8 kernels backward; this saves one tensor and runs 3), and whose exponents never
   reach the denormal range (`EXP_FLOOR`).
 - `Dropout`: on CPU, keep-masks come from 15-bit integers (two per ``int32`` of
-  ``Tensor.random_``), about 4x faster than ``bernoulli_`` (the CPU's dropout mask was
-  ~10 % of a paper-config train step, docs/benchmarks.md). On other devices it is
-  ``F.dropout`` (fused there).
+  ``Tensor.random_``), cheaper than ``bernoulli_`` (timings in docs/benchmarks.md). On other
+  devices it is ``F.dropout`` (fused there).
 - `take_rows`: ``x[idx]`` by ``index_select``, whose backward is cheaper.
 - `segment_softmax`: a softmax over each receiver's senders when senders are listed flat with
   their receiver's index (no padding).
@@ -21,8 +20,7 @@ import torch.nn.functional as F
 
 EXP_FLOOR = -80.0
 """Softmax exponents are clamped here: ``exp`` of a float32 below about -87 is a denormal (or
-underflows), which x86 CPUs compute ~100x slower (measured 18 us vs 1.7 ms on 60k entries);
-``exp(-80) = 1.8e-35`` is negligible against the row's largest term, 1. Masked entries are
+underflows), which x86 CPUs compute far slower (docs/benchmarks.md); ``exp(-80) = 1.8e-35`` is negligible against the row's largest term, 1. Masked entries are
 zeroed afterwards, so they are exact zeros as before."""
 
 MASK_BITS = 15
@@ -95,8 +93,8 @@ class Dropout(nn.Module):
 
 def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x[idx]`` for an integer ``idx [*I]`` into the first axis of ``x [N, *C]`` ->
-    ``[*I, *C]``, by ``index_select``: its backward is ``index_add_`` (~6x faster on CPU than
-    the ``index_put_(accumulate=True)`` behind advanced indexing, on the decoder's gathers)."""
+    ``[*I, *C]``, by ``index_select``: its backward is ``index_add_``, cheaper on CPU than the
+    ``index_put_(accumulate=True)`` behind advanced indexing."""
     return x.index_select(0, idx.reshape(-1)).view(*idx.shape, *x.shape[1:])
 
 
