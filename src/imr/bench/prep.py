@@ -101,7 +101,7 @@ def time_prep(dirs: list[Path], copies: int, workers: int) -> list[tuple[int, fl
             summary = prep("av2", raw, Path(tmp) / f"cache_w{w}", workers=w, shard_size=shard_size, progress=False)
             dt = time.perf_counter() - t0
             if summary.num_failed:
-                return f"skipped: imr prep failed on {summary.num_failed} inputs: {summary.failures[:1]}"
+                raise ValueError(f"imr prep failed on {summary.num_failed} inputs: {summary.failures[:1]}")
             out.append((w, summary.num_scenes / dt, n))
     return out
 
