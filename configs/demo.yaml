@@ -36,6 +36,8 @@ model:
   pl2m_neighbors: 32
   a2m_neighbors: 16
   anchor: kinematic
+  traj_patch: 3            # the paper config's re-encoder tokens (3 steps each): ~1.5x the steps
+                           # per second, spent on more steps (docs/results.md, "The demo")
 optim:
   lr: 2.0e-3
   weight_decay: 0.01
@@ -46,7 +48,7 @@ trainer:
   devices: 1
   precision: "32"
   max_epochs: -1
-  max_steps: 400           # ~1.5 s a step of 8 scenes on 2 cores: about 10 minutes (measured 594 s)
+  max_steps: 700           # ~0.9 s a step of 8 scenes on 2 idle cores: about 10 minutes
   limit_val_batches: 4
   num_sanity_val_steps: 0
   checkpoint_every_n_steps: 100
