@@ -52,7 +52,6 @@ model:
   a2m_neighbors: 64
   traj_patch: 3            # re-encoder tokens of 3 steps: a speed deviation (imr.model.config)
   min_scale: 0.1
-  compact_relations: true
   activation_checkpointing: except_decoder_blocks  # batch 32 on one 80 GB GPU; keeping the
                                                   # decoder's activations: ~1/4 less step time
 loss:

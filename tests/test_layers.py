@@ -176,21 +176,27 @@ def test_relative_features_by_hand_and_invariance():
     assert d.max() < 1e-9
 
 
-def test_fourier_embedding_and_compact_pair_embedding_agree():
+def test_pair_embedding_of_the_valid_pairs_equals_the_embedding_of_every_slot():
     torch.manual_seed(0)
     emb = FourierEmbedding(3, 8, 4).eval()
     g = torch.Generator().manual_seed(6)
     feats = torch.randn(2, 5, 4, 3, generator=g)
     valid = torch.rand(2, 5, 4, generator=g) > 0.5
     cats = torch.randn(2, 5, 4, 8, generator=g)
-    dense = embed_pairs(emb, feats, valid, cats, compact=False)
-    compact = embed_pairs(emb, feats, valid, cats, compact=True)
-    assert compact.values.shape == (int(valid.sum()), 8)
-    torch.testing.assert_close(dense.dense(), compact.dense())
-    assert torch.all(compact.dense()[~valid] == 0) and dense.values.shape == (2, 5, 4, 8)
+    every = emb(feats, cats)  # [2, 5, 4, 8]: all slots, padded ones too
+    pairs = embed_pairs(emb, feats, valid, cats)
+    assert pairs.values.shape == (int(valid.sum()), 8)
+    torch.testing.assert_close(pairs.dense()[valid], every[valid])
+    assert torch.all(pairs.dense()[~valid] == 0)
     layer = _attn()
-    for a, b in zip(layer.kv_relation(dense), layer.kv_relation(compact)):
-        torch.testing.assert_close(a[valid], b[valid])
+    k_r, v_r = layer.kv_relation(pairs)
+    r = layer.norm_r(every)
+    torch.testing.assert_close(k_r[valid], layer.to_k_r(r)[valid])
+    torch.testing.assert_close(v_r[valid], layer.to_v_r(r)[valid])
+    assert torch.all(k_r[~valid] == 0) and torch.all(v_r[~valid] == 0)
+    keep = torch.tensor([True, False])  # select_rows keeps the pairs of the rows kept
+    sub = pairs.select_rows(keep)
+    torch.testing.assert_close(sub.dense(), pairs.dense()[keep])
     only_cats = FourierEmbedding(0, 8, 4)
     assert only_cats(None, cats).shape == cats.shape and only_cats.freqs is None
 
@@ -203,12 +209,10 @@ def test_gather_senders():
     assert out[0, 0, 0].tolist() == [9.0, 10.0, 11.0] and out[0, 1, 1].tolist() == [3.0, 4.0, 5.0]
 
 
-@pytest.mark.parametrize("width", [None, 6])
-def test_scene_attention_equals_attention_on_gathered_keys(width):
+def test_scene_attention_equals_attention_on_gathered_keys():
     """`forward_scene` (rows scored per scene on a dense table) = `forward` on keys gathered
     per row plus the K-shared part: values and parameter gradients (float64, so rounding
-    does not hide a wrong term), a scene without rows, a row without senders, and a fixed
-    (padded) table width."""
+    does not hide a wrong term), a scene without rows and a row without senders."""
     layer = _attn().double()
     g = torch.Generator().manual_seed(8)
     scene = torch.tensor([0, 0, 0, 2, 2, 2, 2])  # scene 1 has no rows; rows sorted by scene
@@ -218,8 +222,8 @@ def test_scene_attention_equals_attention_on_gathered_keys(width):
     senders[3:] = 3 + torch.randint(0, 4, (4, e), generator=g)
     valid = torch.rand(m, e, generator=g) > 0.3
     valid[1] = False
-    rows = scene_rows(scene, 3, senders, width=width)
-    assert rows.width == (width or 4)
+    rows = scene_rows(scene, 3, senders)
+    assert rows.width == 4
     assert torch.equal(rows.from_dense(rows.to_dense(senders)), senders)  # round trip
     x = torch.randn(m, kk, 8, generator=g, dtype=torch.float64, requires_grad=True)  # [M, K, D]
     ks, vs = (torch.randn(m, e, 8, generator=g, dtype=torch.float64) for _ in range(2))
@@ -233,18 +237,6 @@ def test_scene_attention_equals_attention_on_gathered_keys(width):
     for a, b in zip(*grads):
         if a is not None or b is not None:
             torch.testing.assert_close(a, b)
-
-
-def test_scene_rows_of_full_scenes_match_the_general_layout():
-    """Every slot a row (compact_relations=False): the static-shape path gives the layout
-    the general path gives."""
-    scene = torch.tensor([0, 0, 0, 1, 1, 1])
-    senders = torch.tensor([[1, 2], [0, 2], [0, 1], [4, 5], [3, 5], [3, 4]])
-    full = scene_rows(scene, 2, senders, width=3)
-    general = scene_rows(scene, 2, senders)
-    assert full.width == general.width == 3
-    assert torch.equal(full.index, general.index) and torch.equal(full.slot, general.slot)
-    assert torch.equal(full.index, torch.arange(6))
 
 
 def test_dense_self_attention_equals_masked_path_with_all_valid():
@@ -268,8 +260,7 @@ def test_trimmed_neighbor_sets_keep_every_valid_pair():
     assert torch.equal(tidx[tok], idx[..., :e][ok[..., :e]])
 
 
-@pytest.mark.parametrize("compact", [True, False])
-def test_relation_space_attention_equals_attention_on_projected_relations(compact):
+def test_relation_space_attention_equals_attention_on_projected_relations():
     layer = _attn()
     g = torch.Generator().manual_seed(11)
     with torch.no_grad():  # non-zero biases, so the value-bias term is exercised
@@ -280,7 +271,7 @@ def test_relation_space_attention_equals_attention_on_projected_relations(compac
     valid = torch.rand(2, 5, 6, generator=g) > 0.4
     valid[1, 2] = False  # a receiver without senders
     emb = FourierEmbedding(3, 8, 4)
-    pairs = embed_pairs(emb, torch.randn(2, 5, 6, 3, generator=g), valid, compact=compact)
+    pairs = embed_pairs(emb, torch.randn(2, 5, 6, 3, generator=g), valid)
     k_r, v_r = layer.kv_relation(pairs)
     ref = layer(x, k + k_r, v + v_r, valid)
     out = layer.forward_relation(x, k, v, pairs, valid)

@@ -149,14 +149,16 @@ def test_gradients_reach_every_parameter(kw):
     assert all(torch.isfinite(q.grad).all() for q in m.parameters())
 
 
-@pytest.mark.parametrize("what", ["except_decoder_blocks", "all"])
-def test_activation_checkpointing_gives_the_same_gradients(what):
+@pytest.mark.parametrize("what, layers", [("except_decoder_blocks", 1), ("all", 1),
+                                         ("except_decoder_blocks", 2)])
+def test_activation_checkpointing_gives_the_same_gradients(what, layers):
     """Recomputation (with dropout on: the masks must replay) changes no gradient, whether
     or not the decoder blocks are among the recomputed parts."""
     batch = random_batch(t_h=T_H, t_f=T_F)
     grads = []
     for ckpt in ("none", what):
-        m = model(tiny(activation_checkpointing=ckpt, dropout=0.1)).train()  # model() seeds:
+        m = model(tiny(activation_checkpointing=ckpt, dropout=0.1, num_agent_layers=layers,
+                       time_span=2, decoder_history_span=3)).train()  # model() seeds:
         # the same masks in both runs
         p = m(batch)
         dummy_loss(p).backward()
@@ -245,18 +247,25 @@ def test_model_runs_on_real_scenes_and_stays_invariant(source, shared_data):
 
 @torch.no_grad()
 @pytest.mark.parametrize("decoder", ["iterative", "propose_refine"])
-def test_compact_rows_equal_the_static_dense_path(decoder):
-    """Computing only valid tokens / pairs / query rows changes no output of a real query."""
+def test_invalid_steps_and_absent_agents_change_no_real_output(decoder):
+    """Only valid tokens / pairs / query rows are computed: garbage (NaN) at the invalid steps
+    of real agents changes no output of a real query, and agents absent at T_h - 1 get
+    finite placeholders."""
     batch = pad_batch(random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64), extra_agents=2)
-    p = model(tiny(decoder=decoder), torch.float64)(batch)
-    q = model(tiny(decoder=decoder, compact_relations=False), torch.float64)(batch)
+    m = model(tiny(decoder=decoder), torch.float64)
+    p = m(batch)
     query = batch.agent_valid[:, :, -1] & batch.agent_mask  # [B, A]
-    assert (~query).any()  # the batch does have non-query agents
-    torch.testing.assert_close(p.loc[:, query], q.loc[:, query], atol=1e-10, rtol=0)
-    torch.testing.assert_close(p.scale[:, query], q.scale[:, query], atol=1e-10, rtol=0)
-    torch.testing.assert_close(p.mode_logits[query], q.mode_logits[query], atol=1e-10, rtol=0)
-    torch.testing.assert_close(p.world_logits, q.world_logits, atol=1e-10, rtol=0)
-    # non-query agents get finite placeholders in the compact path
+    assert (~query).any() and (~batch.agent_valid[batch.agent_mask]).any()
+    invalid = ~batch.agent_valid
+    noisy = dataclasses.replace(
+        batch, agent_position=batch.agent_position.masked_fill(invalid[..., None], float("nan")),
+        agent_heading=batch.agent_heading.masked_fill(invalid, 1e6),
+        agent_velocity=batch.agent_velocity.masked_fill(invalid[..., None], -1e6))
+    q = m(noisy)
+    torch.testing.assert_close(q.loc[:, query], p.loc[:, query], atol=1e-12, rtol=0)
+    torch.testing.assert_close(q.scale[:, query], p.scale[:, query], atol=1e-12, rtol=0)
+    torch.testing.assert_close(q.mode_logits[query], p.mode_logits[query], atol=1e-12, rtol=0)
+    torch.testing.assert_close(q.world_logits, p.world_logits, atol=1e-12, rtol=0)
     assert (p.loc[:, ~query] == 0).all() and (p.scale[:, ~query] == 1).all()
 
 
@@ -300,9 +309,8 @@ def test_autocast_outputs_stay_float32():
     assert all(torch.isfinite(q.grad).all() for q in m.parameters() if q.grad is not None)
 
 
-@pytest.mark.parametrize("compact", [True, False])
-def test_degenerate_batches_single_agent_no_queries_no_tokens(compact):
-    m = model(tiny(compact_relations=compact))
+def test_degenerate_batches_single_agent_no_queries_no_tokens():
+    m = model(tiny())
     with torch.no_grad():
         assert m(random_batch(b=1, a=1, t_h=T_H, t_f=T_F)).loc.shape == (3, 1, 1, 3, T_F, 2)
     batch = random_batch(b=2, a=3, t_h=T_H, t_f=T_F)
@@ -454,14 +462,3 @@ def test_agent_encoder_computes_only_the_steps_the_decoder_reads(layers):
         if lo[-1] > 0:
             assert (part[:, :, :lo[-1]] == 0).all()
     assert full.abs().sum() > 0
-
-
-@torch.no_grad()
-def test_compact_rows_equal_the_static_dense_path_with_two_agent_layers():
-    batch = pad_batch(random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64), extra_agents=2)
-    cfg = dict(num_agent_layers=2, time_span=2, decoder_history_span=3)
-    p = model(tiny(**cfg), torch.float64)(batch)
-    q = model(tiny(compact_relations=False, **cfg), torch.float64)(batch)
-    query = batch.agent_valid[:, :, -1] & batch.agent_mask
-    torch.testing.assert_close(p.loc[:, query], q.loc[:, query], atol=1e-10, rtol=0)
-    torch.testing.assert_close(p.world_logits, q.world_logits, atol=1e-10, rtol=0)

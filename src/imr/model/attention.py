@@ -75,8 +75,8 @@ class RelationAttention(nn.Module):
         return self.to_k(s), self.to_v(s)
 
     def kv_relation(self, pairs: Pairs) -> tuple[torch.Tensor, torch.Tensor]:
-        """Relation keys/values ``[..., E, H*d]`` each (projected on valid pairs only when
-        ``pairs.compact``; zeros at invalid slots then)."""
+        """Relation keys/values ``[..., E, H*d]`` each (projected on the valid pairs only;
+        zeros at invalid slots)."""
         r = self.norm_r(pairs.values)
         return pairs.dense(self.to_k_r(r)), pairs.dense(self.to_v_r(r))
 

@@ -8,8 +8,8 @@ radii 50 / 150 m, temporal span 10, decoder history span 30). They live here onc
 The neighbour-set sizes ``*_neighbors`` (``E`` per relation) keep the E nearest senders inside
 the radius, sized above the in-radius counts of the real AV2 samples (``imr bench
 neighbors``; the counts and how the values were chosen are in docs/benchmarks.md,
-"Neighbour sets"). With ``compact_relations`` the padding costs memory traffic only
-(relation embeddings and projections run on valid pairs).
+"Neighbour sets"). Padding costs memory traffic only (relation embeddings and projections run
+on valid pairs).
 """
 
 from __future__ import annotations
@@ -112,11 +112,6 @@ class ModelConfig:
     anchors of a pedestrian standing still at ``T_h - 1`` do not all collapse onto its current
     position. 0 = off (the last step as it is; AV2 and the synthetic world keep it).
     configs/eth_ucy.yaml: 0.2 m per 0.4 s step (0.5 m/s)."""
-    # --- compute and memory ------------------------------------------------------------
-    compact_relations: bool = True
-    """Embed only the valid (receiver, sender) pairs of each neighbour set (saves most of the
-    relation-embedding compute and memory on padded sets); False keeps every tensor at a
-    static shape (torch.compile with fullgraph, CUDA graphs, ONNX export)."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
     """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;

@@ -23,7 +23,7 @@ from imr.model.senders import SceneRows, scene_rows
 @dataclass
 class DecoderContext:
     """K-independent inputs of the decoder, for the ``M`` query rows (agents present at
-    ``T_h - 1``; every agent with ``compact_relations=False``). ``T_s`` = history span."""
+    ``T_h - 1``). ``T_s`` = history span."""
 
     rows: torch.Tensor  # [M] flat (b * A + a) index of each query row
     num_scenes: int  # B
@@ -64,54 +64,52 @@ class DecoderRelations(nn.Module):
     def forward(self, batch, x_a: torch.Tensor, x_pl: torch.Tensor | None) -> DecoderContext:
         """``x_a [B, A, T_h, D]``, ``x_pl [B, P, D] | None`` -> `DecoderContext`."""
         cfg = self.cfg
-        compact = cfg.compact_relations
         pos, head = batch.agent_position, batch.agent_heading  # [B, A, T_h, 2], [B, A, T_h]
         valid = batch.agent_valid & batch.agent_mask.unsqueeze(-1)
         b, a, t_h = valid.shape
         dev = pos.device
         span = min(cfg.decoder_history_span, t_h)
         now = valid[:, :, -1].reshape(b * a)  # present at T_h - 1
-        rows, inv = active_rows(now, compact)  # [M]
-        b_r = rows // a
-        ok = now[rows]
-        p0 = pos[:, :, -1].reshape(b * a, 2)
-        h0 = head[:, :, -1].reshape(b * a)
-        p_r, h_r = p0[rows], h0[rows]  # anchors [M, 2], [M]
+        rows, row_of = active_rows(now)  # [M] flat (b * A + a) agents, [B * A] their row
+        scene = rows // a  # [M]
+        present = torch.ones_like(rows, dtype=torch.bool)  # every query row is present now
+        pos_now = pos[:, :, -1].reshape(b * a, 2)
+        head_now = head[:, :, -1].reshape(b * a)
+        anchor_pos, anchor_head = pos_now[rows], head_now[rows]  # [M, 2], [M]
         # own history (last `span` steps) relative to the anchor, with the time gap
         hist_pos = pos.reshape(b * a, t_h, 2)[rows, -span:]
         hist_head = head.reshape(b * a, t_h)[rows, -span:]
-        t_valid = valid.reshape(b * a, t_h)[rows, -span:] & ok.unsqueeze(-1)  # [M, T_s]
-        r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), hist_pos, hist_head)
+        t_valid = valid.reshape(b * a, t_h)[rows, -span:]  # [M, T_s]
+        r_t = relative_features(anchor_pos.unsqueeze(1), anchor_head.unsqueeze(1), hist_pos,
+                                hist_head)
         gap = torch.arange(-span + 1, 1, device=dev, dtype=pos.dtype)
         r_t = torch.cat([r_t, gap.expand(r_t.shape[:-1]).unsqueeze(-1)], dim=-1)
-        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
-                          recompute=cfg.recompute)
+        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, recompute=cfg.recompute)
         x_t = x_a.reshape(b * a, t_h, -1)[rows, -span:]
         # polygons of the scene near the anchor
         x_pl_flat = pl_idx = pl_valid = r_pl = None
         if cfg.use_map:
             assert x_pl is not None
             p = x_pl.shape[1]
-            idx, pl_valid = neighbors_in_table(p_r, ok, batch.polygon_position[b_r],
-                                               batch.polygon_valid[b_r], cfg.pl2m_radius,
-                                               cfg.pl2m_neighbors, trim=compact)  # [M, E]
-            pl_idx = b_r.unsqueeze(-1) * p + idx
-            r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1),
+            idx, pl_valid = neighbors_in_table(anchor_pos, present, batch.polygon_position[scene],
+                                               batch.polygon_valid[scene], cfg.pl2m_radius,
+                                               cfg.pl2m_neighbors, trim=True)  # [M, E]
+            pl_idx = scene.unsqueeze(-1) * p + idx
+            r_pl = relative_features(anchor_pos.unsqueeze(1), anchor_head.unsqueeze(1),
                                      batch.polygon_position.reshape(b * p, 2)[pl_idx],
                                      batch.polygon_orientation.reshape(b * p)[pl_idx])
-            r_pl = embed_pairs(self.r_pl_emb, r_pl, pl_valid, compact=compact,
-                               recompute=cfg.recompute)
+            r_pl = embed_pairs(self.r_pl_emb, r_pl, pl_valid, recompute=cfg.recompute)
             x_pl_flat = x_pl.reshape(b * p, -1)
         # other agents of the scene near the anchor (their features come from the same world)
         agents = torch.arange(a, device=dev)
-        cand = b_r.unsqueeze(-1) * a + agents  # [M, A] flat agent index
+        cand = scene.unsqueeze(-1) * a + agents  # [M, A] flat agent index
         cand_valid = now[cand] & (cand != rows.unsqueeze(-1))
-        idx, a_valid = neighbors_in_table(p_r, ok, p0[cand], cand_valid, cfg.a2m_radius,
-                                          cfg.a2m_neighbors, trim=compact)
-        a_src = torch.gather(cand, 1, idx)
-        r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), p0[a_src], h0[a_src])
-        r_a = embed_pairs(self.r_a_emb, r_a, a_valid, compact=compact,
-                          recompute=cfg.recompute)
+        idx, a_valid = neighbors_in_table(anchor_pos, present, pos_now[cand], cand_valid,
+                                          cfg.a2m_radius, cfg.a2m_neighbors, trim=True)
+        a_src = torch.gather(cand, 1, idx)  # [M, E] flat agents
+        r_a = relative_features(anchor_pos.unsqueeze(1), anchor_head.unsqueeze(1),
+                                pos_now[a_src], head_now[a_src])
+        r_a = embed_pairs(self.r_a_emb, r_a, a_valid, recompute=cfg.recompute)
         # who the world scorer reads: scored agents, else predicted, else anyone present
         now_ba = now.view(b, a)
         scorer_mask = batch.score_mask & now_ba
@@ -121,7 +119,7 @@ class DecoderRelations(nn.Module):
         return DecoderContext(
             rows=rows, num_scenes=b, num_agents=a, x_t=x_t, t_valid=t_valid, r_t=r_t,
             x_pl=x_pl_flat, pl_idx=pl_idx, pl_valid=pl_valid, r_pl=r_pl,
-            a_rows=scene_rows(b_r, b, inv[a_src], width=None if compact else a),
+            a_rows=scene_rows(scene, b, row_of[a_src]),
             a_valid=a_valid, r_a=r_a, is_scored=scored.reshape(b * a)[rows].long(),
             scorer_mask=scorer_mask,
         )

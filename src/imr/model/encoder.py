@@ -9,8 +9,8 @@
 Every relation is the Fourier embedding of (distance, azimuth, relative heading[, time gap])
 of the sender seen from the receiver's pose, so the encoder is invariant to moving or
 rotating the scene. Relations are computed once per forward and reused by every layer.
-Agent tokens are rows ``(b, a, t)`` of a flat table (only the valid ones with
-``compact_relations``); each relation is a fixed-size neighbour set per row.
+Agent tokens are rows ``(b, a, t)`` of a flat table (only the valid ones); each relation is a
+neighbour set per row, trimmed to the largest count in the batch.
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ from imr.model.attention import attention
 from imr.model.layers import (
     FourierEmbedding, embed_pairs, gather_senders, maybe_checkpoint, relative_features,
 )
-from imr.model.neighbors import active_rows, neighbors_in_table, radius_neighbors
+from imr.model.neighbors import (
+    active_rows, neighbors_in_table, radius_neighbors, row_positions,
+)
 from imr.model.ops import take_rows
 from imr.model.senders import GroupedSenders
 
@@ -63,40 +65,32 @@ class MapEncoder(nn.Module):
                                     batch.polygon_valid)
         pt_valid = batch.point_valid & pl_valid.unsqueeze(-1)  # [B, P, V]
         b, p = pl_valid.shape
-        compact = cfg.compact_relations
         # point tokens and points -> polygon relations (point vector seen from its polygon's
-        # pose); compact: the N valid points only, listed flat with their polygon (seg)
-        sel = pt_valid if compact else slice(None)
-        x_pt = self.point_emb(batch.point_magnitude[sel].unsqueeze(-1),
-                              self.point_type(batch.point_type[sel])
-                              + self.point_side(batch.point_side[sel]))  # [N, D] | [B, P, V, D]
+        # pose), for the N valid points only, listed flat with their polygon (pt_polygon)
+        x_pt = self.point_emb(batch.point_magnitude[pt_valid].unsqueeze(-1),
+                              self.point_type(batch.point_type[pt_valid])
+                              + self.point_side(batch.point_side[pt_valid]))  # [N, D]
         x_pl = self.polygon_emb(None, self.polygon_type(batch.polygon_type)
                                 + self.polygon_intersection(batch.polygon_is_intersection))
         r_pt = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1),
                                  batch.point_position, batch.point_orientation)  # [B, P, V, 3]
-        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, compact=compact,
-                           recompute=cfg.recompute)
-        seg = None
-        if compact:  # [N] flat polygon of each valid point (row-major, the order of r_pt)
-            nz = pt_valid.nonzero()
-            seg = nz[:, 0] * p + nz[:, 1]
+        r_pt = embed_pairs(self.r_pt2pl_emb, r_pt, pt_valid, recompute=cfg.recompute)  # [N, D]
+        nz = pt_valid.nonzero()
+        pt_polygon = nz[:, 0] * p + nz[:, 1]  # [N] flat polygon (row-major, the order of r_pt)
         # polygon -> polygon within the radius, with the lane-graph relation type
         idx, nb_valid = radius_neighbors(pl_pos, pl_valid, pl_pos, pl_valid, cfg.pl2pl_radius,
                                          cfg.pl2pl_neighbors, exclude_self=True,
-                                         trim=compact)  # [B, P, E]
+                                         trim=True)  # [B, P, E]
         nb_pos = gather_senders(pl_pos, idx)  # [B, P, E, 2]
         nb_ori = gather_senders(pl_ori.unsqueeze(-1), idx).squeeze(-1)  # [B, P, E]
         r_pl = relative_features(pl_pos.unsqueeze(-2), pl_ori.unsqueeze(-1), nb_pos, nb_ori)
         rel_type = torch.gather(batch.polygon_relation, 2, idx)  # [B, P, E]
         r_pl = embed_pairs(self.r_pl2pl_emb, r_pl, nb_valid, self.relation_type(rel_type),
-                           compact=compact, recompute=cfg.recompute)
+                           recompute=cfg.recompute)
         for pt2pl, pl2pl in zip(self.pt2pl, self.pl2pl):
-            k, v = pt2pl.kv_senders(x_pt)  # [N, H*d] | [B, P, V, H*d]
-            if compact:
-                x_pl = pt2pl.forward_segments(x_pl.reshape(b * p, -1), k, v, r_pt.values,
-                                              seg).view(b, p, -1)
-            else:
-                x_pl = pt2pl.forward_relation(x_pl, k, v, r_pt, pt_valid)
+            k, v = pt2pl.kv_senders(x_pt)  # [N, H*d]
+            x_pl = pt2pl.forward_segments(x_pl.reshape(b * p, -1), k, v, r_pt.values,
+                                          pt_polygon).view(b, p, -1)
             k, v = pl2pl.kv_senders(x_pl)  # [B, P, H*d]
             x_pl = pl2pl.forward_relation(x_pl, gather_senders(k, idx), gather_senders(v, idx),
                                           r_pl, nb_valid)
@@ -140,88 +134,86 @@ class AgentEncoder(nn.Module):
 
     def forward(self, batch, x_pl: torch.Tensor | None, first_step: int = 0) -> torch.Tensor:
         """``x_a [B, A, T_h, D]``, exact at steps ``t >= first_step`` (the only ones the caller
-        reads); earlier steps are zero with ``compact_relations`` (see `receptive_steps`).
+        reads); earlier steps are zero.
 
-        Tokens are rows ``(b, a, t)`` of a flat table; with ``compact_relations`` only the valid
-        agent-timesteps inside the receptive field of the steps asked for are computed (the
-        rest stay zero: they are masked everywhere)."""
+        Tokens are rows ``(b, a, t)`` of a flat table; only the valid agent-timesteps inside
+        the receptive field of the steps asked for are computed (`receptive_steps`)."""
         cfg = self.cfg
         pos, head, vel = batch.agent_position, batch.agent_heading, batch.agent_velocity
         valid = batch.agent_valid & batch.agent_mask.unsqueeze(-1)  # [B, A, T]
         b, a, t = valid.shape
-        n, compact, dev = b * a * t, cfg.compact_relations, pos.device
+        n, dev = b * a * t, pos.device
         flat_valid = valid.reshape(n)
-        steps = torch.arange(n, device=dev) % t  # [N] step of each flat row
-        lo_in, lo = receptive_steps(first_step if compact else 0, cfg.num_agent_layers,
-                                    cfg.time_span)
-        rows, inv = active_rows(flat_valid & (steps >= lo_in), compact)  # [M], [N]: the table
+        step_of = torch.arange(n, device=dev) % t  # [N] step of each flat row
+        first_input, first_recv = receptive_steps(first_step, cfg.num_agent_layers,
+                                                  cfg.time_span)
+        rows, table_pos = active_rows(flat_valid & (step_of >= first_input))  # the input table
         tok_pos, tok_head = pos.reshape(n, 2), head.reshape(n)
         feats = self.input_features(pos, head, vel, valid).reshape(n, -1)[rows]  # [M, 4]
-        b_in, a_in = rows // (a * t), (rows // t) % a
-        x = self.x_emb(feats, self.agent_type(batch.agent_type)[b_in, a_in])  # [M, D]
+        x = self.x_emb(feats, self.agent_type(batch.agent_type)[rows // (a * t),
+                                                                (rows // t) % a])  # [M, D]
         # receivers of the first layer (every later layer's are a subset): relations once
-        recv = rows[steps[rows] >= lo[0]]  # [R] flat rows
-        b_r, a_r, t_r = recv // (a * t), (recv // t) % a, recv % t
-        p_r, h_r, ok_r = tok_pos[recv], tok_head[recv], flat_valid[recv]  # [R, 2], [R], [R]
+        recv = rows[step_of[rows] >= first_recv[0]]  # [R] flat rows, sorted
+        recv_scene, recv_agent, recv_step = recv // (a * t), (recv // t) % a, recv % t
+        recv_pos, recv_head = tok_pos[recv], tok_head[recv]  # [R, 2], [R]
+        present = torch.ones_like(recv, dtype=torch.bool)  # every receiver is a valid token
         # temporal: own previous steps (flat index - gap), relation includes the time gap
         gaps = torch.arange(1, cfg.time_span + 1, device=dev)
         t_src = recv.unsqueeze(-1) - gaps  # [R, s] flat rows of (b, a, t - gap)
-        in_range = (t_r.unsqueeze(-1) - gaps) >= 0
+        in_range = (recv_step.unsqueeze(-1) - gaps) >= 0
         t_src = torch.where(in_range, t_src, recv.unsqueeze(-1))
-        t_valid = in_range & flat_valid[t_src] & ok_r.unsqueeze(-1)  # [R, s]
-        r_t = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[t_src],
+        t_valid = in_range & flat_valid[t_src]  # [R, s]
+        r_t = relative_features(recv_pos.unsqueeze(1), recv_head.unsqueeze(1), tok_pos[t_src],
                                 tok_head[t_src])
         r_t = torch.cat([r_t, (-gaps).to(pos.dtype).expand(r_t.shape[:-1]).unsqueeze(-1)], -1)
-        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, compact=compact,
-                          recompute=cfg.recompute)
+        r_t = embed_pairs(self.r_t_emb, r_t, t_valid, recompute=cfg.recompute)
         # map -> agent: polygons of the token's scene near it
         pl_idx = pl_valid = r_pl = None
         if cfg.use_map:
             assert x_pl is not None
             p = x_pl.shape[1]
-            pl_pos = batch.polygon_position.reshape(b * p, 2)
-            pl_ori = batch.polygon_orientation.reshape(b * p)
             pl_idx, pl_valid = neighbors_in_table(
-                p_r, ok_r, batch.polygon_position[b_r], batch.polygon_valid[b_r],
-                cfg.pl2a_radius, cfg.pl2a_neighbors, trim=compact)  # [R, E]
-            pl_flat = b_r.unsqueeze(-1) * p + pl_idx  # rows of the [B*P] polygon table
-            r_pl = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), pl_pos[pl_flat],
-                                     pl_ori[pl_flat])
-            r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, compact=compact,
-                               recompute=cfg.recompute)
+                recv_pos, present, batch.polygon_position[recv_scene],
+                batch.polygon_valid[recv_scene], cfg.pl2a_radius, cfg.pl2a_neighbors,
+                trim=True)  # [R, E] polygons of the receiver's scene
+            pl_flat = recv_scene.unsqueeze(-1) * p + pl_idx  # rows of the [B*P] polygon table
+            r_pl = relative_features(recv_pos.unsqueeze(1), recv_head.unsqueeze(1),
+                                     batch.polygon_position.reshape(b * p, 2)[pl_flat],
+                                     batch.polygon_orientation.reshape(b * p)[pl_flat])
+            r_pl = embed_pairs(self.r_pl2a_emb, r_pl, pl_valid, recompute=cfg.recompute)
         # social: other agents of the scene at the same step
         agents = torch.arange(a, device=dev)
-        cand = b_r.unsqueeze(-1) * (a * t) + agents * t + t_r.unsqueeze(-1)  # [R, A] flat rows
-        cand_valid = flat_valid[cand] & (agents != a_r.unsqueeze(-1))
-        a_idx, a_valid = neighbors_in_table(p_r, ok_r, tok_pos[cand], cand_valid,
+        cand = (recv_scene.unsqueeze(-1) * (a * t) + agents * t
+                + recv_step.unsqueeze(-1))  # [R, A] flat rows of the candidates
+        cand_valid = flat_valid[cand] & (agents != recv_agent.unsqueeze(-1))
+        a_idx, a_valid = neighbors_in_table(recv_pos, present, tok_pos[cand], cand_valid,
                                             cfg.a2a_radius, cfg.a2a_neighbors,
-                                            trim=compact)  # [R, E]
+                                            trim=True)  # [R, E]
         a_src = torch.gather(cand, 1, a_idx)  # [R, E] flat rows
-        r_a = relative_features(p_r.unsqueeze(1), h_r.unsqueeze(1), tok_pos[a_src],
+        r_a = relative_features(recv_pos.unsqueeze(1), recv_head.unsqueeze(1), tok_pos[a_src],
                                 tok_head[a_src])
-        r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, compact=compact,
-                          recompute=cfg.recompute)
+        r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, recompute=cfg.recompute)
 
         table = rows  # flat rows of the table x holds
         for i in range(cfg.num_agent_layers):
-            keep = t_r >= lo[i]  # [R] this layer's receivers among the first layer's
-            sub = recv if i == 0 else recv[keep]  # [R_i] flat rows, sorted
-            here = _inverse(sub, n)  # flat row -> position among this layer's receivers
-            into_table = _inverse(table, n) if i > 0 else inv  # flat row -> position in x
-            pick = (lambda q: q) if i == 0 else (lambda q, keep=keep: q[keep])
-            pairs = (r_t, r_pl, r_a) if i == 0 else tuple(
-                None if r is None else r.select_rows(keep) for r in (r_t, r_pl, r_a))
-            counts = (torch.bincount(b_r if i == 0 else b_r[keep], minlength=b).tolist()
+            keep = recv_step >= first_recv[i]  # [R] this layer's receivers among the first's
+            if i == 0:
+                sub, pick, pairs = recv, (lambda q: q), (r_t, r_pl, r_a)
+            else:
+                sub, pick = recv[keep], (lambda q, keep=keep: q[keep])
+                pairs = tuple(None if r is None else r.select_rows(keep) for r in (r_t, r_pl, r_a))
+                table_pos = row_positions(table, n)
+            counts = (torch.bincount(recv_scene[keep], minlength=b).tolist()
                       if cfg.use_map else None)  # receivers are sorted by scene
-            recv_pos = into_table[sub]  # [R_i] positions of the receivers in x
 
-            def layer(x, i=i, pick=pick, pairs=pairs, counts=counts, here=here,
-                      into_table=into_table, recv_pos=recv_pos):
+            # every loop value the layer reads is bound here: checkpointing reruns it later
+            def layer(x, i=i, pick=pick, pairs=pairs, counts=counts, recv_at=table_pos[sub],
+                      sub_pos=row_positions(sub, n), table_pos=table_pos):
                 rt, rpl, ra = pairs
                 t_attn = self.t_attn[i]
                 k, v = t_attn.kv_senders(x)  # [M_i, H*d]
-                t_idx = into_table[pick(t_src)]
-                y = t_attn.forward_relation(take_rows(x, recv_pos), take_rows(k, t_idx),
+                t_idx = table_pos[pick(t_src)]
+                y = t_attn.forward_relation(take_rows(x, recv_at), take_rows(k, t_idx),
                                             take_rows(v, t_idx), rt, pick(t_valid))
                 if cfg.use_map:
                     pl2a = self.pl2a_attn[i]
@@ -230,7 +222,7 @@ class AgentEncoder(nn.Module):
                     y = pl2a.forward_relation(y, senders, None, rpl, pick(pl_valid))
                 a2a = self.a2a_attn[i]
                 k, v = a2a.kv_senders(y)
-                a_pos = here[pick(a_src)]  # senders are receivers of this layer (same step)
+                a_pos = sub_pos[pick(a_src)]  # senders are receivers of this layer (same step)
                 return a2a.forward_relation(y, take_rows(k, a_pos), take_rows(v, a_pos), ra,
                                             pick(a_valid))
 
@@ -253,10 +245,3 @@ def receptive_steps(first_step: int, num_layers: int, span: int) -> tuple[int, l
     paper config (two layers) 40 and 30 of 50, from all 50."""
     lo = [max(first_step - (num_layers - 1 - i) * span, 0) for i in range(num_layers)]
     return max(lo[0] - span, 0), lo
-
-
-def _inverse(rows: torch.Tensor, n: int) -> torch.Tensor:
-    """``[N]``: the position of each of ``rows [M]`` (distinct, in ``0..N-1``) within it (0 elsewhere)."""
-    out = torch.zeros(n, dtype=torch.long, device=rows.device)
-    out[rows] = torch.arange(rows.shape[0], device=rows.device)
-    return out

@@ -4,13 +4,12 @@ encoder (QCNet-style, `imr.model.encoder`) -> decoder context (relative embeddin
 forward, `imr.model.context`) -> iterative segmented decoder (`imr.model.decoder`) or the
 QCNet-style propose-and-refine baseline (`imr.model.propose_refine`).
 
-Compute layout: agent-timestep tokens and world queries are rows of flat tables; with
-``cfg.compact_relations`` (default) only valid tokens, agents present at ``T_h - 1`` and
-valid (receiver, sender) pairs are computed, and neighbour sets are trimmed to the largest
-count in the batch. Agents absent at ``T_h - 1`` are never predicted (see `imr.batch`):
-their outputs are finite placeholders (loc 0, scale 1, mode logit 0). With
-``compact_relations=False`` every tensor has a static, data-independent shape and the
-outputs of real queries are the same (tested).
+Compute layout: agent-timestep tokens and world queries are rows of flat tables; only valid
+tokens (inside the receptive field of what the decoder reads), agents present at ``T_h - 1``
+and valid (receiver, sender) pairs are computed, and neighbour sets are trimmed to the
+largest count in the batch, so shapes depend on the data. Agents absent at ``T_h - 1`` are
+never predicted (see `imr.batch`): their outputs are finite placeholders (loc 0, scale 1,
+mode logit 0).
 
 Input hygiene: every masked-out entry (padding agents, steps, polygons, points) is set to
 zero before use, so garbage (even NaN) in padding never reaches a real agent's output. A

@@ -140,27 +140,23 @@ def gather_senders(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 class Pairs:
     """Relation embeddings of a neighbour set ``valid [..., E]``.
 
-    ``values`` is ``[M, D]`` for the M valid pairs in row-major order when ``compact``,
-    else ``[..., E, D]`` (zeros where invalid). Made by `embed_pairs`.
+    ``values [M, D]``: the M valid pairs only, in row-major order of ``valid``. Made by
+    `embed_pairs`; `dense` scatters them (or their projections) to ``[..., E, D]``.
     """
 
     values: torch.Tensor
     valid: torch.Tensor
-    compact: bool
     _slots: torch.Tensor | None = field(default=None, repr=False)
 
     def select_rows(self, keep: torch.Tensor) -> Pairs:
-        """The pairs of the receivers ``keep [Q]`` (bool over the first axis of ``valid [Q, E]``)."""
-        if not self.compact:
-            return Pairs(self.values[keep], self.valid[keep], compact=False)
-        pair_keep = keep.unsqueeze(-1).expand_as(self.valid)[self.valid]  # [pairs] bool
-        return Pairs(self.values[pair_keep], self.valid[keep], compact=True)
+        """The pairs of the receivers ``keep [Q]`` (bool over the first axis of ``valid [Q, ...]``)."""
+        lead = keep.view(-1, *([1] * (self.valid.dim() - 1)))
+        pair_keep = lead.expand_as(self.valid)[self.valid]  # [pairs] bool
+        return Pairs(self.values[pair_keep], self.valid[keep])
 
     def dense(self, values: torch.Tensor | None = None) -> torch.Tensor:
         """``[..., E, C]``: ``values`` (default ``self.values``) at valid slots, zeros elsewhere."""
         x = self.values if values is None else values
-        if not self.compact:
-            return x
         if self._slots is None:  # flat slot of each valid pair, found once per forward
             self._slots = self.valid.reshape(-1).nonzero().squeeze(1)
         # index_copy_, not masked_scatter: same values, and its backward is a gather (cheaper
@@ -208,18 +204,12 @@ def maybe_checkpoint(enabled: bool, fn: Callable[..., torch.Tensor], *args) -> t
 
 
 def embed_pairs(emb: FourierEmbedding, feats: torch.Tensor, valid: torch.Tensor,
-                cats: torch.Tensor | None = None, compact: bool = True,
-                recompute: bool = False) -> Pairs:
+                cats: torch.Tensor | None = None, recompute: bool = False) -> Pairs:
     """Relation embeddings of pair features ``feats [..., C]`` on the neighbour set ``valid [...]``.
 
-    ``cats [..., D]`` optional categorical embeddings. With ``compact`` only the valid pairs
-    are embedded (and later projected, see `RelationAttention.kv_relation`): much less
-    compute and memory on sparse, padded neighbour sets. Without it every slot is embedded
-    (static shapes throughout, for torch.compile / ONNX export). Both give the same values
-    at valid slots. ``recompute``: activation checkpointing of the embedding.
+    ``cats [..., D]`` optional categorical embeddings. Only the valid pairs are embedded (and
+    later projected, see `RelationAttention.kv_relation`): padded slots cost no compute.
+    ``recompute``: activation checkpointing of the embedding.
     """
-    if not compact:
-        out = maybe_checkpoint(recompute, emb, feats, cats)
-        return Pairs(masked_zero(out, valid), valid, compact=False)
     sel = maybe_checkpoint(recompute, emb, feats[valid], None if cats is None else cats[valid])
-    return Pairs(sel, valid, compact=True)
+    return Pairs(sel, valid)

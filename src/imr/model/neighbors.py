@@ -123,18 +123,20 @@ def neighbor_set_stats(counts: torch.Tensor, recv_valid: torch.Tensor,
     }
 
 
-def active_rows(valid: torch.Tensor, compact: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows a layer computes: ``valid [N] -> rows [M], inverse [N]``.
+def active_rows(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows a layer computes, the valid ones: ``valid [N] -> rows [M], inverse [N]``
+    (``M = valid.sum()``, sorted; ``inverse`` = `row_positions`). Rows left out never
+    influence a valid row: they are masked as senders."""
+    rows = valid.nonzero().squeeze(-1)
+    return rows, row_positions(rows, valid.shape[0])
 
-    ``compact``: only the valid rows (``M = valid.sum()``); else all rows (``M = N``, static
-    shape). ``inverse[n]`` is n's position in ``rows`` (0 for rows left out; always mask
-    those). Rows left out never influence a valid row: they are masked as senders.
-    """
-    n = valid.shape[0]
-    rows = valid.nonzero().squeeze(-1) if compact else torch.arange(n, device=valid.device)
-    inverse = torch.zeros(n, dtype=torch.long, device=valid.device)
-    inverse[rows] = torch.arange(rows.shape[0], device=valid.device)
-    return rows, inverse
+
+def row_positions(rows: torch.Tensor, n: int) -> torch.Tensor:
+    """``[N]``: the position of each of ``rows [M]`` (distinct, in ``0..N-1``) within ``rows``;
+    0 for the others (always mask those)."""
+    out = torch.zeros(n, dtype=torch.long, device=rows.device)
+    out[rows] = torch.arange(rows.shape[0], device=rows.device)
+    return out
 
 
 def neighbors_in_table(recv_pos: torch.Tensor, recv_valid: torch.Tensor,

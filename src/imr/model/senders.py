@@ -73,19 +73,13 @@ class SceneRows:
         return take_rows(x.reshape(self.num_scenes * self.width, *x.shape[2:]), self.index)
 
 
-def scene_rows(scene: torch.Tensor, num_scenes: int, senders: torch.Tensor,
-               width: int | None = None) -> SceneRows:
+def scene_rows(scene: torch.Tensor, num_scenes: int, senders: torch.Tensor) -> SceneRows:
     """`SceneRows` of rows whose scenes ``scene [M]`` are non-decreasing, with ``senders
     [M, E]`` (row indices of the same scene; entries of invalid slots may be any row).
-
-    ``width``: W, fixed (e.g. the padded agent count, for static shapes; at least the most
-    rows of a scene); None = the most rows of any scene (one host sync)."""
+    W = the most rows of any scene (one host sync)."""
     m = scene.shape[0]
     rank = torch.arange(m, device=scene.device)
-    if width is not None and m == num_scenes * width:  # every slot a row: static shapes only
-        w, pos = width, rank % width  # (no bincount, for torch.compile / export)
-    else:
-        counts = torch.bincount(scene, minlength=num_scenes)  # [B]
-        w = max(width if width is not None else (int(counts.max()) if m else 0), 1)
-        pos = rank - (torch.cumsum(counts, 0) - counts)[scene]  # [M] position within its scene
+    counts = torch.bincount(scene, minlength=num_scenes)  # [B]
+    w = max(int(counts.max()) if m else 0, 1)
+    pos = rank - (torch.cumsum(counts, 0) - counts)[scene]  # [M] position within its scene
     return SceneRows(index=scene * w + pos, num_scenes=num_scenes, width=w, slot=pos[senders])
