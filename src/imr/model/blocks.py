@@ -85,11 +85,10 @@ class SegmentHead(nn.Module):
     Why displacements (QCNet's head form) rather than one MLP output per absolute position:
     a step's position is the sum of the steps before it, so one unit of output moves the
     far future by up to T_f metres while the near future keeps centimetre resolution, and a
-    trajectory cannot zig-zag unless its displacements do. Absolute positions from one MLP
-    per segment made each step an independent output: at CPU budgets the K worlds collapsed
-    onto one and training on 16 scenes did not get below 20 m (docs/results.md, "Fitting 16
-    scenes"). The positions are still absolute agent-frame positions of this iteration, not
-    offsets from the previous iteration's guess.
+    trajectory cannot zig-zag unless its displacements do (the per-position form failed to
+    fit even 16 scenes: docs/results.md, "Fitting 16 scenes"). The positions are still
+    absolute agent-frame positions of this iteration, not offsets from the previous
+    iteration's guess.
     """
 
     def __init__(self, cfg: ModelConfig, steps: int) -> None:
