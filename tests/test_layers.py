@@ -386,3 +386,31 @@ def test_segment_attention_equals_relation_attention_on_padded_senders():
     for a, b in zip(g_ref, g_out):
         if a is not None or b is not None:
             torch.testing.assert_close(a, b)
+
+
+def test_fourier_embedding_equals_its_plain_form():
+    """The split, in-place first layer = each feature's MLP on [cos 2pi f x, sin 2pi f x, x]
+    (values and gradients, float64)."""
+    import math
+
+    torch.manual_seed(3)
+    emb = FourierEmbedding(3, 8, 4).double()
+    with torch.no_grad():
+        for p in emb.parameters():
+            p.add_(0.1 * torch.randn_like(p))  # non-zero biases
+    x = torch.randn(11, 3, dtype=torch.float64) * 20
+    cats = torch.randn(11, 8, dtype=torch.float64)
+
+    def plain():
+        out = cats
+        for c, mlp in enumerate(emb.mlps):
+            ph = x[:, c:c + 1] * emb.freqs[c] * (2 * math.pi)
+            out = out + mlp(torch.cat([ph.cos(), ph.sin(), x[:, c:c + 1]], dim=-1))
+        return emb.to_out(out)
+
+    ref, out = plain(), emb(x, cats)
+    torch.testing.assert_close(out, ref)
+    params = list(emb.parameters())
+    for a, b in zip(torch.autograd.grad(ref.square().sum(), params),
+                    torch.autograd.grad(out.square().sum(), params)):
+        torch.testing.assert_close(a, b)
