@@ -108,3 +108,19 @@ def test_masked_softmax_floor_changes_nothing_on_far_apart_scores():
     out = masked_softmax(sim, torch.ones_like(sim, dtype=torch.bool))
     torch.testing.assert_close(out, torch.softmax(sim, -1), atol=1e-30, rtol=1e-6)
     assert torch.all(out[:, 2:3] < 1e-34)
+
+
+def test_cpu_dropout_equals_the_masked_form_and_saves_only_the_mask():
+    from imr.model.ops import keep_mask
+
+    x = torch.randn(50, 7, requires_grad=True)
+    torch.manual_seed(5)
+    out = dropout(x, 0.2, training=True)
+    torch.manual_seed(5)
+    keep, p_eff = keep_mask(x.shape, 0.2, x.device)
+    torch.testing.assert_close(out, torch.where(keep, x, 0.0) / (1 - p_eff), rtol=1e-6, atol=0)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        torch.manual_seed(5)
+        dropout(x, 0.2, training=True)
+    assert [t.dtype for t in saved] == [torch.bool]  # not x, not a float copy of the mask
