@@ -194,7 +194,6 @@ class AgentEncoder(nn.Module):
                                 tok_head[a_src])
         r_a = embed_pairs(self.r_a2a_emb, r_a, a_valid, recompute=cfg.recompute)
 
-        table = rows  # flat rows of the table x holds
         for i in range(cfg.num_agent_layers):
             keep = recv_step >= first_recv[i]  # [R] this layer's receivers among the first's
             if i == 0:
@@ -202,13 +201,14 @@ class AgentEncoder(nn.Module):
             else:
                 sub, pick = recv[keep], (lambda q, keep=keep: q[keep])
                 pairs = tuple(None if r is None else r.select_rows(keep) for r in (r_t, r_pl, r_a))
-                table_pos = row_positions(table, n)
+                table_pos = sub_pos  # the previous layer's receivers are this layer's table
+            sub_pos = row_positions(sub, n)  # flat row -> position among this layer's receivers
             counts = (torch.bincount(recv_scene[keep], minlength=b).tolist()
                       if cfg.use_map else None)  # receivers are sorted by scene
 
             # every loop value the layer reads is bound here: checkpointing reruns it later
             def layer(x, i=i, pick=pick, pairs=pairs, counts=counts, recv_at=table_pos[sub],
-                      sub_pos=row_positions(sub, n), table_pos=table_pos):
+                      sub_pos=sub_pos, table_pos=table_pos):
                 rt, rpl, ra = pairs
                 t_attn = self.t_attn[i]
                 k, v = t_attn.kv_senders(x)  # [M_i, H*d]
@@ -227,8 +227,7 @@ class AgentEncoder(nn.Module):
                                             pick(a_valid))
 
             x = maybe_checkpoint(cfg.recompute, layer, x)  # [R_i, D]
-            table = sub
-        out = x.new_zeros(n, x.shape[-1]).index_copy_(0, table, x)
+        out = x.new_zeros(n, x.shape[-1]).index_copy_(0, sub, x)
         return out.view(b, a, t, -1)
 
 
