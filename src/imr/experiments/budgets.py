@@ -143,10 +143,11 @@ CONVERGED = Budget(
     eth_seeds=(0, 1, 2), eth_val_batches=None, predict_batch_size=16,
 )
 # The learning curve's budget: >= 4000 training scenes and about an hour of training per run
-# on one core of the 2-core machine (two runs side by side), the demo's 32-wide model.
+# on one core of the 2-core machine (two runs side by side), the demo's model (configs/demo.yaml:
+# 32 wide, no dropout, 3-step trajectory tokens; ~0.9 s a step of 8 scenes on one idle thread).
 MEDIUM = dataclasses.replace(
-    SMALL, name="medium", num_train=4000, max_steps=1500, seeds=(0,), curve_every=150,
-    val_batches=1,
+    SMALL, name="medium", num_train=4000, max_steps=3600, seeds=(0,), curve_every=300,
+    val_batches=1, model=SMALL.model + model_overrides(dropout=0.0, traj_patch=3),
 )
 BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, MEDIUM, FULL, CONVERGED)}
 
