@@ -73,3 +73,22 @@ def test_failed_atomic_save_keeps_the_previous_file(tmp_path):
 class _Unpicklable:
     def __reduce__(self):
         raise RuntimeError("cannot pickle")
+
+
+def test_weights_saved_before_angle_embedding_load_as_trained(tmp_path):
+    """A checkpoint whose stored config predates ``angle_embedding`` was trained with the raw-angle
+    ("linear") embedding: it loads as that model (same outputs), and today's default would not fit."""
+    cfg = ModelConfig(**TINY_MODEL.fields(), angle_embedding="linear")
+    torch.manual_seed(0)
+    model = IMR(cfg)
+    stored = to_dict(cfg)
+    del stored["angle_embedding"]
+    path = tmp_path / "old.ckpt"
+    atomic_torch_save({"state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
+                       "imr_config": {"model": stored}, "epoch": 0, "global_step": 1}, path)
+    loaded = load_model(path)
+    assert loaded.cfg == cfg
+    sa, sb = model.state_dict(), loaded.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    today = IMR(ModelConfig(**TINY_MODEL.fields())).state_dict()
+    assert any(today[k].shape != sa[k].shape for k in sa)  # the periodic form has other shapes

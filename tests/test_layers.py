@@ -389,23 +389,29 @@ def test_segment_attention_equals_relation_attention_on_padded_senders():
 
 
 def test_fourier_embedding_equals_its_plain_form():
-    """The split, in-place first layer = each feature's MLP on [cos 2pi f x, sin 2pi f x, x]
-    (values and gradients, float64)."""
+    """The split, in-place first layer = each feature's MLP on [cos 2pi f x, sin 2pi f x, x], or
+    for an angle feature on [cos(m x) / m, sin(m x) / m], m = 1..F (values and gradients, float64)."""
     import math
 
     torch.manual_seed(3)
-    emb = FourierEmbedding(3, 8, 4).double()
+    emb = FourierEmbedding(3, 8, 4, angles=(1,)).double()
+    assert emb.freqs.shape == (2, 4)  # learned frequencies for the two non-angle features only
     with torch.no_grad():
         for p in emb.parameters():
             p.add_(0.1 * torch.randn_like(p))  # non-zero biases
     x = torch.randn(11, 3, dtype=torch.float64) * 20
     cats = torch.randn(11, 8, dtype=torch.float64)
+    m = torch.arange(1, 5, dtype=torch.float64)
 
     def plain():
         out = cats
         for c, mlp in enumerate(emb.mlps):
-            ph = x[:, c:c + 1] * emb.freqs[c] * (2 * math.pi)
-            out = out + mlp(torch.cat([ph.cos(), ph.sin(), x[:, c:c + 1]], dim=-1))
+            if c == 1:
+                ph = x[:, c:c + 1] * m
+                out = out + mlp(torch.cat([ph.cos() / m, ph.sin() / m], dim=-1))
+            else:
+                ph = x[:, c:c + 1] * emb.freqs[c // 2] * (2 * math.pi)
+                out = out + mlp(torch.cat([ph.cos(), ph.sin(), x[:, c:c + 1]], dim=-1))
         return emb.to_out(out)
 
     ref, out = plain(), emb(x, cats)
@@ -414,3 +420,26 @@ def test_fourier_embedding_equals_its_plain_form():
     for a, b in zip(torch.autograd.grad(ref.square().sum(), params),
                     torch.autograd.grad(out.square().sum(), params)):
         torch.testing.assert_close(a, b)
+
+
+def test_angle_features_are_continuous_across_pi():
+    """An angle feature embeds -pi and +pi (and -pi + e, pi - e) alike, and is 2 pi periodic;
+    the same feature embedded linearly (QCNet's form) jumps there."""
+    import math
+
+    torch.manual_seed(0)
+    periodic = FourierEmbedding(2, 16, 8, angles=(1,)).double()
+    linear = FourierEmbedding(2, 16, 8).double()
+    with torch.no_grad():
+        linear.freqs.normal_(0.0, 0.3)  # a trained-like spread of frequencies
+    eps = 1e-9
+    x = torch.tensor([[3.0, -math.pi], [3.0, math.pi], [3.0, -math.pi + eps], [3.0, math.pi - eps],
+                      [3.0, 0.4], [3.0, 0.4 + 2 * math.pi]], dtype=torch.float64)
+    e = periodic(x)
+    torch.testing.assert_close(e[0], e[1])
+    torch.testing.assert_close(e[2], e[3], atol=1e-7, rtol=0)
+    torch.testing.assert_close(e[4], e[5])
+    j = linear(x)
+    assert (j[0] - j[1]).abs().max() > 1e-2
+    with pytest.raises(ValueError, match="angles"):
+        FourierEmbedding(2, 16, 8, angles=(2,))

@@ -217,32 +217,54 @@ def test_model_runs_on_real_scenes_and_stays_invariant(source, shared_data):
     ETH/UCY pedestrian windows (no map, kinematic anchors with the still-step floor), so rotation
     augmentation is not needed on either.
 
-    Known exception, excluded here and counted in docs/results.md §5: an input angle of exactly
-    +-pi (QCNet's raw-angle features jump by 2 pi there; rounding after a rotation picks either
-    side). ETH/UCY's 1 cm annotation makes it real in axis-aligned frames: a pedestrian that never
-    walks faster than the reader's rest speed has heading exactly 0 and can creep, or have a
-    neighbour, exactly along -x. Windows with such a heading are left out."""
+    ETH/UCY's 1 cm annotation puts input angles at exactly +-pi in most windows: a pedestrian
+    that never walks faster than the reader's rest speed has heading exactly 0 and can creep, or
+    have a neighbour, exactly along -x. The periodic angle embedding (the default) is invariant
+    there too; QCNet's raw-angle embedding (``angle_embedding="linear"``) is not, since rounding
+    after a rotation puts the angle on either side of its 2 pi jump: checked on those windows."""
     dataset = pytest.importorskip("imr.data.dataset")
     scenes, kw = _real_scenes(source, shared_data)
     axis = [bool(np.any(np.isin(s.agents.heading[:, : s.num_history], (0.0, math.pi, -math.pi)))) for s in scenes]
     if source == "eth_ucy":
-        assert 0 < sum(axis) <= len(scenes) - 8  # the exception exists (most windows), 8+ remain
-        scenes = [s for s, bad in zip(scenes, axis) if not bad]
-    batch = dataset.collate(scenes)
-    # float64: on real geometry float32 rounding can flip near-ties of the nearest-E choice
-    batch = dataclasses.replace(batch, **{
-        f.name: getattr(batch, f.name).double() for f in dataclasses.fields(batch)
-        if isinstance(getattr(batch, f.name), torch.Tensor)
-        and getattr(batch, f.name).dtype == torch.float32})
+        assert 8 <= sum(axis) < len(scenes)  # windows at the discontinuity, and others
+    batch = _double(dataset.collate(scenes))
     cfg = tiny(num_history=batch.num_history, **kw)
-    p = model(cfg, torch.float64)(batch)
+    imr = _offsets_on(model(cfg, torch.float64))
+    p = imr(batch)
     assert p.loc.shape[1:4] == (len(scenes), batch.agent_mask.shape[1], 3)
     assert torch.isfinite(p.loc).all() and torch.isfinite(p.world_logits).all()
     # invariance on real geometry as well (float32 scene frames, real map)
     for theta, shift in [(0.8, (20.0, -10.0)), (-2.3, (-7.0, 3.0))]:
-        q = model(cfg, torch.float64)(transform_batch(batch, theta, shift))
-        torch.testing.assert_close(q.loc, p.loc, atol=1e-6, rtol=0)
-        torch.testing.assert_close(q.world_logits, p.world_logits, atol=1e-6, rtol=0)
+        q = imr(transform_batch(batch, theta, shift))
+        for name in ("loc", "scale", "world_logits"):
+            torch.testing.assert_close(getattr(q, name), getattr(p, name), atol=1e-6, rtol=0)
+    if source == "eth_ucy":  # the raw-angle form breaks on the axis-aligned windows
+        on_axis = _double(dataset.collate([s for s, bad in zip(scenes, axis) if bad]))
+        linear = _offsets_on(model(tiny(num_history=batch.num_history, angle_embedding="linear", **kw), torch.float64))
+        p, q = linear(on_axis), linear(transform_batch(on_axis, 0.8, (20.0, -10.0)))
+        gaps = [float((getattr(q, n) - getattr(p, n)).abs().max()) for n in ("loc", "scale", "world_logits")]
+        assert min(gaps) > 1e-3, gaps
+
+
+def _offsets_on(m: IMR) -> IMR:
+    """``m`` with every all-zero parameter (biases, and the position heads, zero at init so that
+    kinematic worlds start exactly at their anchors) set to small random values: positions
+    then depend on the whole network."""
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for p in m.parameters():
+            if not p.any():
+                p.copy_(0.05 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+    return m
+
+
+def _double(batch):
+    """``batch`` with its float32 tensors in float64: on real geometry float32 rounding can flip
+    near-ties of the nearest-E choice."""
+    return dataclasses.replace(batch, **{
+        f.name: getattr(batch, f.name).double() for f in dataclasses.fields(batch)
+        if isinstance(getattr(batch, f.name), torch.Tensor)
+        and getattr(batch, f.name).dtype == torch.float32})
 
 
 @torch.no_grad()

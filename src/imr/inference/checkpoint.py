@@ -141,7 +141,18 @@ def model_config_from_checkpoint(ckpt: dict[str, Any], path: Path) -> ModelConfi
     cfg = ckpt.get(CONFIG_KEY)
     if not isinstance(cfg, dict) or "model" not in cfg:
         raise ValueError(f"{path}: no '{CONFIG_KEY}.model' in the checkpoint; was it written by imr train?")
-    return from_dict(ModelConfig, cfg["model"], prefix="model.")
+    return stored_model_config(cfg["model"])
+
+
+# Fields added to ModelConfig after weights were first saved, with the value that weights saved
+# without them were trained with (their default changed the model's function).
+FIELDS_BEFORE_DEFAULT = {"angle_embedding": "linear"}
+
+
+def stored_model_config(stored: dict[str, Any]) -> ModelConfig:
+    """The `ModelConfig` of a stored model dict; fields it predates take their old value
+    (`FIELDS_BEFORE_DEFAULT`), not today's default, so older weights load as trained."""
+    return from_dict(ModelConfig, FIELDS_BEFORE_DEFAULT | stored, prefix="model.")
 
 
 def sidecar_path(weights: str | Path) -> Path:
@@ -195,7 +206,7 @@ def _load_safetensors(path: Path) -> tuple[ModelConfig, dict[str, torch.Tensor]]
         model_dict = json.loads(header["imr_model_config"])
     else:
         raise ValueError(f"{path}: no model config (neither {side.name} nor header metadata); re-run imr export")
-    return from_dict(ModelConfig, model_dict, prefix="model."), state
+    return stored_model_config(model_dict), state
 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> torch.nn.Module:

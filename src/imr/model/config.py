@@ -32,7 +32,13 @@ class ModelConfig:
     head_dim: int = 16
     """Width of one head (num_heads * head_dim need not equal hidden_dim)."""
     num_freq_bands: int = 64
-    """Learned Fourier frequencies per continuous relative feature."""
+    """Learned Fourier frequencies per continuous relative feature (harmonics per angle)."""
+    angle_embedding: Literal["periodic", "linear"] = "periodic"
+    """How angle features (azimuths, relative headings, motion angles) are embedded.
+    ``periodic``: fixed harmonics cos(m a) / m, sin(m a) / m, m = 1..num_freq_bands, continuous
+    across +-pi, so the model is rotation invariant even where an input angle is exactly +-pi
+    (a deviation from QCNet, `imr.model.layers.FourierEmbedding`). ``linear``: QCNet's
+    learned-frequency embedding of the raw wrapped angle, which jumps by 2 pi there."""
     dropout: float = 0.1
     """Dropout on attention weights, attention outputs and FFN hidden units."""
     ffn_ratio: int = 4

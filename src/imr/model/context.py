@@ -15,7 +15,7 @@ import torch.nn as nn
 
 from imr.constants import TrackCategory
 from imr.model.config import ModelConfig
-from imr.model.layers import FourierEmbedding, Pairs, embed_pairs, relative_features
+from imr.model.layers import RELATIVE_ANGLES, Pairs, embed_pairs, fourier_embedding, relative_features
 from imr.model.neighbors import active_rows, neighbors_in_table
 from imr.model.senders import SceneRows, scene_rows
 
@@ -54,12 +54,11 @@ class DecoderRelations(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        d, f = cfg.hidden_dim, cfg.num_freq_bands
         self.cfg = cfg
-        self.r_t_emb = FourierEmbedding(4, d, f)
-        self.r_a_emb = FourierEmbedding(3, d, f)
+        self.r_t_emb = fourier_embedding(cfg, 4, RELATIVE_ANGLES)
+        self.r_a_emb = fourier_embedding(cfg, 3, RELATIVE_ANGLES)
         if cfg.use_map:
-            self.r_pl_emb = FourierEmbedding(3, d, f)
+            self.r_pl_emb = fourier_embedding(cfg, 3, RELATIVE_ANGLES)
 
     def forward(self, batch, x_a: torch.Tensor, x_pl: torch.Tensor | None) -> DecoderContext:
         """``x_a [B, A, T_h, D]``, ``x_pl [B, P, D] | None`` -> `DecoderContext`."""

@@ -26,7 +26,8 @@ from imr.geometry import angle_between
 from imr.model.config import ModelConfig
 from imr.model.attention import attention
 from imr.model.layers import (
-    FourierEmbedding, embed_pairs, gather_senders, maybe_checkpoint, relative_features,
+    MOTION_ANGLES, RELATIVE_ANGLES, FourierEmbedding, embed_pairs, fourier_embedding, gather_senders,
+    maybe_checkpoint, relative_features,
 )
 from imr.model.neighbors import (
     active_rows, neighbors_in_table, radius_neighbors, row_positions,
@@ -54,8 +55,8 @@ class MapEncoder(nn.Module):
         self.relation_type = nn.Embedding(NUM_POLYGON_RELATIONS, d)
         self.point_emb = FourierEmbedding(1, d, f)  # magnitude
         self.polygon_emb = FourierEmbedding(0, d, f)  # categorical only
-        self.r_pt2pl_emb = FourierEmbedding(3, d, f)
-        self.r_pl2pl_emb = FourierEmbedding(3, d, f)
+        self.r_pt2pl_emb = fourier_embedding(cfg, 3, RELATIVE_ANGLES)
+        self.r_pl2pl_emb = fourier_embedding(cfg, 3, RELATIVE_ANGLES)
         self.pt2pl = nn.ModuleList(attention(cfg) for _ in range(cfg.num_map_layers))
         self.pl2pl = nn.ModuleList(attention(cfg) for _ in range(cfg.num_map_layers))
 
@@ -102,17 +103,16 @@ class AgentEncoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        d, f = cfg.hidden_dim, cfg.num_freq_bands
         self.cfg = cfg
-        self.agent_type = nn.Embedding(NUM_OBJECT_TYPES, d)
-        self.x_emb = FourierEmbedding(4, d, f)
-        self.r_t_emb = FourierEmbedding(4, d, f)
-        self.r_a2a_emb = FourierEmbedding(3, d, f)
+        self.agent_type = nn.Embedding(NUM_OBJECT_TYPES, cfg.hidden_dim)
+        self.x_emb = fourier_embedding(cfg, 4, MOTION_ANGLES)
+        self.r_t_emb = fourier_embedding(cfg, 4, RELATIVE_ANGLES)
+        self.r_a2a_emb = fourier_embedding(cfg, 3, RELATIVE_ANGLES)
         n = cfg.num_agent_layers
         self.t_attn = nn.ModuleList(attention(cfg) for _ in range(n))
         self.a2a_attn = nn.ModuleList(attention(cfg) for _ in range(n))
         if cfg.use_map:
-            self.r_pl2a_emb = FourierEmbedding(3, d, f)
+            self.r_pl2a_emb = fourier_embedding(cfg, 3, RELATIVE_ANGLES)
             self.pl2a_attn = nn.ModuleList(attention(cfg) for _ in range(n))
 
     @staticmethod

@@ -14,6 +14,7 @@ import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
 from imr.geometry import angle_between, wrap_angle
+from imr.model.config import ModelConfig
 
 
 FREQ_INIT_STD = 0.02
@@ -78,6 +79,13 @@ class Float32MLP(MLP):
             return self.net(x.to(self.net[0].weight.dtype))  # fp32 weights: fp32 maths
 
 
+RELATIVE_ANGLES = (1, 2)
+"""Angle features of `relative_features` (azimuth, relative heading) and of the temporal
+relations that append a time gap to them."""
+MOTION_ANGLES = (1, 3)
+"""Angle features of the agent encoder's per-step input (motion and velocity to the heading)."""
+
+
 class FourierEmbedding(nn.Module):
     """QCNet's Fourier embedding of ``C`` continuous features plus categorical embeddings.
 
@@ -90,17 +98,32 @@ class FourierEmbedding(nn.Module):
     50-150 m of a relation that is a few cycles, so nearby inputs get nearby features at the
     start of training (N(0, 1) gives hundreds of radians of phase, a hash of the position);
     training raises them where finer resolution pays. They are not weight-decayed.
+
+    ``angles``: indices of features that are angles in radians (wrapped to [-pi, pi)). Those
+    get fixed harmonics instead, [cos(m x) / m, sin(m x) / m] for m = 1..F, with no raw term:
+    a function of the angle that is continuous across +-pi. (QCNet embeds the raw wrapped
+    angle, which jumps by 2 pi there: an angle of exactly +-pi, common in data quantised to
+    1 cm, then lands on either side after a rotation of the scene, and the model is no longer
+    rotation invariant; docs/results.md, section 5.) The 1/m weights start the embedding
+    smooth in the angle; training raises the harmonics that pay.
     """
 
     no_weight_decay = ("freqs",)
 
-    def __init__(self, input_dim: int, hidden_dim: int, num_freq_bands: int) -> None:
+    def __init__(self, input_dim: int, hidden_dim: int, num_freq_bands: int,
+                 angles: tuple[int, ...] = ()) -> None:
         super().__init__()
+        if any(not 0 <= c < input_dim for c in angles) or len(set(angles)) != len(angles):
+            raise ValueError(f"FourierEmbedding: angles {angles} must be distinct feature indices < {input_dim}")
         self.input_dim = input_dim
-        self.freqs = (nn.Parameter(torch.empty(input_dim, num_freq_bands).normal_(0.0, FREQ_INIT_STD))
-                      if input_dim else None)
+        self.angles = tuple(sorted(angles))
+        num_linear = input_dim - len(self.angles)
+        # row of f_c in freqs for each non-angle feature c (-1 for angles)
+        self._freq_row = [-1 if c in self.angles else c - sum(a < c for a in self.angles) for c in range(input_dim)]
+        self.freqs = (nn.Parameter(torch.empty(num_linear, num_freq_bands).normal_(0.0, FREQ_INIT_STD))
+                      if num_linear else None)
         self.mlps = nn.ModuleList(
-            MLP(2 * num_freq_bands + 1, hidden_dim, hidden_dim) for _ in range(input_dim)
+            MLP(2 * num_freq_bands + (c not in self.angles), hidden_dim, hidden_dim) for c in range(input_dim)
         )
         self.to_out = nn.Sequential(
             nn.LayerNorm(hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim)
@@ -110,23 +133,36 @@ class FourierEmbedding(nn.Module):
         out = cats
         if self.input_dim:
             assert x is not None and x.shape[-1] == self.input_dim, "FourierEmbedding: bad input"
-            lead, f = x.shape[:-1], self.freqs.shape[1]
+            lead, f = x.shape[:-1], self.mlps[0].net[0].in_features // 2
             x2 = x.reshape(-1, self.input_dim)  # [N, C]
+            harmonics = torch.arange(1, f + 1, dtype=x.dtype, device=x.device)  # [F]
             for c, mlp in enumerate(self.mlps):
-                # the first Linear of [cos, sin, x] split by input block: no concatenation
+                # the first Linear of [cos, sin(, x)] split by input block: no concatenation
                 # and contiguous [N, F] operands
                 lin, norm, lin2 = mlp.net[0], mlp.net[1], mlp.net[3]
                 xc = x2[:, c:c + 1]  # [N, 1]
-                phase = xc * (self.freqs[c].to(x.dtype) * (2 * math.pi))  # [N, F]
-                w = lin.weight.to(x.dtype)  # [D, 2F+1]
-                hid = torch.addcmul(lin.bias.to(x.dtype), xc, w[:, 2 * f])  # [N, D]
-                hid = torch.addmm(torch.addmm(hid, phase.cos(), w[:, :f].t()), phase.sin(),
-                                  w[:, f:2 * f].t())
+                w = lin.weight.to(x.dtype)  # [D, 2F(+1)]
+                w_cos, w_sin = w[:, :f], w[:, f:2 * f]  # [D, F]
+                if self._freq_row[c] < 0:  # angle: harmonics m = 1..F, weights 1/m
+                    phase = xc * harmonics  # [N, F]
+                    w_cos, w_sin = w_cos / harmonics, w_sin / harmonics
+                    hid = lin.bias.to(x.dtype)  # [D], broadcast by addmm
+                else:
+                    phase = xc * (self.freqs[self._freq_row[c]].to(x.dtype) * (2 * math.pi))  # [N, F]
+                    hid = torch.addcmul(lin.bias.to(x.dtype), xc, w[:, 2 * f])  # [N, D]
+                hid = torch.addmm(torch.addmm(hid, phase.cos(), w_cos.t()), phase.sin(), w_sin.t())
                 e = lin2(torch.relu(norm(hid))).view(*lead, hid.shape[-1])
                 out = e if out is None else out + e
         if out is None:
             raise ValueError("FourierEmbedding: neither continuous nor categorical inputs given")
         return self.to_out(out)
+
+
+def fourier_embedding(cfg: ModelConfig, input_dim: int, angles: tuple[int, ...] = ()) -> FourierEmbedding:
+    """`FourierEmbedding` of ``input_dim`` features at the config's width and bands; the
+    features ``angles`` are embedded periodically unless ``cfg.angle_embedding`` is "linear"."""
+    return FourierEmbedding(input_dim, cfg.hidden_dim, cfg.num_freq_bands,
+                            angles if cfg.angle_embedding == "periodic" else ())
 
 
 def gather_senders(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -191,7 +227,7 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "Float32MLP", "FourierEmbedding", "Pairs", "embed_pairs", "gather_senders",
+    "MLP", "MOTION_ANGLES", "RELATIVE_ANGLES", "Float32MLP", "FourierEmbedding", "Pairs", "embed_pairs", "fourier_embedding", "gather_senders",
     "init_weights", "masked_zero", "maybe_checkpoint", "relative_features",
 ]
 
