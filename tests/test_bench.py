@@ -6,6 +6,7 @@ import json
 import time
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -137,6 +138,21 @@ def test_model_cli_tiny(av2_dirs, capsys, tmp_path):
     assert r["train_mem_gb"] >= r["infer_mem_gb"] >= r["rss_before_gb"] > 0
     assert r["train_scenes_per_s"] == pytest.approx(2 / r["train_s"])
     assert "scenes/s" in text
+
+
+def test_read_scenes_takes_a_scene_cache(av2_dirs, tmp_path):
+    """``--raw`` may be an ``imr prep`` cache (any source): the same scenes as the raw folders."""
+    from imr.bench.common import read_scenes
+    from imr.data.cache import prep
+
+    train = av2_dirs[0].parent
+    prep("av2", train, tmp_path / "cache", workers=1, progress=False)
+    raw, cached = read_scenes(train), read_scenes(tmp_path / "cache")
+    assert sorted(s.scenario_id for s in cached) == sorted(s.scenario_id for s in raw)
+    by_id = {s.scenario_id: s for s in raw}
+    for s in cached:
+        np.testing.assert_allclose(s.agents.position, by_id[s.scenario_id].agents.position, atol=1e-4)
+    assert len(read_scenes(tmp_path / "cache", 1)) == 1
 
 
 def test_matmul_gflops_counts_flops():

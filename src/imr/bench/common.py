@@ -20,6 +20,8 @@ from pathlib import Path
 from imr import io
 from imr.config import ConfigError, apply_overrides, from_dict
 from imr.data.av2 import read_scenario
+from imr.data.cache import SceneCache
+from imr.data.cache_format import INDEX_NAME
 from imr.data.scene import Scene
 from imr.data.synth import generate_dataset
 from imr.model.config import ModelConfig
@@ -70,7 +72,11 @@ def scenario_dirs(raw: Path) -> list[Path]:
 
 
 def read_scenes(raw: Path, limit: int | None = None) -> list[Scene]:
-    """Scenes of the AV2 scenario folders under ``raw`` (at most ``limit``); error if none."""
+    """Scenes of the AV2 scenario folders under ``raw``, or of the scene cache ``raw`` (``imr
+    prep`` output of any source: ETH/UCY windows too); at most ``limit``; error if none."""
+    if (raw / INDEX_NAME).is_file():
+        cache = SceneCache(raw)
+        return [cache[i] for i in range(len(cache) if limit is None else min(limit, len(cache)))]
     dirs = scenario_dirs(raw)
     if not dirs:
         raise FileNotFoundError(f"{raw}: no AV2 scenario folders (scenario_*.parquet) found; "

@@ -216,7 +216,8 @@ def measure(bench: Bench, repeat: int, warmup: int) -> dict:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--raw", type=Path, default=None,
-                        help="folder of AV2 scenario folders (default: shared data av2/train)")
+                        help="folder of AV2 scenario folders, or a scene cache (imr prep output, any source)"
+                             " (default: shared data av2/train)")
     parser.add_argument("--batch-size", type=int, default=None,
                         help="scenes per batch; scenes are repeated to fill it (default: all)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
