@@ -159,13 +159,31 @@ def test_learning_curve_scores_every_kept_checkpoint_with_the_oracle_row(tiny_ru
     out, reports = tiny_runs
     md = reports["learning_curve"].read_text()
     r = _results(out, "learning_curve")
-    for form in FORMS:
-        steps = [p["step"] for p in r["curves"][form]]
+    for label, _ in FORMS.values():
+        steps = [p["step"] for p in r["curves"][label]]
         assert steps == [1, 2]  # tiny: 2 steps, a checkpoint every max_steps // 4 = 1 step
-        assert f"IMR, {form}" in md
+        assert f"IMR, {label}" in md
     assert "| oracle (sidecar routes, the limit) |" in md
     assert (out / "learning_curve" / "learning_curve.png").is_file()
     assert gap_fraction(5.0, 10.0, 0.0) == 0.5 and gap_fraction(10.0, 10.0, 0.0) == 0.0
+
+
+def test_learning_curve_forms_subset_reuses_the_runs(tiny_runs):
+    """``--forms kinematic`` scores that form only, from the run the two-form experiment trained
+    (how two processes train the forms side by side)."""
+    from imr.experiments import run_experiment
+    from imr.experiments.curve import FORMS
+
+    out, _ = tiny_runs
+    before = _results(out, "learning_curve")["curves"][FORMS["kinematic"][0]]
+    log = out / "forms.log"
+    with open(log, "w") as f:
+        run_experiment("learning_curve", out, "tiny", forms=["kinematic"], log=f)
+    r = _results(out, "learning_curve")
+    assert list(r["curves"]) == [FORMS["kinematic"][0]] and r["curves"][FORMS["kinematic"][0]] == before
+    assert "--forms kinematic" in r["command"]
+    assert "reused" in log.read_text() and "done (" not in log.read_text()
+    run_experiment("learning_curve", out, "tiny", log=open(out / "forms2.log", "w"))  # both again, reused
 
 
 def test_loss_ablation_table_and_figure(tiny_runs):
@@ -319,3 +337,8 @@ def test_eth_scene_subset_is_checked(tmp_path):
         run_experiment("loss_ablation", tmp_path, "tiny", scenes=["zara1"])
     with pytest.raises(ValueError, match="--protocol is for eth_ucy"):
         run_experiment("loss_ablation", tmp_path, "tiny", protocol="sgan")
+    with pytest.raises(ValueError, match="--forms is for learning_curve"):
+        run_experiment("loss_ablation", tmp_path, "tiny", forms=["paper"])
+    with pytest.raises(ValueError, match="curve_forms"):
+        run_experiment("learning_curve", tmp_path, "tiny", forms=["sideways"])
+    assert not any(tmp_path.iterdir())  # checked before anything is made

@@ -1,4 +1,4 @@
-"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan]``: one results experiment
+"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic]``: one results experiment
 end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
 
 A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
@@ -32,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", choices=("peers", "sgan"), default=None,
                         help="eth_ucy only: test set of the main table, peers (every pedestrian, the default) "
                              "or sgan (windows of >= 2 pedestrians); both are always scored")
+    parser.add_argument("--forms", nargs="+", choices=("paper", "kinematic"), default=None,
+                        help="learning_curve only: train and score these forms (default both); two "
+                             "processes with one form each into the same --out run side by side, and a "
+                             "run with both then reuses them")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         return fail("experiment", f"--seeds {bad[0]}: seeds must be >= 0")
     try:
         report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes,
-                                protocol=args.protocol)
+                                protocol=args.protocol, forms=args.forms)
     except (OSError, ValueError, PrepError) as e:  # bad options, unwritable --out, a cache in use
         return fail("experiment", e)
     print(report)

@@ -24,9 +24,9 @@ from imr.inference.checkpoint import load_model, safe_torch_load
 from imr.inference.predict import open_scenes
 from imr.pipeline.markers import stage_key
 
-FORMS: dict[str, tuple[str, ...]] = {
-    "paper form (anchor none)": IMR_DEFAULT + ("model.anchor=none",),
-    "kinematic anchors": IMR_DEFAULT,  # configs/experiments/synth.yaml's default
+FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, overrides)
+    "paper": ("paper form (anchor none)", IMR_DEFAULT + ("model.anchor=none",)),
+    "kinematic": ("kinematic anchors", IMR_DEFAULT),  # configs/experiments/synth.yaml's default
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),
@@ -75,18 +75,21 @@ def _row(point: dict, refs: dict[str, dict]) -> str:
 
 
 def train_form(ws: Workspace, form: str, seed: int) -> TrainedRun:
-    """Train (or reuse) the learning-curve run of ``form`` (a key of `FORMS`); separate
-    processes may train the two forms side by side, the experiment then reuses both."""
+    """Train (or reuse) the learning-curve run of ``form`` (a key of `FORMS`). Separate
+    processes may train the forms side by side (``imr experiment learning_curve --forms paper``
+    and ``--forms kinematic``); a run with both forms then reuses them."""
     b = ws.budget
     every = b.curve_every or max(1, b.max_steps // 4)
-    cfg = ws.synth_config(FORMS[form] + ("trainer.keep_step_checkpoints=true",
-                                         f"trainer.checkpoint_every_n_steps={every}"), seed)
+    label, overrides = FORMS[form]
+    cfg = ws.synth_config(overrides + ("trainer.keep_step_checkpoints=true",
+                                       f"trainer.checkpoint_every_n_steps={every}"), seed)
     d = ws.synth()
-    return ws.train(cfg, d["marker"]["train"], d["marker"]["val"], f"{form} seed={seed}")
+    return ws.train(cfg, d["marker"]["train"], d["marker"]["val"], f"{label} seed={seed}")
 
 
 def learning_curve(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
-    """Both forms, ``seeds[0]``, scored at every kept checkpoint; tables and one figure."""
+    """The budget's forms (``Budget.curve_forms``, ``--forms``), ``seeds[0]``, scored at every
+    kept checkpoint; tables and one figure. Tables and curves are keyed by the forms' labels."""
     res = ExperimentResult("learning_curve")
     b = ws.budget
     every = b.curve_every or max(1, b.max_steps // 4)
@@ -98,12 +101,13 @@ def learning_curve(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experime
     curves = {}
     header = (["step", "train min"] + [h for _, h in CURVE_COLUMNS]
               + [f"gap closed, {m.split('/')[1]}" for m in GAP_METRICS])
-    for form in FORMS:
+    for form in b.curve_forms:
+        label = FORMS[form][0]
         run = train_form(ws, form, seeds[0])
-        curves[form] = curve_points(ws, run)
+        curves[label] = curve_points(ws, run)
         lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
-        lines += [_row(p, refs) for p in curves[form]]
-        res.sections.append(f"IMR, {form}, seed {seeds[0]} ({b.max_steps} steps of {b.batch_size} "
+        lines += [_row(p, refs) for p in curves[label]]
+        res.sections.append(f"IMR, {label}, seed {seeds[0]} ({b.max_steps} steps of {b.batch_size} "
                             f"scenes on {b.num_train} scenes, val {b.num_val} scenes):\n\n" + "\n".join(lines))
     ref_lines = ["| | " + " | ".join(h for _, h in CURVE_COLUMNS) + " |", "|---" * (len(CURVE_COLUMNS) + 1) + "|"]
     for name, flat in base.items():

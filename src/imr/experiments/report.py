@@ -29,7 +29,8 @@ EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation
 
 
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
-                 scenes: Sequence[str] | None = None, protocol: str | None = None) -> str:
+                 scenes: Sequence[str] | None = None, protocol: str | None = None,
+                 forms: Sequence[str] | None = None) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
@@ -38,16 +39,19 @@ def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
         cmd += ["--scenes", *scenes]
     if protocol:
         cmd += ["--protocol", protocol]
+    if forms:
+        cmd += ["--forms", *forms]
     return shlex.join(cmd)
 
 
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
                    log: TextIO | None = None, scenes: Sequence[str] | None = None,
-                   protocol: str | None = None) -> Path:
+                   protocol: str | None = None, forms: Sequence[str] | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
     the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
     eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
-    scenes; ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of the main table."""
+    scenes; ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of the main table;
+    ``forms`` (learning_curve only, ``paper`` and/or ``kinematic``) the forms trained and scored."""
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
@@ -61,6 +65,10 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
         if name != "eth_ucy":
             raise ValueError(f"--protocol is for eth_ucy only; got it for {name}")
         b = dataclasses.replace(b, eth_protocol=protocol)  # Budget checks the name
+    if forms:
+        if name != "learning_curve":
+            raise ValueError(f"--forms is for learning_curve only; got it for {name}")
+        b = dataclasses.replace(b, curve_forms=tuple(dict.fromkeys(forms)))  # Budget checks the names
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
@@ -73,7 +81,7 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds, scenes, protocol)
+    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",
