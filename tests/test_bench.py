@@ -153,6 +153,11 @@ def test_read_scenes_takes_a_scene_cache(av2_dirs, tmp_path):
     for s in cached:
         np.testing.assert_allclose(s.agents.position, by_id[s.scenario_id].agents.position, atol=1e-4)
     assert len(read_scenes(tmp_path / "cache", 1)) == 1
+    drawn = read_scenes(tmp_path / "cache", sample=len(raw) + 3, seed=1)  # without replacement
+    assert sorted(s.scenario_id for s in drawn) == sorted(s.scenario_id for s in raw)
+    assert len(read_scenes(tmp_path / "cache", sample=1, seed=1)) == 1
+    with pytest.raises(ValueError, match="needs a scene cache"):
+        read_scenes(train, sample=1)
 
 
 def test_matmul_gflops_counts_flops():

@@ -17,6 +17,8 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from imr import io
 from imr.config import ConfigError, apply_overrides, from_dict
 from imr.data.av2 import read_scenario
@@ -71,12 +73,18 @@ def scenario_dirs(raw: Path) -> list[Path]:
     return sorted({p.parent for p in Path(raw).rglob("scenario_*.parquet")})
 
 
-def read_scenes(raw: Path, limit: int | None = None) -> list[Scene]:
+def read_scenes(raw: Path, limit: int | None = None, sample: int | None = None, seed: int = 0) -> list[Scene]:
     """Scenes of the AV2 scenario folders under ``raw``, or of the scene cache ``raw`` (``imr
-    prep`` output of any source: ETH/UCY windows too); at most ``limit``; error if none."""
+    prep`` output of any source: ETH/UCY windows too); the first ``limit``, or (cache only)
+    ``sample`` drawn without replacement with ``seed``; error if none."""
     if (raw / INDEX_NAME).is_file():
         cache = SceneCache(raw)
+        if sample is not None:
+            pick = np.random.default_rng(seed).choice(len(cache), size=min(sample, len(cache)), replace=False)
+            return [cache[int(i)] for i in pick]
         return [cache[i] for i in range(len(cache) if limit is None else min(limit, len(cache)))]
+    if sample is not None:
+        raise ValueError(f"{raw}: --sample needs a scene cache (imr prep output); use --scenes for scenario folders")
     dirs = scenario_dirs(raw)
     if not dirs:
         raise FileNotFoundError(f"{raw}: no AV2 scenario folders (scenario_*.parquet) found; "

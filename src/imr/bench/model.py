@@ -227,6 +227,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=1,
                         help="untimed calls before each timing")
     parser.add_argument("--scenes", type=int, default=None, help="use only the first N scenes")
+    parser.add_argument("--sample", type=int, default=None, metavar="N",
+                        help="use N scenes drawn at random (seeded by --seed) from a scene cache "
+                             "instead of the first ones: a typical training batch of ETH/UCY windows, "
+                             "whose first windows all come from one small file")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0, help="weight-init seed")
     parser.add_argument("--profile", type=int, default=0, metavar="TOP",
@@ -236,8 +240,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.repeat < 1 or args.warmup < 0 or any(
-            x is not None and x < 1 for x in (args.batch_size, args.scenes)):
-        raise ValueError("--repeat, --batch-size and --scenes must be >= 1, --warmup >= 0")
+            x is not None and x < 1 for x in (args.batch_size, args.scenes, args.sample)):
+        raise ValueError("--repeat, --batch-size, --scenes and --sample must be >= 1, --warmup >= 0")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda but torch sees no CUDA device")
     if args.threads:
@@ -245,7 +249,9 @@ def run(args: argparse.Namespace) -> int:
     device = torch.device(args.device)
     raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2" / "train"
     cfg, where = model_config(args.config, args.overrides)
-    scenes = read_scenes(raw, args.scenes)  # FileNotFoundError: one line (imr.commands.bench)
+    if args.sample is not None and args.scenes is not None:
+        raise ValueError("give --scenes (the first N) or --sample (N at random), not both")
+    scenes = read_scenes(raw, args.scenes, sample=args.sample, seed=args.seed)  # FileNotFoundError: one line
     batch = fill_batch(scenes, args.batch_size).to(device)
     rss0 = peak_rss_gb()
     torch.manual_seed(args.seed)
