@@ -390,27 +390,27 @@ def test_segment_attention_equals_relation_attention_on_padded_senders():
 
 def test_fourier_embedding_equals_its_plain_form():
     """The split, in-place first layer = each feature's MLP on [cos 2pi f x, sin 2pi f x, x], or
-    for an angle feature on [cos(m x) / m, sin(m x) / m], m = 1..F (values and gradients, float64)."""
+    for an angle feature on the same of its unit vector (half of f on cos x, half on sin x;
+    raw terms cos x, sin x), values and gradients, float64."""
     import math
 
     torch.manual_seed(3)
     emb = FourierEmbedding(3, 8, 4, angles=(1,)).double()
-    assert emb.freqs.shape == (2, 4)  # learned frequencies for the two non-angle features only
     with torch.no_grad():
         for p in emb.parameters():
             p.add_(0.1 * torch.randn_like(p))  # non-zero biases
     x = torch.randn(11, 3, dtype=torch.float64) * 20
     cats = torch.randn(11, 8, dtype=torch.float64)
-    m = torch.arange(1, 5, dtype=torch.float64)
 
     def plain():
         out = cats
         for c, mlp in enumerate(emb.mlps):
             if c == 1:
-                ph = x[:, c:c + 1] * m
-                out = out + mlp(torch.cat([ph.cos() / m, ph.sin() / m], dim=-1))
+                u = torch.cat([x[:, c:c + 1].cos(), x[:, c:c + 1].sin()], dim=-1)
+                ph = torch.cat([u[:, :1] * emb.freqs[c, :2], u[:, 1:] * emb.freqs[c, 2:]], dim=-1) * (2 * math.pi)
+                out = out + mlp(torch.cat([ph.cos(), ph.sin(), u], dim=-1))
             else:
-                ph = x[:, c:c + 1] * emb.freqs[c // 2] * (2 * math.pi)
+                ph = x[:, c:c + 1] * emb.freqs[c] * (2 * math.pi)
                 out = out + mlp(torch.cat([ph.cos(), ph.sin(), x[:, c:c + 1]], dim=-1))
         return emb.to_out(out)
 
@@ -431,7 +431,8 @@ def test_angle_features_are_continuous_across_pi():
     periodic = FourierEmbedding(2, 16, 8, angles=(1,)).double()
     linear = FourierEmbedding(2, 16, 8).double()
     with torch.no_grad():
-        linear.freqs.normal_(0.0, 0.3)  # a trained-like spread of frequencies
+        for e in (periodic, linear):
+            e.freqs.normal_(0.0, 0.3)  # a trained-like spread of frequencies
     eps = 1e-9
     x = torch.tensor([[3.0, -math.pi], [3.0, math.pi], [3.0, -math.pi + eps], [3.0, math.pi - eps],
                       [3.0, 0.4], [3.0, 0.4 + 2 * math.pi]], dtype=torch.float64)
@@ -443,3 +444,5 @@ def test_angle_features_are_continuous_across_pi():
     assert (j[0] - j[1]).abs().max() > 1e-2
     with pytest.raises(ValueError, match="angles"):
         FourierEmbedding(2, 16, 8, angles=(2,))
+    with pytest.raises(ValueError, match="num_freq_bands >= 2"):
+        FourierEmbedding(2, 16, 1, angles=(1,))

@@ -35,10 +35,10 @@ class ModelConfig:
     """Learned Fourier frequencies per continuous relative feature (harmonics per angle)."""
     angle_embedding: Literal["periodic", "linear"] = "periodic"
     """How angle features (azimuths, relative headings, motion angles) are embedded.
-    ``periodic``: fixed harmonics cos(m a) / m, sin(m a) / m, m = 1..num_freq_bands, continuous
-    across +-pi, so the model is rotation invariant even where an input angle is exactly +-pi
-    (a deviation from QCNet, `imr.model.layers.FourierEmbedding`). ``linear``: QCNet's
-    learned-frequency embedding of the raw wrapped angle, which jumps by 2 pi there."""
+    ``periodic``: QCNet's learned-frequency embedding of the angle's unit vector (cos a, sin a),
+    continuous across +-pi, so the model is rotation invariant even where an input angle is
+    exactly +-pi (a deviation from QCNet, `imr.model.layers.FourierEmbedding`). ``linear``:
+    QCNet's embedding of the raw wrapped angle, which jumps by 2 pi there."""
     dropout: float = 0.1
     """Dropout on attention weights, attention outputs and FFN hidden units."""
     ffn_ratio: int = 4

@@ -99,13 +99,14 @@ class FourierEmbedding(nn.Module):
     start of training (N(0, 1) gives hundreds of radians of phase, a hash of the position);
     training raises them where finer resolution pays. They are not weight-decayed.
 
-    ``angles``: indices of features that are angles in radians (wrapped to [-pi, pi)). Those
-    get fixed harmonics instead, [cos(m x) / m, sin(m x) / m] for m = 1..F, with no raw term:
-    a function of the angle that is continuous across +-pi. (QCNet embeds the raw wrapped
+    ``angles``: indices of features that are angles in radians. An angle a is embedded through
+    its unit vector instead: the first half of its frequencies multiply cos a, the second half
+    sin a, and [cos(phase), sin(phase), cos a, sin a] goes through its MLP. That is a function
+    of (cos a, sin a), so it is continuous across +-pi, with QCNet's learned frequencies and
+    initialisation (near-linear in cos a and sin a at the start). QCNet embeds the raw wrapped
     angle, which jumps by 2 pi there: an angle of exactly +-pi, common in data quantised to
     1 cm, then lands on either side after a rotation of the scene, and the model is no longer
-    rotation invariant; docs/results.md, section 5.) The 1/m weights start the embedding
-    smooth in the angle; training raises the harmonics that pay.
+    rotation invariant (docs/results.md, section 5). Same cost: 2F + 2 inputs instead of 2F + 1.
     """
 
     no_weight_decay = ("freqs",)
@@ -115,15 +116,14 @@ class FourierEmbedding(nn.Module):
         super().__init__()
         if any(not 0 <= c < input_dim for c in angles) or len(set(angles)) != len(angles):
             raise ValueError(f"FourierEmbedding: angles {angles} must be distinct feature indices < {input_dim}")
+        if angles and num_freq_bands < 2:
+            raise ValueError("FourierEmbedding: an angle feature needs num_freq_bands >= 2 (half on cos, half on sin)")
         self.input_dim = input_dim
         self.angles = tuple(sorted(angles))
-        num_linear = input_dim - len(self.angles)
-        # row of f_c in freqs for each non-angle feature c (-1 for angles)
-        self._freq_row = [-1 if c in self.angles else c - sum(a < c for a in self.angles) for c in range(input_dim)]
-        self.freqs = (nn.Parameter(torch.empty(num_linear, num_freq_bands).normal_(0.0, FREQ_INIT_STD))
-                      if num_linear else None)
+        self.freqs = (nn.Parameter(torch.empty(input_dim, num_freq_bands).normal_(0.0, FREQ_INIT_STD))
+                      if input_dim else None)
         self.mlps = nn.ModuleList(
-            MLP(2 * num_freq_bands + (c not in self.angles), hidden_dim, hidden_dim) for c in range(input_dim)
+            MLP(2 * num_freq_bands + (2 if c in self.angles else 1), hidden_dim, hidden_dim) for c in range(input_dim)
         )
         self.to_out = nn.Sequential(
             nn.LayerNorm(hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim)
@@ -133,24 +133,25 @@ class FourierEmbedding(nn.Module):
         out = cats
         if self.input_dim:
             assert x is not None and x.shape[-1] == self.input_dim, "FourierEmbedding: bad input"
-            lead, f = x.shape[:-1], self.mlps[0].net[0].in_features // 2
+            lead, f = x.shape[:-1], self.freqs.shape[1]
             x2 = x.reshape(-1, self.input_dim)  # [N, C]
-            harmonics = torch.arange(1, f + 1, dtype=x.dtype, device=x.device)  # [F]
             for c, mlp in enumerate(self.mlps):
-                # the first Linear of [cos, sin(, x)] split by input block: no concatenation
+                # the first Linear of [cos, sin, raw] split by input block: no concatenation
                 # and contiguous [N, F] operands
                 lin, norm, lin2 = mlp.net[0], mlp.net[1], mlp.net[3]
+                w = lin.weight.to(x.dtype)  # [D, 2F + 1] or, for an angle, [D, 2F + 2]
+                freq = self.freqs[c].to(x.dtype) * (2 * math.pi)  # [F]
                 xc = x2[:, c:c + 1]  # [N, 1]
-                w = lin.weight.to(x.dtype)  # [D, 2F(+1)]
-                w_cos, w_sin = w[:, :f], w[:, f:2 * f]  # [D, F]
-                if self._freq_row[c] < 0:  # angle: harmonics m = 1..F, weights 1/m
-                    phase = xc * harmonics  # [N, F]
-                    w_cos, w_sin = w_cos / harmonics, w_sin / harmonics
-                    hid = lin.bias.to(x.dtype)  # [D], broadcast by addmm
+                if c in self.angles:
+                    u = torch.cat([xc.cos(), xc.sin()], dim=1)  # [N, 2] unit vector
+                    h = f // 2  # frequencies on cos a; the other f - h on sin a
+                    phase = torch.cat([u[:, :1] * freq[:h], u[:, 1:] * freq[h:]], dim=1)  # [N, F]
+                    hid = torch.addmm(lin.bias.to(x.dtype), u, w[:, 2 * f:].t())  # [N, D]
                 else:
-                    phase = xc * (self.freqs[self._freq_row[c]].to(x.dtype) * (2 * math.pi))  # [N, F]
+                    phase = xc * freq  # [N, F]
                     hid = torch.addcmul(lin.bias.to(x.dtype), xc, w[:, 2 * f])  # [N, D]
-                hid = torch.addmm(torch.addmm(hid, phase.cos(), w_cos.t()), phase.sin(), w_sin.t())
+                hid = torch.addmm(torch.addmm(hid, phase.cos(), w[:, :f].t()), phase.sin(),
+                                  w[:, f:2 * f].t())
                 e = lin2(torch.relu(norm(hid))).view(*lead, hid.shape[-1])
                 out = e if out is None else out + e
         if out is None:
