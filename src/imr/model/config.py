@@ -32,7 +32,8 @@ class ModelConfig:
     head_dim: int = 16
     """Width of one head (num_heads * head_dim need not equal hidden_dim)."""
     num_freq_bands: int = 64
-    """Learned Fourier frequencies per continuous relative feature (per angle: half on its cosine, half on its sine)."""
+    """Learned Fourier frequencies per continuous relative feature (of an angle: half on its
+    cosine, half on its sine)."""
     angle_embedding: Literal["periodic", "linear"] = "periodic"
     """How angle features (azimuths, relative headings, motion angles) are embedded.
     ``periodic``: QCNet's learned-frequency embedding of the angle's unit vector (cos a, sin a),
