@@ -4,7 +4,10 @@ the diagnosis behind docs/results.md ("Learning curve", why the paper form cover
 For each checkpoint: the focal agents' minFDE6, the mean distance between the K end points
 (spread), the mean lateral end offset |y| of the worlds (agent frame, x = heading at T_h - 1)
 against the ground truth's, and the share of turning ground truths (|y| > TURN_M) that some
-world follows to the same side by at least half the offset. From the repository root:
+world follows to the same side by at least half the offset; then which world wins (lowest
+ADE, last iteration) for left-turning, right-turning and straight focal futures, with the
+winner's lateral and longitudinal end errors; then minFDE6 of every decoder iteration (focal
+agents, and all agents with a whole future). From the repository root:
 
     .venv/bin/python scripts/world_directions.py --val DIR/work/medium/cache/val \
         DIR/work/medium/train/*/checkpoints/step=1200.ckpt
@@ -49,6 +52,41 @@ def world_directions(ckpt: Path, batch) -> dict[str, float]:
     }
 
 
+def winners(ckpt: Path, batch) -> list[str]:
+    """Per focal-future class: how often each world wins (lowest ADE) and the winner's errors."""
+    with torch.no_grad():
+        loc = load_model(ckpt)(batch).loc[-1]
+    rows = torch.arange(batch.num_scenes)
+    ok = batch.target_valid[rows, batch.focal_index].all(-1)
+    pred, truth = loc[rows, batch.focal_index][ok], batch.target[rows, batch.focal_index][ok]
+    win = (pred - truth[:, None]).norm(dim=-1).mean(-1).argmin(1)  # [n]
+    end = pred[torch.arange(len(win)), win, -1]  # [n, 2] the winner's end point
+    y = truth[:, -1, 1]
+    lines = []
+    for name, sel in (("left", y > TURN_M), ("right", y < -TURN_M), ("straight", y.abs() <= TURN_M)):
+        counts = torch.bincount(win[sel], minlength=pred.shape[1]).tolist()
+        err = (end[sel] - truth[sel, -1]).abs().mean(0)
+        lines.append(f"  {name} ({int(sel.sum())}): winners per world {counts}, "
+                     f"winner's lateral / longitudinal end error {float(err[1]):.2f} / {float(err[0]):.2f} m")
+    return lines
+
+
+def iterations(ckpt: Path, batch) -> str:
+    """minFDE6 of every decoder iteration: focal agents, and all agents with a whole future."""
+    with torch.no_grad():
+        loc = load_model(ckpt)(batch).loc  # [I, B, A, K, T_f, 2]
+    rows = torch.arange(batch.num_scenes)
+    focal = batch.target_valid[rows, batch.focal_index].all(-1)
+    every = batch.target_valid.all(-1) & batch.agent_mask
+    cells = []
+    for i, li in enumerate(loc):
+        f = (li[rows, batch.focal_index][focal][:, :, -1]
+             - batch.target[rows, batch.focal_index][focal][:, None, -1]).norm(dim=-1).min(1).values.mean()
+        a = (li[every][:, :, -1] - batch.target[every][:, None, -1]).norm(dim=-1).min(1).values.mean()
+        cells.append(f"iteration {i}: {float(f):.2f} / {float(a):.2f}")
+    return "  minFDE6 focal / all agents, " + ", ".join(cells)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoints", nargs="+", type=Path)
@@ -63,6 +101,8 @@ def main() -> None:
         stats = world_directions(ckpt, batch)
         print(f"{ckpt} (anchor {cfg.anchor}): " + ", ".join(
             f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()))
+        print("\n".join(winners(ckpt, batch)))
+        print(iterations(ckpt, batch))
 
 
 if __name__ == "__main__":
