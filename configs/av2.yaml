@@ -26,7 +26,7 @@ model:
   num_heads: 8
   head_dim: 16
   num_freq_bands: 64
-  angle_embedding: periodic   # harmonics of every angle feature, continuous across +-pi (QCNet: linear)
+  angle_embedding: periodic   # angles embedded through (cos, sin): continuous across +-pi (QCNet: linear)
   dropout: 0.1
   ffn_ratio: 4
   num_history: 50          # T_h, 5 s at 10 Hz

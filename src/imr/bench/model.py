@@ -242,6 +242,8 @@ def run(args: argparse.Namespace) -> int:
     if args.repeat < 1 or args.warmup < 0 or any(
             x is not None and x < 1 for x in (args.batch_size, args.scenes, args.sample)):
         raise ValueError("--repeat, --batch-size, --scenes and --sample must be >= 1, --warmup >= 0")
+    if args.sample is not None and args.scenes is not None:
+        raise ValueError("give --scenes (the first N) or --sample (N at random), not both")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda but torch sees no CUDA device")
     if args.threads:
@@ -249,8 +251,6 @@ def run(args: argparse.Namespace) -> int:
     device = torch.device(args.device)
     raw = Path(args.raw) if args.raw is not None else shared_data_dir() / "av2" / "train"
     cfg, where = model_config(args.config, args.overrides)
-    if args.sample is not None and args.scenes is not None:
-        raise ValueError("give --scenes (the first N) or --sample (N at random), not both")
     scenes = read_scenes(raw, args.scenes, sample=args.sample, seed=args.seed)  # FileNotFoundError: one line
     batch = fill_batch(scenes, args.batch_size).to(device)
     rss0 = peak_rss_gb()

@@ -228,8 +228,9 @@ def masked_zero(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "MLP", "MOTION_ANGLES", "RELATIVE_ANGLES", "Float32MLP", "FourierEmbedding", "Pairs", "embed_pairs", "fourier_embedding", "gather_senders",
-    "init_weights", "masked_zero", "maybe_checkpoint", "relative_features",
+    "MLP", "MOTION_ANGLES", "RELATIVE_ANGLES", "Float32MLP", "FourierEmbedding", "Pairs", "embed_pairs",
+    "fourier_embedding", "gather_senders", "init_weights", "masked_zero", "maybe_checkpoint",
+    "relative_features",
 ]
 
 
