@@ -30,11 +30,8 @@ TURN_M = 2.0
 """Lateral end offset (metres, agent frame) above which a ground-truth future counts as a turn."""
 
 
-def world_directions(ckpt: Path, batch) -> dict[str, float]:
-    """Focal-agent statistics of ``ckpt``'s last-iteration worlds on ``batch``."""
-    model = load_model(ckpt)
-    with torch.no_grad():
-        loc = model(batch).loc[-1]  # [B, A, K, T_f, 2] agent frame
+def world_directions(loc: torch.Tensor, batch) -> dict[str, float]:
+    """Focal-agent statistics of the last-iteration worlds ``loc [B, A, K, T_f, 2]`` (agent frame)."""
     rows = torch.arange(batch.num_scenes)
     ok = batch.target_valid[rows, batch.focal_index].all(-1)  # [B] full future
     pred = loc[rows, batch.focal_index][ok]  # [n, K, T_f, 2]
@@ -52,10 +49,9 @@ def world_directions(ckpt: Path, batch) -> dict[str, float]:
     }
 
 
-def winners(ckpt: Path, batch) -> list[str]:
-    """Per focal-future class: how often each world wins (lowest ADE) and the winner's errors."""
-    with torch.no_grad():
-        loc = load_model(ckpt)(batch).loc[-1]
+def winners(loc: torch.Tensor, batch) -> list[str]:
+    """Per focal-future class: how often each world of ``loc [B, A, K, T_f, 2]`` wins (lowest
+    ADE) and the winner's errors."""
     rows = torch.arange(batch.num_scenes)
     ok = batch.target_valid[rows, batch.focal_index].all(-1)
     pred, truth = loc[rows, batch.focal_index][ok], batch.target[rows, batch.focal_index][ok]
@@ -71,10 +67,9 @@ def winners(ckpt: Path, batch) -> list[str]:
     return lines
 
 
-def iterations(ckpt: Path, batch) -> str:
-    """minFDE6 of every decoder iteration: focal agents, and all agents with a whole future."""
-    with torch.no_grad():
-        loc = load_model(ckpt)(batch).loc  # [I, B, A, K, T_f, 2]
+def iterations(loc: torch.Tensor, batch) -> str:
+    """minFDE6 of every decoder iteration of ``loc [I, B, A, K, T_f, 2]``: focal agents, and all
+    agents with a whole future."""
     rows = torch.arange(batch.num_scenes)
     focal = batch.target_valid[rows, batch.focal_index].all(-1)
     every = batch.target_valid.all(-1) & batch.agent_mask
@@ -97,12 +92,14 @@ def main() -> None:
     cache = SceneCache(args.val)
     batch = dataset.collate([cache[i] for i in range(min(args.scenes, len(cache)))])
     for ckpt in args.checkpoints:
-        cfg = load_model(ckpt).cfg
-        stats = world_directions(ckpt, batch)
-        print(f"{ckpt} (anchor {cfg.anchor}): " + ", ".join(
+        model = load_model(ckpt)
+        with torch.no_grad():
+            loc = model(batch).loc  # [I, B, A, K, T_f, 2] agent frame
+        stats = world_directions(loc[-1], batch)
+        print(f"{ckpt} (anchor {model.cfg.anchor}): " + ", ".join(
             f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()))
-        print("\n".join(winners(ckpt, batch)))
-        print(iterations(ckpt, batch))
+        print("\n".join(winners(loc[-1], batch)))
+        print(iterations(loc, batch))
 
 
 if __name__ == "__main__":
