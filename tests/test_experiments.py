@@ -26,6 +26,30 @@ def test_mean_std_is_sample_std_over_finite_values():
     assert mean_std([])["n"] == 0
 
 
+def test_train_key_leaves_out_fields_added_later_at_their_neutral_value():
+    """A field added after runs were keyed (`KEY_NEUTRAL_FIELDS`) does not change the key of a
+    config that keeps the old behaviour, so those runs are still found and resumed; any other
+    value, and any other setting, does change it; the progress bar does not."""
+    from imr.config import to_dict
+    from imr.pipeline.markers import stage_key
+    from imr.pipeline.stages import KEY_NEUTRAL_FIELDS, train_key
+    from imr.training.run_config import load_run_config
+
+    markers = ({"data": "train"}, {"data": "val"})
+    paper = load_run_config("configs/demo.yaml", ["model.anchor=none"])
+    old = to_dict(paper)  # the settings as keyed before world_frames existed
+    old["trainer"].pop("enable_progress_bar")
+    for section, name in KEY_NEUTRAL_FIELDS:
+        old[section].pop(name)
+    assert train_key(paper, *markers) == stage_key("train", old, *markers)
+    fan = load_run_config("configs/demo.yaml", ["model.anchor=none", "model.world_frames=fan"])
+    quiet = load_run_config("configs/demo.yaml", ["model.anchor=none", "trainer.enable_progress_bar=false"])
+    assert train_key(quiet, *markers) == train_key(paper, *markers)
+    assert train_key(fan, *markers) != train_key(paper, *markers)
+    assert train_key(load_run_config("configs/demo.yaml"), *markers) != train_key(paper, *markers)
+    assert train_key(paper, {"data": "other"}, markers[1]) != train_key(paper, *markers)
+
+
 def test_aggregate_fake_seed_jsons(tmp_path):
     runs = [{"multi": {"avgMinFDE6": 1.0, "num_scenes": 10}, "single": {"minFDE6": 2.0}},
             {"multi": {"avgMinFDE6": 3.0, "num_scenes": 10}, "single": {"minFDE6": 2.0}},

@@ -26,6 +26,22 @@ from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 
+KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {("model", "world_frames"): "agent"}
+"""Config fields added after runs were keyed, each at the value that reproduces the code
+before it: left out of a training key at that value (`train_key`), so finished and half-done
+runs (resumable across sessions) keep their keys when a field is added."""
+
+
+def train_key(run_cfg, train_marker: dict, val_marker: dict) -> str:
+    """The key of a training run: its settings (not how progress looks; not the
+    `KEY_NEUTRAL_FIELDS` at their neutral values) and the markers of its data."""
+    settings = to_dict(run_cfg)
+    settings["trainer"].pop("enable_progress_bar", None)  # how it looks does not change what it learns
+    for (section, name), neutral in KEY_NEUTRAL_FIELDS.items():
+        if settings.get(section, {}).get(name, neutral) == neutral:
+            settings.get(section, {}).pop(name, None)
+    return stage_key("train", settings, train_marker, val_marker)
+
 
 def resolve_config_path(config: str | os.PathLike) -> Path:
     """``config`` as given if it exists, else relative to the repository; error if neither."""
@@ -99,9 +115,7 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     """Train ``run_cfg`` into ``out/train/<key>`` (resume a killed run): (run folder, marker, reused)."""
     for split, marker in (("train", train_marker), ("val", val_marker)):
         check_cache(Path(getattr(run_cfg.data, f"{split}_cache")), marker)
-    settings = to_dict(run_cfg)
-    settings["trainer"].pop("enable_progress_bar", None)  # how it looks does not change what it learns
-    key = stage_key("train", settings, train_marker, val_marker)
+    key = train_key(run_cfg, train_marker, val_marker)
     run_dir = (out / "train" / key).resolve()
     last = run_dir / CHECKPOINT_DIR / LAST_CKPT
     if (m := done(run_dir, key)) is not None and last.is_file():
