@@ -53,6 +53,8 @@ model:
   a2m_neighbors: 64
   traj_patch: 3            # re-encoder tokens of 3 steps: a speed deviation (imr.model.config)
   min_scale: 0.1
+  anchor: none             # the paper's output form: agent-frame positions, no anchors
+  world_frames: agent      # the paper's; fan turns the worlds apart (a CPU-budget deviation: imr.model.config)
   activation_checkpointing: except_decoder_blocks  # batch 32 on one 80 GB GPU; keeping the
                                                   # decoder's activations: ~1/4 less step time
 loss:

@@ -183,7 +183,9 @@ def test_learning_curve_scores_every_kept_checkpoint_with_the_oracle_row(tiny_ru
     out, reports = tiny_runs
     md = reports["learning_curve"].read_text()
     r = _results(out, "learning_curve")
-    for label, _ in FORMS.values():
+    from imr.experiments.budgets import get_budget
+
+    for label in (FORMS[f][0] for f in get_budget("tiny").curve_forms):
         steps = [p["step"] for p in r["curves"][label]]
         assert steps == [1, 2]  # tiny: 2 steps, a checkpoint every max_steps // 4 = 1 step
         assert f"IMR, {label}" in md

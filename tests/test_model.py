@@ -388,6 +388,35 @@ def test_anchors_are_added_to_the_paper_form_and_keep_invariance():
     close(anchored, anchored_model(transform_batch(batch, 0.7, (-60.0, 9.0))), atol=1e-8, unit=1.0)
 
 
+@pytest.mark.parametrize("decoder", ["iterative", "propose_refine"])
+def test_world_frames_fan_turns_each_world_of_the_paper_form_and_keeps_invariance(decoder):
+    """``world_frames: fan``: with the same weights, the first iteration's world k is the
+    agent-frame (paper) output turned by `world_turns`[k] about the agent (a pure rotation:
+    norms kept, straight worlds unchanged, turning worlds apart); scales are untouched; later
+    iterations re-encode the turned trajectory; moving and rotating the scene changes nothing."""
+    from imr.geometry import rotate
+    from imr.model.anchors import world_turns
+
+    k = 4
+    turns = torch.tensor(world_turns(k), dtype=torch.float64)  # [K]
+    assert turns[0] == 0 and turns[2] > 0 > turns[3] and turns[2] == -turns[3]
+    batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
+    plain_model = model(tiny(num_modes=k, decoder=decoder), torch.float64)
+    fan_model = model(tiny(num_modes=k, decoder=decoder, world_frames="fan"), torch.float64)
+    fan_model.load_state_dict(plain_model.state_dict())  # no new parameters
+    plain, fan = plain_model(batch), fan_model(batch)
+    torch.testing.assert_close(fan.loc[0], rotate(plain.loc[0], turns[:, None]))
+    torch.testing.assert_close(fan.scale[0], plain.scale[0])
+    ends = fan.loc[0, :, :, :, -1] - plain.loc[0, :, :, :, -1]  # [B, A, K, 2]
+    assert ends[..., :2, :].abs().max() == 0 and ends[..., 2:, :].abs().max() > 1e-3
+    assert not torch.allclose(fan.loc[-1], rotate(plain.loc[-1], turns[:, None]))
+    close(fan, fan_model(transform_batch(batch, -2.1, (35.0, -12.0))), atol=1e-8, unit=1.0)
+    with pytest.raises(ValueError, match="world_frames 'fan'"):
+        tiny(world_frames="fan", anchor="kinematic")
+    with pytest.raises(ValueError, match="world_frames 'fan' has 20"):
+        tiny(world_frames="fan", num_modes=21)
+
+
 def test_heads_compute_in_float32_under_bf16_autocast():
     """Positions of ~100 m from a head under bf16 autocast agree with float32 to 1 mm (bf16
     alone rounds 100 m to 0.25-0.5 m), and the outputs are float32."""

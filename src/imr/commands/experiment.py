@@ -1,4 +1,4 @@
-"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic]``: one results experiment
+"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic|fan]``: one results experiment
 end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
 
 A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
@@ -12,7 +12,7 @@ from pathlib import Path
 from imr.commands._errors import fail
 from imr.data.cache import PrepError
 from imr.experiments import run_experiment
-from imr.experiments.budgets import BUDGETS
+from imr.experiments.budgets import BUDGETS, CURVE_FORMS
 
 NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "learning_curve", "eth_ucy")
 
@@ -32,10 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", choices=("peers", "sgan"), default=None,
                         help="eth_ucy only: test set of the main table, peers (every pedestrian, the default) "
                              "or sgan (windows of >= 2 pedestrians); both are always scored")
-    parser.add_argument("--forms", nargs="+", choices=("paper", "kinematic"), default=None,
-                        help="learning_curve only: train and score these forms (default both); two "
+    parser.add_argument("--forms", nargs="+", choices=CURVE_FORMS, default=None,
+                        help="learning_curve only: train and score these forms (default all three; fan = "
+                             "the paper form with world_frames fan); two "
                              "processes with one form each into the same --out run side by side, and a "
-                             "run with both then reuses them")
+                             "run with all of them then reuses them")
 
 
 def run(args: argparse.Namespace) -> int:

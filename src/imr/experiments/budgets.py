@@ -29,6 +29,9 @@ from dataclasses import dataclass
 
 from imr.training.model_size import FULL_MODEL, SMALL_MODEL, TINY_MODEL, model_overrides
 
+CURVE_FORMS = ("paper", "kinematic", "fan")
+"""The forms ``learning_curve`` can train (the keys of `imr.experiments.curve.FORMS`)."""
+
 
 @dataclass(frozen=True)
 class Budget:
@@ -86,8 +89,8 @@ class Budget:
     """resamples of the test pedestrians for the 95 % interval (0 = none)"""
     curve_every: int = 0
     """learning_curve: keep and score a checkpoint every this many steps (0 = max_steps / 4)"""
-    curve_forms: tuple[str, ...] = ("paper", "kinematic")
-    """learning_curve: the forms trained and scored (`imr.experiments.curve.FORMS`; ``--forms``)"""
+    curve_forms: tuple[str, ...] = CURVE_FORMS
+    """learning_curve: the forms trained and scored (`CURVE_FORMS`; ``--forms``)"""
     # --- machine --------------------------------------------------------------------------
     threads: int = 1
     """torch intra-op threads while the experiment runs"""
@@ -101,8 +104,8 @@ class Budget:
             raise ValueError(f"budget {self.name}: sizes and steps must be >= 1")
         if not self.seeds or len(self.ensemble_seeds) < 2 or not self.eth_seeds:
             raise ValueError(f"budget {self.name}: needs >= 1 seed, >= 1 ETH/UCY seed and >= 2 ensemble seeds")
-        if not self.curve_forms or not set(self.curve_forms) <= {"paper", "kinematic"}:  # curve.FORMS
-            raise ValueError(f"budget {self.name}: curve_forms must be 'paper' and/or 'kinematic', got {self.curve_forms}")
+        if not self.curve_forms or not set(self.curve_forms) <= set(CURVE_FORMS):
+            raise ValueError(f"budget {self.name}: curve_forms must be among {CURVE_FORMS}, got {self.curve_forms}")
         if self.eth_protocol not in ("peers", "sgan"):  # imr.data.eth_ucy.PROTOCOLS, not imported here
             raise ValueError(f"budget {self.name}: eth_protocol must be 'peers' or 'sgan', got {self.eth_protocol!r}")
 

@@ -1,5 +1,6 @@
-"""``learning_curve``: val metrics against training steps and wall-clock, for the paper form and
-the kinematic-anchor form of IMR, with the oracle and the two baselines as horizontal lines.
+"""``learning_curve``: val metrics against training steps and wall-clock, for the paper form, the
+paper form with its worlds in turned frames (``world_frames: fan``) and the kinematic-anchor form
+of IMR, with the oracle and the two baselines as horizontal lines.
 
 Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
 checkpoint every ``budget.curve_every`` steps (``trainer.keep_step_checkpoints``), each carrying
@@ -16,6 +17,7 @@ import re
 from pathlib import Path
 
 from imr.evaluation.evaluate import evaluate
+from imr.experiments.budgets import CURVE_FORMS
 from imr.experiments.plots import curve_plot
 from imr.experiments.runner import TrainedRun, Workspace
 from imr.experiments.specs import IMR_DEFAULT, ExperimentResult
@@ -27,6 +29,8 @@ from imr.pipeline.markers import stage_key
 FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, overrides)
     "paper": ("paper form (anchor none)", IMR_DEFAULT + ("model.anchor=none",)),
     "kinematic": ("kinematic anchors", IMR_DEFAULT),  # configs/experiments/synth.yaml's default
+    "fan": ("paper form, worlds in turned frames (world_frames fan)",
+            IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan")),
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),
@@ -34,6 +38,7 @@ CURVE_COLUMNS = (
     ("single/brier-minFDE6", "brier-minFDE6"), ("synthetic/mode_coverage", "coverage"),
     ("plausibility/dac_weighted", "DAC (p)"), ("plausibility/path_ratio", "path ratio"),
 )
+assert tuple(FORMS) == CURVE_FORMS, "imr.experiments.budgets.CURVE_FORMS lists FORMS' keys"
 GAP_METRICS = ("single/minFDE6", "multi/avgMinFDE6")
 
 
@@ -77,7 +82,7 @@ def _row(point: dict, refs: dict[str, dict]) -> str:
 def train_form(ws: Workspace, form: str, seed: int) -> TrainedRun:
     """Train (or reuse) the learning-curve run of ``form`` (a key of `FORMS`). Separate
     processes may train the forms side by side (``imr experiment learning_curve --forms paper``
-    and ``--forms kinematic``); a run with both forms then reuses them."""
+    and ``--forms kinematic``); a run with all the forms then reuses them."""
     b = ws.budget
     every = b.curve_every or max(1, b.max_steps // 4)
     label, overrides = FORMS[form]

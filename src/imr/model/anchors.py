@@ -37,6 +37,15 @@ HYPOTHESES: tuple[tuple[float, float], ...] = (
 assert len(HYPOTHESES) == NUM_KINEMATIC_ANCHORS, "update imr.constants.NUM_KINEMATIC_ANCHORS"
 
 
+def world_turns(num_modes: int) -> tuple[float, ...]:
+    """The ``world_frames: fan`` turn of each of the first ``num_modes`` worlds, radians: half
+    the total turn of its hypothesis, the direction of the chord of that constant-turn-rate
+    arc (its end point seen from the start)."""
+    if num_modes > len(HYPOTHESES):
+        raise ValueError(f"world_turns: {len(HYPOTHESES)} hypotheses; num_modes={num_modes}")
+    return tuple(turn / 2 for _, turn in HYPOTHESES[:num_modes])
+
+
 def last_step_local(batch: Batch) -> torch.Tensor:
     """``[B, A, 2]``: each agent's last observed step T_h-2 -> T_h-1 in its own frame (origin at
     T_h-1, x along its heading); zero where either step is missing or the agent is padding."""

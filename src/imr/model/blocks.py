@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from imr.geometry import rotate
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderContext
 from imr.model.attention import attention, self_attention
@@ -110,12 +111,16 @@ class SegmentHead(nn.Module):
 
 
 def accumulate(deltas: list[torch.Tensor], incs: list[torch.Tensor], min_scale: float,
-               base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Segments of `SegmentHead` outputs ``[..., T_j, 2]`` -> positions and Laplace scales
-    ``[..., sum T_j, 2]``: ``loc = base + cumsum(delta)``, ``scale = cumsum(inc) + min_scale``
-    (uncertainty grows along the horizon, as in QCNet). ``base`` (an anchor trajectory,
-    broadcastable) defaults to the agent's position at ``T_h - 1``, the origin."""
+               base: torch.Tensor | None = None, turn: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Segments of `SegmentHead` outputs ``[..., K, T_j, 2]`` -> positions and Laplace scales
+    ``[..., K, sum T_j, 2]``: ``loc = base + R(turn_k) cumsum(delta)``, ``scale = cumsum(inc) +
+    min_scale`` (uncertainty grows along the horizon, as in QCNet). ``base`` (an anchor
+    trajectory, broadcastable) defaults to the agent's position at ``T_h - 1``, the origin;
+    ``turn [K]`` (radians, ``world_frames: fan``) turns world k's displacements, default none."""
     loc = torch.cumsum(torch.cat(deltas, dim=-2), dim=-2)
+    if turn is not None:
+        loc = rotate(loc, turn.to(loc.dtype)[:, None])  # [K, 1] against [..., K, T]
     scale = torch.cumsum(torch.cat(incs, dim=-2), dim=-2) + min_scale
     return (loc if base is None else loc + base), scale
 

@@ -119,6 +119,16 @@ class ModelConfig:
     anchors of a pedestrian standing still at ``T_h - 1`` do not all collapse onto its current
     position. 0 = off (the last step as it is; AV2 and the synthetic world keep it).
     configs/eth_ucy.yaml: 0.2 m per 0.4 s step (0.5 m/s)."""
+    world_frames: Literal["agent", "fan"] = "agent"
+    """The frame each world's positions are decoded in, with ``anchor: none``. ``agent`` (the
+    paper): every world in the agent frame. ``fan``: world ``k`` in the agent frame turned by
+    `imr.model.anchors.world_turns` (the chord direction of the ``k``-th anchor hypothesis: 0
+    for the straight ones, +-0.75 rad for the turning ones), so the untrained worlds already
+    point apart across the road. A deviation that breaks the paper form's symmetric collapse:
+    with shared heads the K worlds start straight, left and right turns are won by the same
+    worlds, and they stay straight (docs/results.md, "Why the paper form covers fewer
+    routes"). An exact reparametrisation (any trajectory is still reachable); the scales and
+    logits are unchanged. Paper recipe: agent."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
     """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;
@@ -141,6 +151,12 @@ class ModelConfig:
         if self.anchor == "kinematic" and self.num_modes > NUM_KINEMATIC_ANCHORS:
             raise ValueError(f"ModelConfig: anchor 'kinematic' has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
                              f"num_modes={self.num_modes}: use anchor none")
+        if self.world_frames == "fan" and self.anchor != "none":
+            raise ValueError("ModelConfig: world_frames 'fan' turns the paper form's worlds apart; with "
+                             f"anchor {self.anchor!r} the anchors already do: use world_frames agent")
+        if self.world_frames == "fan" and self.num_modes > NUM_KINEMATIC_ANCHORS:
+            raise ValueError(f"ModelConfig: world_frames 'fan' has {NUM_KINEMATIC_ANCHORS} directions "
+                             f"(imr.model.anchors); num_modes={self.num_modes}: use world_frames agent")
         if not self.anchor_min_step >= 0:
             raise ValueError(f"ModelConfig: anchor_min_step must be >= 0 metres per step, got {self.anchor_min_step}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",

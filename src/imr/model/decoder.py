@@ -11,7 +11,8 @@ for i in range(N):
 world_logits = scorer(F_prev); mode_logits = mode_head(F_prev)
 ```
 ``base`` is the origin (the agent at ``T_h - 1``) in the paper form, or the world's kinematic
-anchor (`imr.model.anchors`); the re-encoder sees the whole trajectory ``y`` either way.
+anchor (`imr.model.anchors`); with ``world_frames: fan`` each world's cumsum is turned by its
+own angle first. The re-encoder sees the whole trajectory ``y`` either way.
 K-independent keys/values are prepared once per block and reused by all its segments.
 """
 
@@ -60,8 +61,10 @@ class IterativeDecoder(nn.Module):
         self.scorer = WorldScorer(cfg)
         self.mode_head = Float32MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
 
-    def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None):
-        """``base [M, K, T_f, 2] | None``: what the positions are relative to (None: origin)."""
+    def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None,
+                turn: torch.Tensor | None = None):
+        """``base [M, K, T_f, 2] | None``: what the positions are relative to (None: origin);
+        ``turn [K] | None``: each world's frame (`accumulate`)."""
         cfg = self.cfg
         f = self.query_init(ctx)  # [M, K, D]
         locs, scales = [], []
@@ -79,7 +82,7 @@ class IterativeDecoder(nn.Module):
                 delta, inc = head(h)  # [M, K, T_f/S, 2]
                 deltas.append(delta)
                 incs.append(inc)
-            y, scale = accumulate(deltas, incs, cfg.min_scale, base)  # [M, K, T_f, 2]
+            y, scale = accumulate(deltas, incs, cfg.min_scale, base, turn)  # [M, K, T_f, 2]
             locs.append(y)
             scales.append(scale)
             f_prev = h

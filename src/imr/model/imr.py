@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 
 from imr.batch import Batch, Prediction
-from imr.model.anchors import anchor_trajectories
+from imr.model.anchors import anchor_trajectories, world_turns
 from imr.model.blocks import SegmentHead
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderRelations
@@ -140,7 +140,11 @@ class IMR(nn.Module):
             anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future,
                                           cfg.anchor_min_step)
             base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2]
-        loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base)  # [I, B, A, K, T_f, 2]
+        turn = None
+        if cfg.world_frames == "fan":  # each world decodes in its own turned frame
+            turn = torch.tensor(world_turns(cfg.num_modes), dtype=batch.agent_position.dtype,
+                                device=batch.agent_position.device)  # [K]
+        loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base, turn)  # [I, B, A, K, T_f, 2]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
                           mode_logits=mode_logits.to(dt))

@@ -42,8 +42,11 @@ class ProposeRefineDecoder(nn.Module):
         return maybe_checkpoint(self.cfg.recompute_decoder_blocks,
                                 lambda h_: block(h_, ctx, pre), h)
 
-    def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None):
-        """``base [M, K, T_f, 2] | None``: what the proposal is relative to (None: origin)."""
+    def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None,
+                turn: torch.Tensor | None = None):
+        """``base [M, K, T_f, 2] | None``: what the proposal is relative to (None: origin);
+        ``turn [K] | None``: each world's frame for the proposal (`accumulate`); the refinement
+        offsets are in the agent frame."""
         cfg = self.cfg
         h = self.query_init(ctx)  # [M, K, D]
         pre = self.propose_block.prepare(ctx)
@@ -53,7 +56,7 @@ class ProposeRefineDecoder(nn.Module):
             d, inc = self.propose_head(h)  # [M, K, T_f/S, 2]
             steps.append(d)
             incs.append(inc)
-        loc0, scale0 = accumulate(steps, incs, cfg.min_scale, base)  # [M, K, T_f, 2]
+        loc0, scale0 = accumulate(steps, incs, cfg.min_scale, base, turn)  # [M, K, T_f, 2]
         locs, out_scales = [loc0], [scale0]
         if iterations > 1:
             h = self.traj_encoder(loc0.detach())  # [M, K, D]
