@@ -55,6 +55,7 @@ model:
   min_scale: 0.1
   anchor: none             # the paper's output form: agent-frame positions, no anchors
   world_frames: agent      # the paper's; fan turns the worlds apart (a CPU-budget deviation: imr.model.config)
+  refine: absolute         # the paper's: every iteration re-decodes whole positions (offset: QCNet's refinement)
   activation_checkpointing: except_decoder_blocks  # batch 32 on one 80 GB GPU; keeping the
                                                   # decoder's activations: ~1/4 less step time
 loss:

@@ -417,6 +417,34 @@ def test_world_frames_fan_turns_each_world_of_the_paper_form_and_keeps_invarianc
         tiny(world_frames="fan", num_modes=21)
 
 
+@pytest.mark.parametrize("frames", ["agent", "fan"])
+def test_refine_offset_adds_each_later_iteration_to_the_one_before(frames):
+    """``refine: offset``: untrained, every iteration repeats the first (later heads start at
+    zero); with the absolute form's weights, iteration 1 = iteration 0 + the absolute form's
+    iteration 1 (the same displacements, now added to the detached trajectory before it), and
+    no gradient reaches iteration 0 through it; moving and rotating the scene changes nothing."""
+    batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
+    fresh = model(tiny(refine="offset", world_frames=frames), torch.float64)(batch)
+    for i in (1, 2):
+        torch.testing.assert_close(fresh.loc[i], fresh.loc[0], atol=0, rtol=0)
+    absolute = model(tiny(world_frames=frames), torch.float64, seed=1)
+    offset = model(tiny(refine="offset", world_frames=frames), torch.float64)
+    offset.load_state_dict(absolute.state_dict())
+    a, o = absolute(batch), offset(batch)
+    torch.testing.assert_close(o.loc[0], a.loc[0])
+    torch.testing.assert_close(o.loc[1], a.loc[0] + a.loc[1])
+    torch.testing.assert_close(o.scale[1], a.scale[1])
+    assert not torch.allclose(o.loc[2], a.loc[1] + a.loc[2])  # iteration 2 re-encodes another y_1
+    first_heads = list(offset.decoder.heads[0].parameters())
+    grads = torch.autograd.grad(o.loc[1].square().sum(), first_heads, allow_unused=True)
+    assert all(g is None or g.abs().max() == 0 for g in grads)
+    offset.eval()
+    with torch.no_grad():
+        close(offset(batch), offset(transform_batch(batch, 1.3, (-7.0, 22.0))), atol=1e-8, unit=1.0)
+    with pytest.raises(ValueError, match="refine 'offset'"):
+        tiny(refine="offset", decoder="propose_refine")
+
+
 def test_heads_compute_in_float32_under_bf16_autocast():
     """Positions of ~100 m from a head under bf16 autocast agree with float32 to 1 mm (bf16
     alone rounds 100 m to 0.25-0.5 m), and the outputs are float32."""

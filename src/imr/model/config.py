@@ -129,6 +129,15 @@ class ModelConfig:
     worlds, and they stay straight (docs/results.md, "Why the paper form covers fewer
     routes"). An exact reparametrisation (any trajectory is still reachable); the scales and
     logits are unchanged. Paper recipe: agent."""
+    refine: Literal["absolute", "offset"] = "absolute"
+    """What the iterative decoder's iterations after the first decode. ``absolute`` (the paper):
+    every iteration re-decodes whole positions from ``base`` (origin or anchor), so a later
+    iteration has to rebuild the trajectory from its features. ``offset`` (QCNet's refinement
+    stage, applied to every later iteration): iteration ``i > 0`` adds its summed displacements
+    to the previous iteration's trajectory, detached; its heads start at zero, so an untrained
+    iteration repeats the one before. A deviation to measure: at the medium budget the
+    absolute form's iterations 0, 1, 2 had the same minFDE6 (docs/results.md). Iterative
+    decoder only (propose_refine refines offsets by construction). Paper recipe: absolute."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
     """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;
@@ -157,6 +166,9 @@ class ModelConfig:
         if self.world_frames == "fan" and self.num_modes > NUM_KINEMATIC_ANCHORS:
             raise ValueError(f"ModelConfig: world_frames 'fan' has {NUM_KINEMATIC_ANCHORS} directions "
                              f"(imr.model.anchors); num_modes={self.num_modes}: use world_frames agent")
+        if self.refine == "offset" and self.decoder != "iterative":
+            raise ValueError(f"ModelConfig: refine 'offset' is for the iterative decoder; {self.decoder!r} "
+                             "refines offsets by construction: use refine absolute")
         if not self.anchor_min_step >= 0:
             raise ValueError(f"ModelConfig: anchor_min_step must be >= 0 metres per step, got {self.anchor_min_step}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",

@@ -7,12 +7,13 @@ for i in range(N):
     h = F
     for j in range(S):                 # block_i shared by the S segments of iteration i
         h = block_i(h); d_j, s_j = head_ij(h)   # per-step displacements, scale increments
-    y = base + cumsum(cat(d_j)); F_prev = h    # agent-frame positions; every y is an output
+    y = start + cumsum(cat(d_j)); F_prev = h   # agent-frame positions; every y is an output
 world_logits = scorer(F_prev); mode_logits = mode_head(F_prev)
 ```
-``base`` is the origin (the agent at ``T_h - 1``) in the paper form, or the world's kinematic
-anchor (`imr.model.anchors`); with ``world_frames: fan`` each world's cumsum is turned by its
-own angle first. The re-encoder sees the whole trajectory ``y`` either way.
+``start`` is ``base``: the origin (the agent at ``T_h - 1``) in the paper form, or the world's
+kinematic anchor (`imr.model.anchors`); with ``refine: offset`` it is the previous iteration's
+``y`` (detached) for every iteration after the first. With ``world_frames: fan`` each world's
+cumsum is turned by its own angle first. The re-encoder sees the whole trajectory ``y``.
 K-independent keys/values are prepared once per block and reused by all its segments.
 """
 
@@ -82,7 +83,8 @@ class IterativeDecoder(nn.Module):
                 delta, inc = head(h)  # [M, K, T_f/S, 2]
                 deltas.append(delta)
                 incs.append(inc)
-            y, scale = accumulate(deltas, incs, cfg.min_scale, base, turn)  # [M, K, T_f, 2]
+            start = base if i == 0 or cfg.refine == "absolute" else y.detach()  # [M, K, T_f, 2] | None
+            y, scale = accumulate(deltas, incs, cfg.min_scale, start, turn)  # [M, K, T_f, 2]
             locs.append(y)
             scales.append(scale)
             f_prev = h

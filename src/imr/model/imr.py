@@ -109,6 +109,10 @@ class IMR(nn.Module):
             for m in self.modules():
                 if isinstance(m, SegmentHead):
                     m.zero_offsets()
+        if cfg.refine == "offset":  # an untrained later iteration repeats the one before
+            for heads in self.decoder.heads[1:]:
+                for head in heads:
+                    head.zero_offsets()
 
     @property
     def max_iterations(self) -> int:

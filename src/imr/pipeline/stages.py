@@ -26,7 +26,9 @@ from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 
-KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {("model", "world_frames"): "agent"}
+KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {
+    ("model", "world_frames"): "agent", ("model", "refine"): "absolute",
+}
 """Config fields added after runs were keyed, each at the value that reproduces the code
 before it: left out of a training key at that value (`train_key`), so finished and half-done
 runs (resumable across sessions) keep their keys when a field is added."""
