@@ -66,6 +66,7 @@ loss:
   w_cls_mode: 1.0
   focal_gamma: 2.0
   iteration_weights: null
+  world_warmup_steps: 0     # the paper's: the world term at full weight from the first step
 optim:
   lr: 5.0e-4
   weight_decay: 0.1

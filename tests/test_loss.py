@@ -162,6 +162,26 @@ def test_regression_switch():
     assert res["mode"]["loss"].item() == pytest.approx(0.5 * lm + cls.item())
 
 
+def test_world_warmup_ramps_the_world_term_linearly():
+    """``world_warmup_steps = 10``: at step 0 the loss is the mode-only loss, at step 5 the world
+    term counts half, from step 10 on (and with no step given) fully; the logged terms are
+    unweighted throughout; a negative warm-up is an error."""
+    loc, target = two_agent_case()
+    batch = stub_batch(target)
+    full = compute_loss(stub_prediction(loc), batch, LossConfig())
+    mode = compute_loss(stub_prediction(loc), batch, LossConfig(regression="mode"))
+    cfg = LossConfig(world_warmup_steps=10)
+    lw = full["reg_world"].item()
+    at = {s: compute_loss(stub_prediction(loc), batch, cfg, step=s) for s in (0, 5, 10, 50, None)}
+    assert at[0]["loss"].item() == pytest.approx(mode["loss"].item())
+    assert at[5]["reg"].item() == pytest.approx(mode["reg"].item() + 0.5 * lw)
+    for s in (10, 50, None):
+        assert at[s]["loss"].item() == pytest.approx(full["loss"].item())
+    assert all(o["reg_world"].item() == pytest.approx(lw) for o in at.values())
+    with pytest.raises(ValueError, match="world_warmup_steps"):
+        LossConfig(world_warmup_steps=-1)
+
+
 def test_sum_over_iterations_with_own_winners():
     loc, target = two_agent_case()
     other = loc.flip(3)  # iteration 1: worlds swapped, so winners differ from iteration 0

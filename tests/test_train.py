@@ -242,8 +242,8 @@ def _nan_after(monkeypatch, bad_steps: set[int]):
     """Make the loss NaN on the training calls numbered in ``bad_steps`` (0-based)."""
     real, calls = imr.training.module.compute_loss, {"n": 0}
 
-    def patched(pred, batch, cfg):
-        out = real(pred, batch, cfg)
+    def patched(pred, batch, cfg, step=None):
+        out = real(pred, batch, cfg, step)
         if torch.is_grad_enabled():
             if calls["n"] in bad_steps:
                 out = dict(out, loss=out["loss"] * float("nan"))

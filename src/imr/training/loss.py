@@ -12,7 +12,8 @@ future steps:
   predicted agent at its mode winner / at its scene's world winner, averaged over all valid
   (agent, step) pairs of the batch (pairs are pooled, so a scene's weight is its number of
   valid agent-steps);
-- ``L_reg(i) = w_mode * L_mode(i) + w_world * L_world(i)``; total regression =
+- ``L_reg(i) = w_mode * L_mode(i) + w_world * L_world(i)`` (``w_world`` ramped up from 0 over
+  ``world_warmup_steps``, 0 by default); total regression =
   ``sum_i iteration_weights[i] * L_reg(i)`` (all weights 1 by default).
 
 The ablation switch ``regression`` keeps the weights: ``"mode"`` trains on ``w_mode * L_mode``
@@ -62,6 +63,23 @@ class LossConfig:
     """focusing parameter of the softmax focal losses (0 = cross-entropy)"""
     iteration_weights: tuple[float, ...] | None = None
     """one weight per decoder iteration for the regression sum; None = 1 for every iteration"""
+    world_warmup_steps: int = 0
+    """optimiser steps over which the world term's weight grows linearly from 0 to ``w_world``
+    (`world_weight`; 0 = full weight from the first step, the paper). A deviation to measure
+    for the paper form with ``world_frames: fan``: a straight world wins almost every scene's
+    world term and starves the turned worlds (docs/results.md, "Turned world frames"), so the
+    mode term may need to spread the worlds first."""
+
+    def __post_init__(self) -> None:
+        if self.world_warmup_steps < 0:
+            raise ValueError(f"LossConfig: world_warmup_steps must be >= 0, got {self.world_warmup_steps}")
+
+
+def world_weight(cfg: LossConfig, step: int | None) -> float:
+    """``w_world`` at optimiser step ``step`` under ``cfg.world_warmup_steps`` (None: full)."""
+    if cfg.world_warmup_steps == 0 or step is None:
+        return cfg.w_world
+    return cfg.w_world * min(1.0, step / cfg.world_warmup_steps)
 
 
 def softmax_focal_loss(
@@ -147,8 +165,10 @@ def _check(pred: Prediction, batch: Batch, cfg: LossConfig) -> None:
         )
 
 
-def compute_loss(pred: Prediction, batch: Batch, cfg: LossConfig) -> dict[str, torch.Tensor]:
-    """IMR training loss of one batch.
+def compute_loss(pred: Prediction, batch: Batch, cfg: LossConfig,
+                 step: int | None = None) -> dict[str, torch.Tensor]:
+    """IMR training loss of one batch at optimiser step ``step`` (only read by
+    ``cfg.world_warmup_steps``; None = after any warm-up).
 
     pred.loc / pred.scale [I, B, A, K, T_f, 2], pred.world_logits [B, K],
     pred.mode_logits [B, A, K]; batch.target [B, A, T_f, 2], batch.target_valid [B, A, T_f],
@@ -192,7 +212,7 @@ def compute_loss(pred: Prediction, batch: Batch, cfg: LossConfig) -> dict[str, t
         l_world = nll_at(world_best[..., None].expand_as(mode_best))  # [I]
         use_mode = cfg.regression in ("mode", "mode_world")
         use_world = cfg.regression in ("world", "mode_world")
-        l_reg = cfg.w_mode * l_mode * use_mode + cfg.w_world * l_world * use_world  # [I]
+        l_reg = cfg.w_mode * l_mode * use_mode + world_weight(cfg, step) * l_world * use_world  # [I]
         w = torch.tensor(iw, dtype=torch.float32, device=loc.device)  # [I]
 
         # classification targets from the final iteration's FDE

@@ -72,7 +72,7 @@ class IMRModule(pl.LightningModule):
         """
         self._current_ids = list(batch.scenario_id)
         pred = self.model(batch)
-        losses = compute_loss(pred, batch, self.cfg.loss)
+        losses = compute_loss(pred, batch, self.cfg.loss, self.global_step)
         training = stage == "train"
         b = batch.num_scenes
         if training and not self._train_loss_finite(losses["loss"]):
