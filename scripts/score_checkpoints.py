@@ -22,14 +22,14 @@ from pathlib import Path
 import yaml
 
 from imr.experiments.budgets import get_budget
-from imr.experiments.curve import CURVE_COLUMNS, GAP_METRICS, _row, curve_points
+from imr.experiments.curve import curve_points, curve_table
 from imr.experiments.runner import TrainedRun, Workspace
 from imr.experiments.tables import flatten
 from imr.inference.checkpoint import CONFIG_KEY, atomic_torch_save, safe_torch_load
 from imr.model.config import ModelConfig
 
 
-def patched_checkpoints(run_dir: Path, model_set: dict[str, str]) -> Path:
+def patched_checkpoints(run_dir: Path, model_set: dict[str, object]) -> Path:
     """The run folder to score: ``run_dir`` itself, or ``run_dir/scored`` holding copies of its
     step checkpoints with ``model_set`` written into their stored model config."""
     if not model_set:
@@ -61,18 +61,13 @@ def main() -> None:
     budget = get_budget(args.budget)
     ws = Workspace(args.out / "work" / budget.name, budget)
     refs = {"oracle": flatten(ws.oracle_metrics()), "anchors": flatten(ws.baseline_metrics("cv_multi")[0])}
-    header = (["step", "train min"] + [h for _, h in CURVE_COLUMNS]
-              + [f"gap closed, {m.split('/')[1]}" for m in GAP_METRICS])
     for run_dir in args.runs:
         scored = patched_checkpoints(run_dir.resolve(), model_set)
         # the predictions' key: the run folder and the fields written, like a run's marker key
         marker = {"key": f"hand:{run_dir.resolve()}:{sorted(model_set.items())}"}
         points = curve_points(ws, TrainedRun(scored, marker, None, str(run_dir)))
         print(f"\n{run_dir}" + (f" (model fields set: {model_set})" if model_set else "") + ":\n")
-        print("| " + " | ".join(header) + " |")
-        print("|---" * len(header) + "|")
-        for p in points:
-            print(_row(p, refs))
+        print(curve_table(points, refs))
 
 
 if __name__ == "__main__":

@@ -79,6 +79,15 @@ def _row(point: dict, refs: dict[str, dict]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def curve_table(points: list[dict], refs: dict[str, dict]) -> str:
+    """Markdown table of `curve_points` ``points``, one row per checkpoint, with the gap closed
+    between ``refs["anchors"]`` (constant turn rate) and ``refs["oracle"]``."""
+    header = (["step", "train min"] + [h for _, h in CURVE_COLUMNS]
+              + [f"gap closed, {m.split('/')[1]}" for m in GAP_METRICS])
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    return "\n".join(lines + [_row(p, refs) for p in points])
+
+
 def train_form(ws: Workspace, form: str, seed: int) -> TrainedRun:
     """Train (or reuse) the learning-curve run of ``form`` (a key of `FORMS`). Separate
     processes may train the forms side by side (``imr experiment learning_curve --forms paper``
@@ -104,16 +113,13 @@ def learning_curve(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experime
     base = {"oracle (sidecar routes, the limit)": refs["oracle"],
             "constant turn rate (K=6)": refs["anchors"], "constant velocity (K=1)": refs["cv"]}
     curves = {}
-    header = (["step", "train min"] + [h for _, h in CURVE_COLUMNS]
-              + [f"gap closed, {m.split('/')[1]}" for m in GAP_METRICS])
     for form in b.curve_forms:
         label = FORMS[form][0]
         run = train_form(ws, form, seeds[0])
         curves[label] = curve_points(ws, run)
-        lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
-        lines += [_row(p, refs) for p in curves[label]]
         res.sections.append(f"IMR, {label}, seed {seeds[0]} ({b.max_steps} steps of {b.batch_size} "
-                            f"scenes on {b.num_train} scenes, val {b.num_val} scenes):\n\n" + "\n".join(lines))
+                            f"scenes on {b.num_train} scenes, val {b.num_val} scenes):\n\n"
+                            + curve_table(curves[label], refs))
     ref_lines = ["| | " + " | ".join(h for _, h in CURVE_COLUMNS) + " |", "|---" * (len(CURVE_COLUMNS) + 1) + "|"]
     for name, flat in base.items():
         ref_lines.append(f"| {name} | " + " | ".join(f"{flat.get(c, float('nan')):.3f}" for c, _ in CURVE_COLUMNS) + " |")
