@@ -56,6 +56,7 @@ model:
   anchor: none             # the paper's output form: agent-frame positions, no anchors
   world_frames: agent      # the paper's; fan turns the worlds apart (a CPU-budget deviation: imr.model.config)
   refine: absolute         # the paper's: every iteration re-decodes whole positions (offset: QCNet's refinement)
+  step_unit: metre         # the paper's: heads emit metres (speed: units of the agent's last step)
   activation_checkpointing: except_decoder_blocks  # batch 32 on one 80 GB GPU; keeping the
                                                   # decoder's activations: ~1/4 less step time
 loss:

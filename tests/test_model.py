@@ -445,6 +445,40 @@ def test_refine_offset_adds_each_later_iteration_to_the_one_before(frames):
         tiny(refine="offset", decoder="propose_refine")
 
 
+@pytest.mark.parametrize("decoder", ["iterative", "propose_refine"])
+def test_step_unit_speed_scales_each_agents_outputs_by_its_own_last_step(decoder):
+    """``step_unit: speed``: with the same weights, the first iteration's positions are the
+    metre form's times the agent's last-step length (floored at ``step_unit_floor`` for an agent
+    standing still), scales the same above ``min_scale``; later iterations re-encode other
+    trajectories; moving and rotating the scene changes nothing."""
+    import dataclasses
+
+    from imr.model.anchors import last_step_local
+
+    batch = random_batch(t_h=T_H, t_f=T_F, dtype=torch.float64)
+    pos = batch.agent_position.clone()
+    pos[0, 0, -2] = pos[0, 0, -1]  # agent (0, 0) stands still over its last step
+    batch = dataclasses.replace(batch, agent_position=pos)
+    metre_model = model(tiny(decoder=decoder, world_frames="fan"), torch.float64)
+    speed_model = model(tiny(decoder=decoder, world_frames="fan", step_unit="speed",
+                             step_unit_floor=0.3), torch.float64)
+    speed_model.load_state_dict(metre_model.state_dict())  # no new parameters
+    metre, speed = metre_model(batch), speed_model(batch)
+    unit = last_step_local(batch).norm(dim=-1)  # [B, A]
+    assert unit[0, 0] == 0 and bool(batch.agent_valid[0, 0, -1])
+    unit = unit.clamp_min(0.3)[:, :, None, None, None]  # [B, A, 1, 1, 1]
+    rows = batch.agent_valid[:, :, -1] & batch.agent_mask  # [B, A] query rows
+    assert rows.sum() > 3 and unit[rows].std() > 0.1  # agents of different speeds
+    torch.testing.assert_close(speed.loc[0][rows], (unit * metre.loc[0])[rows])
+    min_scale = tiny().min_scale
+    torch.testing.assert_close(speed.scale[0][rows] - min_scale,
+                               (unit * (metre.scale[0] - min_scale))[rows])
+    assert not torch.allclose(speed.loc[-1][rows], (unit * metre.loc[-1])[rows])
+    close(speed, speed_model(transform_batch(batch, 2.4, (-18.0, 41.0))), atol=1e-8, unit=1.0)
+    with pytest.raises(ValueError, match="step_unit_floor > 0"):
+        tiny(step_unit="speed", step_unit_floor=0.0)
+
+
 def test_heads_compute_in_float32_under_bf16_autocast():
     """Positions of ~100 m from a head under bf16 autocast agree with float32 to 1 mm (bf16
     alone rounds 100 m to 0.25-0.5 m), and the outputs are float32."""

@@ -111,17 +111,22 @@ class SegmentHead(nn.Module):
 
 
 def accumulate(deltas: list[torch.Tensor], incs: list[torch.Tensor], min_scale: float,
-               base: torch.Tensor | None = None, turn: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+               base: torch.Tensor | None = None, turn: torch.Tensor | None = None,
+               unit: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Segments of `SegmentHead` outputs ``[..., K, T_j, 2]`` -> positions and Laplace scales
-    ``[..., K, sum T_j, 2]``: ``loc = base + R(turn_k) cumsum(delta)``, ``scale = cumsum(inc) +
-    min_scale`` (uncertainty grows along the horizon, as in QCNet). ``base`` (an anchor
-    trajectory, broadcastable) defaults to the agent's position at ``T_h - 1``, the origin;
-    ``turn [K]`` (radians, ``world_frames: fan``) turns world k's displacements, default none."""
+    ``[..., K, sum T_j, 2]``: ``loc = base + unit R(turn_k) cumsum(delta)``, ``scale = unit
+    cumsum(inc) + min_scale`` (uncertainty grows along the horizon, as in QCNet). ``base`` (an
+    anchor trajectory, broadcastable) defaults to the agent's position at ``T_h - 1``, the
+    origin; ``turn [K]`` (radians, ``world_frames: fan``) turns world k's displacements, default
+    none; ``unit`` (metres per output unit, broadcastable, e.g. ``[M, 1, 1, 1]``;
+    ``step_unit: speed``) defaults to 1."""
     loc = torch.cumsum(torch.cat(deltas, dim=-2), dim=-2)
     if turn is not None:
         loc = rotate(loc, turn.to(loc.dtype)[:, None])  # [K, 1] against [..., K, T]
-    scale = torch.cumsum(torch.cat(incs, dim=-2), dim=-2) + min_scale
+    scale = torch.cumsum(torch.cat(incs, dim=-2), dim=-2)
+    if unit is not None:
+        loc, scale = loc * unit, scale * unit
+    scale = scale + min_scale
     return (loc if base is None else loc + base), scale
 
 

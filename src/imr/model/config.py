@@ -138,6 +138,21 @@ class ModelConfig:
     iteration repeats the one before. A deviation to measure: at the medium budget the
     absolute form's iterations 0, 1, 2 had the same minFDE6 (docs/results.md). Iterative
     decoder only (propose_refine refines offsets by construction). Paper recipe: absolute."""
+    step_unit: Literal["metre", "speed"] = "metre"
+    """What one unit of the position heads' output is. ``metre`` (the paper): displacements and
+    scale increments in metres. ``speed``: in units of the agent's own last observed step
+    (`imr.model.anchors.last_step_local`, metres per step), never below ``step_unit_floor``,
+    so a head that emits ``(1, 0)`` every step predicts constant velocity for every agent at
+    any speed, the scale grows with the speed, and the heads need not learn each agent's speed
+    from the encoder's features. A deviation for the paper form (anchor none), where the K
+    worlds must otherwise learn speed before they can be told apart (docs/results.md, "Turned
+    world frames"): the remaining gap to the kinematic anchors, which scale every world by the
+    last step. A fixed per-agent rescaling: any trajectory is reachable, no new parameters,
+    rotation invariant. Paper recipe: metre."""
+    step_unit_floor: float = 0.2
+    """With ``step_unit: speed``, the smallest unit in metres per step (0.2 m per 0.1 s = 2 m/s
+    at AV2's 10 Hz), so an agent standing still at ``T_h - 1`` can still be predicted to drive
+    off. Unused with ``metre``."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
     """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;
@@ -169,6 +184,9 @@ class ModelConfig:
         if self.refine == "offset" and self.decoder != "iterative":
             raise ValueError(f"ModelConfig: refine 'offset' is for the iterative decoder; {self.decoder!r} "
                              "refines offsets by construction: use refine absolute")
+        if self.step_unit == "speed" and not self.step_unit_floor > 0:
+            raise ValueError(f"ModelConfig: step_unit 'speed' needs step_unit_floor > 0 metres per step, "
+                             f"got {self.step_unit_floor}")
         if not self.anchor_min_step >= 0:
             raise ValueError(f"ModelConfig: anchor_min_step must be >= 0 metres per step, got {self.anchor_min_step}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",

@@ -13,7 +13,8 @@ world_logits = scorer(F_prev); mode_logits = mode_head(F_prev)
 ``start`` is ``base``: the origin (the agent at ``T_h - 1``) in the paper form, or the world's
 kinematic anchor (`imr.model.anchors`); with ``refine: offset`` it is the previous iteration's
 ``y`` (detached) for every iteration after the first. With ``world_frames: fan`` each world's
-cumsum is turned by its own angle first. The re-encoder sees the whole trajectory ``y``.
+cumsum is turned by its own angle first; with ``step_unit: speed`` the heads' outputs are in
+units of the agent's last step. The re-encoder sees the whole trajectory ``y``.
 K-independent keys/values are prepared once per block and reused by all its segments.
 """
 
@@ -63,9 +64,10 @@ class IterativeDecoder(nn.Module):
         self.mode_head = Float32MLP(cfg.hidden_dim, cfg.hidden_dim, 1)
 
     def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None,
-                turn: torch.Tensor | None = None):
+                turn: torch.Tensor | None = None, unit: torch.Tensor | None = None):
         """``base [M, K, T_f, 2] | None``: what the positions are relative to (None: origin);
-        ``turn [K] | None``: each world's frame (`accumulate`)."""
+        ``turn [K] | None``: each world's frame; ``unit [M, 1, 1, 1] | None``: metres per head
+        output unit (`accumulate`)."""
         cfg = self.cfg
         f = self.query_init(ctx)  # [M, K, D]
         locs, scales = [], []
@@ -84,7 +86,7 @@ class IterativeDecoder(nn.Module):
                 deltas.append(delta)
                 incs.append(inc)
             start = base if i == 0 or cfg.refine == "absolute" else y.detach()  # [M, K, T_f, 2] | None
-            y, scale = accumulate(deltas, incs, cfg.min_scale, start, turn)  # [M, K, T_f, 2]
+            y, scale = accumulate(deltas, incs, cfg.min_scale, start, turn, unit)  # [M, K, T_f, 2]
             locs.append(y)
             scales.append(scale)
             f_prev = h

@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 
 from imr.batch import Batch, Prediction
-from imr.model.anchors import anchor_trajectories, world_turns
+from imr.model.anchors import anchor_trajectories, last_step_local, world_turns
 from imr.model.blocks import SegmentHead
 from imr.model.config import ModelConfig
 from imr.model.context import DecoderRelations
@@ -148,7 +148,11 @@ class IMR(nn.Module):
         if cfg.world_frames == "fan":  # each world decodes in its own turned frame
             turn = torch.tensor(world_turns(cfg.num_modes), dtype=batch.agent_position.dtype,
                                 device=batch.agent_position.device)  # [K]
-        loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base, turn)  # [I, B, A, K, T_f, 2]
+        unit = None
+        if cfg.step_unit == "speed":  # heads emit in units of the agent's own last step
+            speed = last_step_local(batch).norm(dim=-1).clamp_min(cfg.step_unit_floor)  # [B, A]
+            unit = speed.flatten()[ctx.rows].view(-1, 1, 1, 1)  # [M, 1, 1, 1]
+        loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base, turn, unit)  # [I, B, A, K, T_f, 2]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
                           mode_logits=mode_logits.to(dt))

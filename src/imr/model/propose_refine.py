@@ -43,10 +43,11 @@ class ProposeRefineDecoder(nn.Module):
                                 lambda h_: block(h_, ctx, pre), h)
 
     def forward(self, ctx: DecoderContext, iterations: int, base: torch.Tensor | None = None,
-                turn: torch.Tensor | None = None):
+                turn: torch.Tensor | None = None, unit: torch.Tensor | None = None):
         """``base [M, K, T_f, 2] | None``: what the proposal is relative to (None: origin);
         ``turn [K] | None``: each world's frame for the proposal (`accumulate`); the refinement
-        offsets are in the agent frame."""
+        offsets are in the agent frame; ``unit [M, 1, 1, 1] | None``: metres per head output
+        unit, for both stages."""
         cfg = self.cfg
         h = self.query_init(ctx)  # [M, K, D]
         pre = self.propose_block.prepare(ctx)
@@ -56,13 +57,13 @@ class ProposeRefineDecoder(nn.Module):
             d, inc = self.propose_head(h)  # [M, K, T_f/S, 2]
             steps.append(d)
             incs.append(inc)
-        loc0, scale0 = accumulate(steps, incs, cfg.min_scale, base, turn)  # [M, K, T_f, 2]
+        loc0, scale0 = accumulate(steps, incs, cfg.min_scale, base, turn, unit)  # [M, K, T_f, 2]
         locs, out_scales = [loc0], [scale0]
         if iterations > 1:
             h = self.traj_encoder(loc0.detach())  # [M, K, D]
             h = self._run(self.refine_block, h, ctx, self.refine_block.prepare(ctx))
             off, inc = self.refine_head(h)
-            off, scale1 = accumulate([off], [inc], cfg.min_scale)
+            off, scale1 = accumulate([off], [inc], cfg.min_scale, unit=unit)
             locs.append(loc0.detach() + off)
             out_scales.append(scale1)
         return finish(ctx, locs, out_scales, h, self.scorer, self.mode_head)
