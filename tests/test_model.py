@@ -475,6 +475,9 @@ def test_step_unit_speed_scales_each_agents_outputs_by_its_own_last_step(decoder
                                (unit * (metre.scale[0] - min_scale))[rows])
     assert not torch.allclose(speed.loc[-1][rows], (unit * metre.loc[-1])[rows])
     close(speed, speed_model(transform_batch(batch, 2.4, (-18.0, 41.0))), atol=1e-8, unit=1.0)
+    # a float32 batch (its agent_theta is float64) gives float32 outputs, as in training
+    out = model(tiny(decoder=decoder, step_unit="speed"))(random_batch(t_h=T_H, t_f=T_F))
+    assert out.loc.dtype == out.scale.dtype == torch.float32
     with pytest.raises(ValueError, match="step_unit_floor > 0"):
         tiny(step_unit="speed", step_unit_floor=0.0)
 

@@ -151,7 +151,7 @@ class IMR(nn.Module):
         unit = None
         if cfg.step_unit == "speed":  # heads emit in units of the agent's own last step
             speed = last_step_local(batch).norm(dim=-1).clamp_min(cfg.step_unit_floor)  # [B, A]
-            unit = speed.flatten()[ctx.rows].view(-1, 1, 1, 1)  # [M, 1, 1, 1]
+            unit = speed.flatten()[ctx.rows].view(-1, 1, 1, 1).to(batch.agent_position.dtype)  # [M, 1, 1, 1]
         loc, scale, world_logits, mode_logits = self.decoder(ctx, n, base, turn, unit)  # [I, B, A, K, T_f, 2]
         dt = batch.agent_position.dtype  # float32 outputs even under bf16/fp16 autocast
         return Prediction(loc=loc.to(dt), scale=scale.to(dt), world_logits=world_logits.to(dt),
