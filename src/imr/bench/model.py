@@ -18,7 +18,8 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
   same run (2048 x 2048, median), at its start (the peak used for achieved / peak of
   inference and train step) and again at its end: on a shared machine a large gap between
   the two says the load changed during the run.
-``--profile`` adds the top ops (torch.profiler, self time) and the forward time of the
+``--compile decoder_layers`` compiles each decoder interaction layer first (the measured
+alternative to eager mode; docs/benchmarks.md). ``--profile`` adds the top ops (torch.profiler, self time) and the forward time of the
 model's sub-modules (forward hooks) of one inference and one train step.
 """
 
@@ -41,6 +42,7 @@ from imr.bench.common import add_config_arguments, model_config, read_scenes, wr
 from imr.data.dataset import collate
 from imr.training.loss import LossConfig, compute_loss
 from imr.model import IMR
+from imr.model.blocks import InteractionLayer
 from imr.training.optim import build_optimizer
 from imr.paths import shared_data_dir
 
@@ -233,6 +235,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "whose first windows all come from one small file")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0, help="weight-init seed")
+    parser.add_argument("--compile", choices=("none", "decoder_layers"), default="none",
+                        help="decoder_layers: torch.compile (static shapes) each decoder interaction "
+                             "layer; the first warm-up call pays the compilation")
     parser.add_argument("--profile", type=int, default=0, metavar="TOP",
                         help="also print the TOP ops and sub-modules by time (torch.profiler)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
@@ -256,9 +261,15 @@ def run(args: argparse.Namespace) -> int:
     rss0 = peak_rss_gb()
     torch.manual_seed(args.seed)
     model = IMR(cfg).to(device)
+    if args.compile == "decoder_layers":
+        if args.warmup < 1:
+            raise ValueError("--compile needs --warmup >= 1 (the first call compiles)")
+        for module in model.modules():
+            if isinstance(module, InteractionLayer):
+                module.compile(dynamic=False)
     bench = Bench(model, batch, device, args.precision)
     res: dict = {
-        "config": where, "device": str(device), "precision": args.precision,
+        "config": where, "device": str(device), "precision": args.precision, "compile": args.compile,
         "threads": torch.get_num_threads(), "repeat": args.repeat, "warmup": args.warmup,
         "scenes": len(scenes), "batch": batch.num_scenes,
         "agents": int(batch.agent_mask.shape[1]), "polygons": int(batch.polygon_valid.shape[1]),
