@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -308,6 +309,31 @@ def test_eth_ucy_seeds_protocol_and_reuse(tiny_runs, monkeypatch):
 
     monkeypatch.setattr(imr.pipeline.stages, "train", no_training)  # where train_stage looks it up
     run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], log=open(out / "eth3.log", "w"))
+
+
+def test_eth_ucy_set_trains_an_ablation_variant_into_its_own_folder(tiny_runs):
+    """``--set``: the override reaches every run's config (so a new run key: the default run is
+    not reused for it), the tables go to ``eth_ucy-<variant>`` and name the command; a bad key
+    or value is an error before any work, and the option is for eth_ucy only."""
+    from imr.config import ConfigError
+    from imr.experiments import run_experiment
+
+    out, _ = tiny_runs
+    default = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
+    md = run_experiment("eth_ucy", out, "tiny", overrides=["loss.regression=mode"],
+                        log=open(out / "eth_set.log", "w")).read_text()
+    r = json.loads((out / "eth_ucy-loss.regression=mode" / "results.json").read_text())
+    run = r["per_scene"]["zara1"]["runs"][0]
+    assert run["run_dir"] != default["run_dir"] and "--set loss.regression=mode" in md
+    assert "regression: mode\n" in (Path(run["run_dir"]) / "config.yaml").read_text()
+    assert "regression: mode_world\n" in (Path(default["run_dir"]) / "config.yaml").read_text()
+    with pytest.raises(ConfigError, match="loss.regresion"):
+        run_experiment("eth_ucy", out / "never", "tiny", overrides=["loss.regresion=mode"])
+    with pytest.raises(ConfigError, match="expected an integer"):
+        run_experiment("eth_ucy", out / "never", "tiny", overrides=["model.hidden_dim=wide"])
+    assert not (out / "never").exists()
+    with pytest.raises(ValueError, match="--set is for eth_ucy"):
+        run_experiment("loss_ablation", out, "tiny", overrides=["loss.regression=mode"])
 
 
 def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):

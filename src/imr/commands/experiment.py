@@ -32,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", choices=("peers", "sgan"), default=None,
                         help="eth_ucy only: test set of the main table, peers (every pedestrian, the default) "
                              "or sgan (windows of >= 2 pedestrians); both are always scored")
+    parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
+                        help="eth_ucy only: a run-config override of an ablation variant (repeatable), e.g. "
+                             "loss.regression=mode or model.hidden_dim=64; part of every run's key, tables in "
+                             "OUT/eth_ucy-<variant>")
     parser.add_argument("--forms", nargs="+", choices=CURVE_FORMS, default=None,
                         help="learning_curve only: train and score these forms (default all three; fan = "
                              "the paper form with world_frames fan); two "
@@ -46,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         return fail("experiment", f"--seeds {bad[0]}: seeds must be >= 0")
     try:
         report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes,
-                                protocol=args.protocol, forms=args.forms)
+                                protocol=args.protocol, forms=args.forms, overrides=args.overrides)
     except (OSError, ValueError, PrepError) as e:  # bad options, unwritable --out, a cache in use
         return fail("experiment", e)
     print(report)

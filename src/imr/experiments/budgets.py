@@ -87,6 +87,9 @@ class Budget:
     """test set of the main table (`imr.data.eth_ucy.PROTOCOLS`; both are always scored)"""
     eth_bootstrap: int = 1000
     """resamples of the test pedestrians for the 95 % interval (0 = none)"""
+    eth_overrides: tuple[str, ...] = ()
+    """eth_ucy: run-config overrides ``KEY=VALUE`` of an ablation variant (``--set``), applied
+    after the budget's own, so part of every run's key; its tables go to ``OUT/eth_ucy-<variant>``"""
     curve_every: int = 0
     """learning_curve: keep and score a checkpoint every this many steps (0 = max_steps / 4)"""
     curve_forms: tuple[str, ...] = CURVE_FORMS

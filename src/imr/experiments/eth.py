@@ -111,10 +111,16 @@ def eth_config(ws: Workspace, scene: str, caches: dict[str, Path], seed: int = 0
         f"trainer.val_check_interval={min(b.eth_val_every, n_batches)}", "trainer.check_val_every_n_epoch=1",
         f"trainer.checkpoint_every_n_steps={steps}", f"trainer.limit_val_batches={val_batches}",
         f"data.batch_size={b.eth_batch_size}", f"data.val_batch_size={b.predict_batch_size}", f"optim.lr={b.lr}",
-        *b.eth_model, f"seed={seed}",
+        *b.eth_model, *b.eth_overrides, f"seed={seed}",
     ]
     base = load_yaml(ETH_CONFIG)
     return from_dict(RunConfig, apply_overrides(base, fixed))
+
+
+def check_overrides(overrides: tuple[str, ...]) -> None:
+    """Raise `imr.config.ConfigError` (a ValueError) naming the first override of an ablation
+    variant that is not ``KEY=VALUE`` of a field of the ETH/UCY run config, before any work."""
+    from_dict(RunConfig, apply_overrides(load_yaml(ETH_CONFIG), list(overrides)))
 
 
 def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:

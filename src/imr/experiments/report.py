@@ -13,7 +13,7 @@ from typing import Callable, Sequence, TextIO
 
 from imr.experiments.budgets import get_budget
 from imr.experiments.curve import learning_curve
-from imr.experiments.eth import eth_ucy
+from imr.experiments.eth import check_overrides, eth_ucy
 from imr.experiments.runner import Workspace, write_json
 from imr.io import write_text
 from imr.experiments.specs import SYNTH_EXPERIMENTS
@@ -30,7 +30,7 @@ EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation
 
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
                  scenes: Sequence[str] | None = None, protocol: str | None = None,
-                 forms: Sequence[str] | None = None) -> str:
+                 forms: Sequence[str] | None = None, overrides: Sequence[str] | None = None) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
@@ -41,17 +41,28 @@ def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
         cmd += ["--protocol", protocol]
     if forms:
         cmd += ["--forms", *forms]
+    for kv in overrides or ():
+        cmd += ["--set", kv]
     return shlex.join(cmd)
+
+
+def variant_name(name: str, overrides: Sequence[str]) -> str:
+    """The results folder of experiment ``name`` under ``overrides``: ``name`` itself, or e.g.
+    ``eth_ucy-loss.regression=mode`` (the overrides joined by ``,``; ``/`` replaced by ``_``)."""
+    return name if not overrides else name + "-" + ",".join(overrides).replace("/", "_")
 
 
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
                    log: TextIO | None = None, scenes: Sequence[str] | None = None,
-                   protocol: str | None = None, forms: Sequence[str] | None = None) -> Path:
+                   protocol: str | None = None, forms: Sequence[str] | None = None,
+                   overrides: Sequence[str] | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
     the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
     eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
     scenes; ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of the main table;
-    ``forms`` (learning_curve only, ``paper`` and/or ``kinematic``) the forms trained and scored."""
+    ``forms`` (learning_curve only, `CURVE_FORMS`) the forms trained and scored; ``overrides``
+    (eth_ucy only, ``KEY=VALUE`` run-config overrides, an ablation variant) go into every run's
+    config, and the result into ``out/<variant_name>``."""
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
@@ -69,19 +80,24 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
         if name != "learning_curve":
             raise ValueError(f"--forms is for learning_curve only; got it for {name}")
         b = dataclasses.replace(b, curve_forms=tuple(dict.fromkeys(forms)))  # Budget checks the names
+    if overrides:
+        if name != "eth_ucy":
+            raise ValueError(f"--set is for eth_ucy only (its ablation variants); got it for {name}")
+        check_overrides(tuple(overrides))
+        b = dataclasses.replace(b, eth_overrides=tuple(overrides))
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
     default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds}.get(name, b.seeds)
     use_seeds = tuple(seeds) if seeds else default_seeds
     ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log)
-    exp_dir = out / name
+    exp_dir = out / variant_name(name, overrides or ())
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms)
+    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",
