@@ -37,8 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "loss.regression=mode or model.hidden_dim=64; part of every run's key, tables in "
                              "OUT/eth_ucy-<variant>")
     parser.add_argument("--forms", nargs="+", choices=CURVE_FORMS, default=None,
-                        help="learning_curve only: train and score these forms (default all three; fan = "
-                             "the paper form with world_frames fan); two "
+                        help="learning_curve only: train and score these forms (default all; fan = "
+                             "the paper form with world_frames fan; refine = fan with refine offset and "
+                             "loss.regression mode); two "
                              "processes with one form each into the same --out run side by side, and a "
                              "run with all of them then reuses them")
 

@@ -1,6 +1,8 @@
 """``learning_curve``: val metrics against training steps and wall-clock, for the paper form, the
-paper form with its worlds in turned frames (``world_frames: fan``) and the kinematic-anchor form
-of IMR, with the oracle and the two baselines as horizontal lines.
+paper form with its worlds in turned frames (``world_frames: fan``), that form with QCNet-style
+offset refinement and the mode loss alone (``refine``: the best paper form measured,
+docs/results.md) and the kinematic-anchor form of IMR, with the oracle and the two baselines as
+horizontal lines.
 
 Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
 checkpoint every ``budget.curve_every`` steps (``trainer.keep_step_checkpoints``), each carrying
@@ -31,6 +33,9 @@ FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, ove
     "kinematic": ("kinematic anchors", IMR_DEFAULT),  # configs/experiments/synth.yaml's default
     "fan": ("paper form, worlds in turned frames (world_frames fan)",
             IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan")),
+    "refine": ("paper form, turned worlds, offset refinement, mode loss",
+               IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan", "model.refine=offset",
+                              "loss.regression=mode")),
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),
