@@ -68,6 +68,7 @@ loss:
   focal_gamma: 2.0
   iteration_weights: null
   world_warmup_steps: 0     # the paper's: the world term at full weight from the first step
+  world_from_iteration: 0   # the paper's: the world term trains every decoder iteration
 optim:
   lr: 5.0e-4
   weight_decay: 0.1

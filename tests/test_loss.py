@@ -182,6 +182,28 @@ def test_world_warmup_ramps_the_world_term_linearly():
         LossConfig(world_warmup_steps=-1)
 
 
+def test_world_from_iteration_leaves_the_first_iterations_to_the_mode_term():
+    """``world_from_iteration = 1``: iteration 0's regression is the mode term alone, iteration 1's
+    both terms, as by default; the logged world term is unchanged; asking for the world term
+    from an iteration the prediction does not have (or below 0) is an error."""
+    loc, target = two_agent_case()
+    both = torch.cat([loc, loc.flip(3)], dim=0)  # two iterations with different winners
+    batch = stub_batch(target)
+    full = compute_loss(stub_prediction(both), batch, LossConfig())
+    mode = compute_loss(stub_prediction(both), batch, LossConfig(regression="mode"))
+    late = compute_loss(stub_prediction(both), batch, LossConfig(world_from_iteration=1))
+    assert late["reg_0"].item() == pytest.approx(mode["reg_0"].item())
+    assert late["reg_0"].item() < full["reg_0"].item() - 1.0
+    assert late["reg_1"].item() == pytest.approx(full["reg_1"].item())
+    assert late["reg"].item() == pytest.approx(mode["reg_0"].item() + full["reg_1"].item())
+    assert late["reg_world"].item() == pytest.approx(full["reg_world"].item())
+    with pytest.raises(ValueError, match="no iteration would get the world term"):
+        compute_loss(stub_prediction(both), batch, LossConfig(world_from_iteration=2))
+    compute_loss(stub_prediction(both), batch, LossConfig(regression="mode", world_from_iteration=2))
+    with pytest.raises(ValueError, match="world_from_iteration"):
+        LossConfig(world_from_iteration=-1)
+
+
 def test_sum_over_iterations_with_own_winners():
     loc, target = two_agent_case()
     other = loc.flip(3)  # iteration 1: worlds swapped, so winners differ from iteration 0

@@ -13,7 +13,8 @@ future steps:
   (agent, step) pairs of the batch (pairs are pooled, so a scene's weight is its number of
   valid agent-steps);
 - ``L_reg(i) = w_mode * L_mode(i) + w_world * L_world(i)`` (``w_world`` ramped up from 0 over
-  ``world_warmup_steps``, 0 by default); total regression =
+  ``world_warmup_steps``, 0 by default; the world term only for iterations
+  ``i >= world_from_iteration``, 0 by default); total regression =
   ``sum_i iteration_weights[i] * L_reg(i)`` (all weights 1 by default).
 
 The ablation switch ``regression`` keeps the weights: ``"mode"`` trains on ``w_mode * L_mode``
@@ -70,7 +71,16 @@ class LossConfig:
     world term and starves the turned worlds (docs/results.md, "Turned world frames"), so the
     mode term may need to spread the worlds first."""
 
+    world_from_iteration: int = 0
+    """the world term trains decoder iterations ``i >= world_from_iteration`` only (0 = every
+    iteration, the paper). A deviation to measure for the paper form with ``world_frames: fan``
+    and ``refine: offset``: the first iteration's worlds are spread by the mode term alone (the
+    world term starves the turned worlds, docs/results.md), and the later iterations, which
+    refine offsets from it, are also trained jointly per scene, for consistent worlds."""
+
     def __post_init__(self) -> None:
+        if self.world_from_iteration < 0:
+            raise ValueError(f"LossConfig: world_from_iteration must be >= 0, got {self.world_from_iteration}")
         if self.world_warmup_steps < 0:
             raise ValueError(f"LossConfig: world_warmup_steps must be >= 0, got {self.world_warmup_steps}")
 
@@ -158,6 +168,11 @@ def _check(pred: Prediction, batch: Batch, cfg: LossConfig) -> None:
             f"{where}: world_logits {tuple(pred.world_logits.shape)} / mode_logits "
             f"{tuple(pred.mode_logits.shape)} must be [B, K] = {(b, k)} / [B, A, K] = {(b, a, k)}"
         )
+    if cfg.regression != "mode" and cfg.world_from_iteration >= pred.loc.shape[0]:
+        raise ValueError(
+            f"{where}: LossConfig.world_from_iteration={cfg.world_from_iteration} but the prediction "
+            f"has {pred.loc.shape[0]} iterations: no iteration would get the world term"
+        )
     if cfg.iteration_weights is not None and len(cfg.iteration_weights) != pred.loc.shape[0]:
         raise ValueError(
             f"{where}: LossConfig.iteration_weights has {len(cfg.iteration_weights)} values but "
@@ -212,7 +227,8 @@ def compute_loss(pred: Prediction, batch: Batch, cfg: LossConfig,
         l_world = nll_at(world_best[..., None].expand_as(mode_best))  # [I]
         use_mode = cfg.regression in ("mode", "mode_world")
         use_world = cfg.regression in ("world", "mode_world")
-        l_reg = cfg.w_mode * l_mode * use_mode + world_weight(cfg, step) * l_world * use_world  # [I]
+        world_on = torch.arange(n_iter, device=loc.device) >= cfg.world_from_iteration  # [I]
+        l_reg = cfg.w_mode * l_mode * use_mode + world_weight(cfg, step) * l_world * use_world * world_on  # [I]
         w = torch.tensor(iw, dtype=torch.float32, device=loc.device)  # [I]
 
         # classification targets from the final iteration's FDE
