@@ -135,9 +135,11 @@ class ModelConfig:
     iteration has to rebuild the trajectory from its features. ``offset`` (QCNet's refinement
     stage, applied to every later iteration): iteration ``i > 0`` adds its summed displacements
     to the previous iteration's trajectory, detached; its heads start at zero, so an untrained
-    iteration repeats the one before. A deviation to measure: at the medium budget the
-    absolute form's iterations 0, 1, 2 had the same minFDE6 (docs/results.md). Iterative
-    decoder only (propose_refine refines offsets by construction). Paper recipe: absolute."""
+    iteration repeats the one before. At the medium budget the absolute form's
+    later iterations were no better than the first (docs/results.md). Iterative
+    decoder only (propose_refine refines offsets by construction). Measured: with the fan and
+    the mode loss it takes the paper form's focal minFDE6 at the medium budget from 6.80 to
+    4.79 m, level with the kinematic anchors (docs/results.md). Paper recipe: absolute."""
     step_unit: Literal["metre", "speed"] = "metre"
     """What one unit of the position heads' output is. ``metre`` (the paper): displacements and
     scale increments in metres. ``speed``: in units of the agent's own last observed step
@@ -148,7 +150,9 @@ class ModelConfig:
     worlds must otherwise learn speed before they can be told apart (docs/results.md, "Turned
     world frames"): the remaining gap to the kinematic anchors, which scale every world by the
     last step. A fixed per-agent rescaling: any trajectory is reachable, no new parameters,
-    rotation invariant. Paper recipe: metre."""
+    rotation invariant. Measured at the medium budget with the fan: faster at first, no better
+    by step 1200-2100, with the paper's loss or with the mode loss and offset refinement
+    (docs/results.md, "Offset refinement, speed units"). Paper recipe: metre."""
     step_unit_floor: float = 0.2
     """With ``step_unit: speed``, the smallest unit in metres per step (0.2 m per 0.1 s = 2 m/s
     at AV2's 10 Hz), so an agent standing still at ``T_h - 1`` can still be predicted to drive

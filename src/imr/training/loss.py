@@ -69,7 +69,8 @@ class LossConfig:
     (`world_weight`; 0 = full weight from the first step, the paper). A deviation to measure
     for the paper form with ``world_frames: fan``: a straight world wins almost every scene's
     world term and starves the turned worlds (docs/results.md, "Turned world frames"), so the
-    mode term may need to spread the worlds first."""
+    mode term may need to spread the worlds first. Measured: it does not; a world term at a
+    quarter of its weight already collapses them (docs/results.md, "Offset refinement")."""
 
     world_from_iteration: int = 0
     """the world term trains decoder iterations ``i >= world_from_iteration`` only (0 = every
