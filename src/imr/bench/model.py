@@ -19,8 +19,9 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
   inference and train step) and again at its end: on a shared machine a large gap between
   the two says the load changed during the run.
 ``--compile decoder_layers`` compiles each decoder interaction layer first (the measured
-alternative to eager mode; docs/benchmarks.md). ``--profile`` adds the top ops (torch.profiler, self time) and the forward time of the
-model's sub-modules (forward hooks) of one inference and one train step.
+alternative to eager mode; docs/benchmarks.md). ``--profile`` adds the top ops
+(torch.profiler, self time) and the forward time of the model's sub-modules (forward hooks)
+of one inference and one train step.
 """
 
 from __future__ import annotations
