@@ -77,7 +77,9 @@ class LossConfig:
     iteration, the paper). A deviation to measure for the paper form with ``world_frames: fan``
     and ``refine: offset``: the first iteration's worlds are spread by the mode term alone (the
     world term starves the turned worlds, docs/results.md), and the later iterations, which
-    refine offsets from it, are also trained jointly per scene, for consistent worlds."""
+    refine offsets from it, are also trained jointly per scene, for consistent worlds. Measured
+    with the fan and ``refine: offset`` at the medium budget: the joint avgMinFDE6 from 7.51
+    (mode loss only) to 5.64 m, the focal minFDE6 from 4.79 to 5.57 m (docs/results.md)."""
 
     def __post_init__(self) -> None:
         if self.world_from_iteration < 0:
