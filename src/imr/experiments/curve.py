@@ -34,8 +34,8 @@ FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, ove
     "fan": ("paper form, worlds in turned frames (world_frames fan)",
             IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan")),
     "refine": ("paper form, turned worlds, offset refinement, mode loss",
-               IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan", "model.refine=offset",
-                              "loss.regression=mode")),
+               ("loss.regression=mode", "model.anchor=none", "model.world_frames=fan",
+                "model.refine=offset")),
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),
