@@ -13,7 +13,7 @@ from imr.constants import AV2_NUM_FUTURE
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--ckpt", type=Path, help="model: a .ckpt (imr train) or .safetensors (imr export) file")
-    src.add_argument("--baseline", choices=["constant_velocity", "cv_multi", "oracle"],
+    src.add_argument("--baseline", choices=["constant_velocity", "cv_multi", "lane", "oracle"],
                      help="a model-free baseline instead (oracle: the synthetic route sidecar's "
                           "alternatives, the limit row; needs `imr synth` scenario folders)")
     parser.add_argument("--data", type=Path, required=True, help="an imr prep cache, a scenario folder, or a folder of them")

@@ -38,6 +38,7 @@ from imr import geometry
 from imr.geometry import turn_rollout
 from imr.batch import Batch, Prediction
 from imr.constants import AV2_FREQ_HZ
+from imr.model.lanes import lane_hypotheses
 
 # (speed scale, yaw rate [rad/s], probability); see the module docstring
 MULTI_HYPOTHESES: tuple[tuple[float, float, float], ...] = (
@@ -48,7 +49,7 @@ MULTI_HYPOTHESES: tuple[tuple[float, float, float], ...] = (
     (1.3, 0.0, 0.10),
     (0.0, 0.0, 0.10),
 )
-BASELINES = ("constant_velocity", "cv_multi")
+BASELINES = ("constant_velocity", "cv_multi", "lane")
 
 
 def last_velocity_local(batch: Batch) -> torch.Tensor:
@@ -90,10 +91,20 @@ def constant_velocity_multi(batch: Batch, num_future: int, num_modes: int = 6, d
     return _prediction(loc, prob, batch)
 
 
+def lane_following(batch: Batch, num_future: int, num_modes: int = 6, dt: float = 1.0 / AV2_FREQ_HZ) -> Prediction:
+    """Road vehicles along the lane graph (`imr.model.lanes.lane_hypotheses`: their paths under
+    keep / brake / accelerate / stop profiles), everyone else and any world left over as
+    `constant_velocity_multi`; the world and mode probabilities are cv_multi's, by world index."""
+    fan = constant_velocity_multi(batch, num_future, num_modes, dt)
+    loc, _ = lane_hypotheses(batch, fan.loc[0].double(), num_future, dt)  # [B, A, K, T_f, 2]
+    prob = torch.softmax(fan.world_logits[0].double(), 0)  # [K]
+    return _prediction(loc, prob, batch)
+
+
 class Baseline:
     """A baseline with the model's call signature: ``Baseline(name, T_f)(batch) -> Prediction``.
 
-    ``name``: ``"constant_velocity"`` or ``"cv_multi"`` (`BASELINES`). ``iterations`` is
+    ``name``: ``"constant_velocity"``, ``"cv_multi"`` or ``"lane"`` (`BASELINES`). ``iterations`` is
     accepted and ignored (a baseline has one).
     """
 
@@ -109,6 +120,8 @@ class Baseline:
     def __call__(self, batch: Batch, iterations: int | None = None) -> Prediction:
         if self.name == "constant_velocity":
             return constant_velocity(batch, self.num_future, self.dt)
+        if self.name == "lane":
+            return lane_following(batch, self.num_future, self.num_modes, self.dt)
         return constant_velocity_multi(batch, self.num_future, self.num_modes, self.dt)
 
     def __repr__(self) -> str:

@@ -25,8 +25,9 @@ from __future__ import annotations
 import torch
 
 from imr.batch import Batch
-from imr.constants import NUM_KINEMATIC_ANCHORS
+from imr.constants import AV2_FREQ_HZ, NUM_KINEMATIC_ANCHORS
 from imr.geometry import rotate, turn_rollout
+from imr.model.lanes import lane_hypotheses
 
 # (speed scale, turn over the horizon [rad]) per world
 HYPOTHESES: tuple[tuple[float, float], ...] = (
@@ -73,14 +74,18 @@ def anchor_step_local(batch: Batch, min_step: float = 0.0) -> torch.Tensor:
 
 def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int, min_step: float = 0.0) -> torch.Tensor:
     """``[B, A, K, T_f, 2]`` agent-frame anchors of ``kind`` ``kinematic`` (the first K
-    hypotheses), in the dtype of ``batch.agent_position``; ``min_step`` as `anchor_step_local`.
-    Translation- and rotation-invariant."""
+    hypotheses) or ``lane`` (`imr.model.lanes.lane_hypotheses` over the kinematic ones: a road
+    vehicle's first worlds follow its lane-graph paths), in the dtype of
+    ``batch.agent_position``; ``min_step`` as `anchor_step_local`. Translation- and
+    rotation-invariant."""
     step = anchor_step_local(batch, min_step)  # [B, A, 2]
-    if kind != "kinematic":
-        raise ValueError(f"unknown anchor {kind!r}: use kinematic (or model.anchor none)")
+    if kind not in ("kinematic", "lane"):
+        raise ValueError(f"unknown anchor {kind!r}: use kinematic or lane (or model.anchor none)")
     if num_modes > len(HYPOTHESES):
         raise ValueError(f"anchor 'kinematic' has {len(HYPOTHESES)} hypotheses; num_modes={num_modes}")
     hyp = torch.tensor(HYPOTHESES[:num_modes], dtype=torch.float64)  # [K, 2]
     # turn_rollout takes a yaw rate per step of length dt = 1 (the step is in metres per step)
     loc = turn_rollout(step, hyp[:, 0], hyp[:, 1] / num_future, num_future, 1.0)  # [B, A, K, T_f, 2]
+    if kind == "lane":  # road vehicles' first worlds follow the lane graph (AV2-format maps, 10 Hz)
+        loc, _ = lane_hypotheses(batch, loc, num_future, 1.0 / AV2_FREQ_HZ)
     return loc.to(batch.agent_position.dtype)

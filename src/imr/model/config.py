@@ -105,14 +105,18 @@ class ModelConfig:
     min_scale: float = 0.1
     """Floor of the Laplace scale, metres: b_t = sum of the head's per-step increments
     (elu(.) + 1 each) up to t, + min_scale (`imr.model.blocks.accumulate`)."""
-    anchor: Literal["none", "kinematic"] = "none"
+    anchor: Literal["none", "kinematic", "lane"] = "none"
     """What the position heads are relative to. ``none`` (the paper): they emit agent-frame
     positions. ``kinematic``: world ``k`` is relative to
     the ``k``-th fixed (speed scale, turn) hypothesis of `imr.model.anchors` (the first is
     constant velocity), so an untrained model already predicts K distinct worlds. A deviation
     for short CPU budgets: in the paper form the K worlds start identical and the first
     thousands of steps go to learning speed and breaking that symmetry (docs/results.md);
-    the scales and logits are unchanged. Paper recipe: none."""
+    the scales and logits are unchanged. ``lane``: the kinematic anchors, with each road
+    vehicle's first worlds replaced by its lane-graph paths under a few speed profiles
+    (`imr.model.lanes`; AV2-format maps at 10 Hz): a map prior the paper does not use, whose
+    hand-set form alone (`imr predict --baseline lane`) beats the trained kinematic form on the
+    focal agent's best of 6 (docs/results.md). Paper recipe: none."""
     anchor_min_step: float = 0.0
     """Metres per observed step below which an anchor reads ``anchor_min_step`` along the
     agent's heading instead of its last step (`imr.model.anchors.anchor_step_local`), so the K
@@ -176,8 +180,8 @@ class ModelConfig:
                 f"ModelConfig: traj_patch={self.traj_patch} must be >= 1 and divide "
                 f"num_future={self.num_future}"
             )
-        if self.anchor == "kinematic" and self.num_modes > NUM_KINEMATIC_ANCHORS:
-            raise ValueError(f"ModelConfig: anchor 'kinematic' has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
+        if self.anchor != "none" and self.num_modes > NUM_KINEMATIC_ANCHORS:
+            raise ValueError(f"ModelConfig: anchor {self.anchor!r} has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
                              f"num_modes={self.num_modes}: use anchor none")
         if self.world_frames == "fan" and self.anchor != "none":
             raise ValueError("ModelConfig: world_frames 'fan' turns the paper form's worlds apart; with "

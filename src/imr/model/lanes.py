@@ -1,0 +1,216 @@
+"""Lane-following hypotheses: where an agent goes if it drives along the map's lane graph.
+
+For every road vehicle (`LANE_FOLLOWER_TYPES`) of a `Batch`, `lane_hypotheses` finds the
+lanes it is on (a centreline segment within ``max_distance`` metres whose direction is within
+``max_heading`` of the agent's heading), walks the lane graph's successors from there until a
+path is long enough for the horizon (or ends), and rolls each path out under a few
+longitudinal profiles (`PROFILES`: keep the speed, brake, accelerate, stop). The ``K``
+hypotheses of an agent are its (path, profile) pairs in a fixed order: profiles outer, paths
+inner (paths by increasing total heading change, so world 0 is the straightest path at the
+current speed), so an agent with three paths gets all three at its speed and then all three
+braking. An agent with no lane, a pedestrian, or one with fewer than ``K`` pairs is filled up
+with the constant-turn-rate hypotheses of `imr.model.anchors` (a fallback, flagged in
+``on_lane``).
+
+The start of a path is the agent's projection on the centreline; its lateral offset from it
+fades out linearly over ``offset_fade`` steps, so the hypotheses start at the agent.
+Everything is computed in the scene frame from ``Batch`` tensors (no map files) and returned in
+each agent's frame, so it moves and turns with the scene. It is plain NumPy (a graph search per
+agent, not a tensor program): cheap next to a training step on the CPU (tens of agents a scene,
+a handful of lanes each).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from imr.batch import Batch
+from imr.constants import AV2_FREQ_HZ, ObjectType, PointSide, PolygonRelation, PolygonType
+
+# who follows lanes: the AV2 road vehicles (pedestrians and the rest keep the kinematic fan)
+LANE_FOLLOWER_TYPES: frozenset[int] = frozenset(
+    int(t) for t in (ObjectType.VEHICLE, ObjectType.BUS, ObjectType.MOTORCYCLIST, ObjectType.CYCLIST)
+)
+# longitudinal profiles: (name, acceleration m/s^2) from the current speed, speed clipped at 0;
+# "stop" brakes at 4 m/s^2. The order is what a focal vehicle of the synthetic world does most
+# often (it eases off towards the intersection: median distance 0.76 of constant speed's over 6 s)
+PROFILES: tuple[tuple[str, float], ...] = (("ease", -0.75), ("keep", 0.0), ("brake", -2.0),
+                                           ("accelerate", 1.0), ("stop", -4.0), ("accelerate_hard", 2.0))
+
+
+@dataclass(frozen=True)
+class LaneSearch:
+    """Thresholds of the path search (defaults suit AV2 and the synthetic world's 3.5 m lanes)."""
+
+    max_distance: float = 3.0
+    """metres from the agent to a centreline for that lane to be a start lane"""
+    max_heading: float = 0.8
+    """radians between the agent's heading and the centreline's direction at the start"""
+    start_slack: float = 1.0
+    """start lanes: every lane within this many metres of the nearest one (overlapping lanes)"""
+    max_paths: int = 8
+    """paths kept per agent, straightest first"""
+    max_depth: int = 8
+    """lanes per path at most"""
+    offset_fade: int = 30
+    """steps over which the agent's lateral offset from the centreline fades out"""
+
+
+def _centrelines(batch: Batch, b: int) -> dict[int, np.ndarray]:
+    """{polygon index: [n, 2] float64 centreline, scene frame} of scene ``b``'s valid lanes."""
+    pos = batch.point_position[b].double().cpu().numpy()  # [P, V, 2]
+    ori = batch.point_orientation[b].double().cpu().numpy()  # [P, V]
+    mag = batch.point_magnitude[b].double().cpu().numpy()  # [P, V]
+    centre = ((batch.point_side[b] == int(PointSide.CENTER)) & batch.point_valid[b]).cpu().numpy()  # [P, V]
+    lane = (batch.polygon_valid[b] & (batch.polygon_type[b] != int(PolygonType.PEDESTRIAN))).cpu().numpy()  # [P]
+    lines: dict[int, np.ndarray] = {}
+    for p in np.flatnonzero(lane & centre.any(1)):
+        v = np.flatnonzero(centre[p])  # vectors in polyline order
+        end = pos[p, v[-1]] + mag[p, v[-1]] * np.array([np.cos(ori[p, v[-1]]), np.sin(ori[p, v[-1]])])
+        lines[int(p)] = np.concatenate([pos[p, v], end[None]], 0)  # [n + 1, 2]
+    return lines
+
+
+def _heading_change(path: np.ndarray) -> float:
+    d = np.diff(path, axis=0)
+    d = d[np.hypot(*d.T) > 1e-6]
+    if len(d) < 2:
+        return 0.0
+    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    return float(abs(h[-1] - h[0]))
+
+
+@dataclass(frozen=True)
+class _Segments:
+    """Every centreline segment of a scene, for one vectorised start search of all its agents."""
+
+    start: np.ndarray  # [S, 2]
+    delta: np.ndarray  # [S, 2]
+    polygon: np.ndarray  # [S] polygon index
+    index: np.ndarray  # [S] segment index within its centreline
+    heading: np.ndarray  # [S]
+
+    @staticmethod
+    def of(lines: dict[int, np.ndarray]) -> "_Segments":
+        start = np.concatenate([ln[:-1] for ln in lines.values()], 0)
+        delta = np.concatenate([np.diff(ln, axis=0) for ln in lines.values()], 0)
+        polygon = np.concatenate([np.full(len(ln) - 1, p) for p, ln in lines.items()])
+        index = np.concatenate([np.arange(len(ln) - 1) for ln in lines.values()])
+        return _Segments(start, delta, polygon, index, np.arctan2(delta[:, 1], delta[:, 0]))
+
+
+def _starts(seg: _Segments, x: np.ndarray, heading: float, cfg: LaneSearch) -> list[tuple[float, int, int, np.ndarray]]:
+    """(distance, polygon, segment index, foot point) of the agent's start lanes, nearest first."""
+    dd = np.maximum((seg.delta * seg.delta).sum(1), 1e-12)
+    u = np.clip(((x - seg.start) * seg.delta).sum(1) / dd, 0.0, 1.0)  # [S]
+    foot = seg.start + u[:, None] * seg.delta  # [S, 2]
+    dist = np.hypot(*(foot - x).T)  # [S]
+    dh = np.abs(np.arctan2(np.sin(seg.heading - heading), np.cos(seg.heading - heading)))
+    ok = (dist <= cfg.max_distance) & (dh <= cfg.max_heading)
+    if not ok.any():
+        return []
+    best: dict[int, int] = {}
+    for i in np.flatnonzero(ok):  # the nearest segment of each lane
+        p = int(seg.polygon[i])
+        if p not in best or dist[i] < dist[best[p]]:
+            best[p] = int(i)
+    nearest = min(dist[i] for i in best.values())
+    out = [(float(dist[i]), p, int(seg.index[i]), foot[i]) for p, i in best.items() if dist[i] <= nearest + cfg.start_slack]
+    return sorted(out, key=lambda s: s[0])
+
+
+def _paths(lines: dict[int, np.ndarray], succ: dict[int, list[int]], seg: _Segments, x: np.ndarray,
+           heading: float, need: float, cfg: LaneSearch) -> list[np.ndarray]:
+    """Polylines ``[n, 2]`` from the agent's projection along the lane graph, straightest first."""
+    starts = _starts(seg, x, heading, cfg)
+    if not starts:
+        return []
+    out: list[np.ndarray] = []
+    stack = [(np.concatenate([foot[None], lines[p][i + 1:]], 0), p, 1) for _, p, i, foot in starts]
+    while stack and len(out) < 4 * cfg.max_paths:
+        path, p, depth = stack.pop()
+        length = float(np.hypot(*np.diff(path, axis=0).T).sum())
+        nxt = [s for s in succ.get(p, ()) if s in lines]
+        if length >= need or not nxt or depth >= cfg.max_depth:
+            out.append(path)
+            continue
+        for s in nxt:
+            stack.append((np.concatenate([path, lines[s][1:]], 0), s, depth + 1))
+    out.sort(key=_heading_change)
+    return out[: cfg.max_paths]
+
+
+def _roll(path: np.ndarray, arc: np.ndarray) -> np.ndarray:
+    """Points at arc lengths ``arc [T]`` along ``path [n, 2]``, straight on past its end."""
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    keep = np.concatenate([[True], seg > 1e-6])
+    path, seg = path[keep], seg[seg > 1e-6]
+    if len(path) < 2:
+        return np.repeat(path[:1], len(arc), 0)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    pts = np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1)  # [T, 2]
+    beyond = arc > cum[-1]
+    tail = (path[-1] - path[-2]) / seg[-1]
+    pts[beyond] = path[-1] + (arc[beyond] - cum[-1])[:, None] * tail
+    return pts
+
+
+def arc_lengths(speed: float, num_future: int, dt: float) -> np.ndarray:
+    """``[len(PROFILES), T_f]`` distance travelled at each step under each profile from ``speed``
+    (m/s), the speed clipped at 0 (a braking profile stops and stays)."""
+    t = np.arange(1, num_future + 1) * dt  # [T_f]
+    out = []
+    for _, acc in PROFILES:
+        if acc < 0 and speed + acc * t[-1] < 0:
+            t_stop = speed / -acc
+            tt = np.minimum(t, t_stop)
+        else:
+            tt = t
+        out.append(speed * tt + 0.5 * acc * tt * tt)
+    return np.maximum(np.stack(out), 0.0)
+
+
+def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: float = 1.0 / AV2_FREQ_HZ,
+                    cfg: LaneSearch = LaneSearch()) -> tuple[torch.Tensor, torch.Tensor]:
+    """``fallback [B, A, K, T_f, 2]`` agent-frame hypotheses (the kinematic fan) with every lane
+    follower's first (path, profile) pairs put in its first worlds.
+
+    Returns ``loc [B, A, K, T_f, 2]`` (agent frame, ``fallback``'s dtype and device) and
+    ``on_lane [B, A, K]`` bool (True where a world follows a lane path).
+    """
+    B, A, K = fallback.shape[:3]
+    loc = fallback.detach().double().cpu().numpy().copy()
+    on_lane = np.zeros((B, A, K), dtype=bool)
+    follower = (batch.agent_mask & batch.agent_valid[:, :, -1]).cpu().numpy()
+    follower &= np.isin(batch.agent_type.cpu().numpy(), list(LANE_FOLLOWER_TYPES))
+    x_now = batch.agent_position[:, :, -1].double().cpu().numpy()  # [B, A, 2]
+    theta = batch.agent_theta.double().cpu().numpy()  # [B, A]
+    vel = batch.agent_velocity[:, :, -1].double().cpu().numpy()  # [B, A, 2]
+    rel = batch.polygon_relation.cpu().numpy()  # [B, P, P]
+    fade = np.clip(1.0 - np.arange(1, num_future + 1) / max(cfg.offset_fade, 1), 0.0, None)[:, None]  # [T_f, 1]
+    for b in range(B):
+        if not follower[b].any():
+            continue
+        lines = _centrelines(batch, b)
+        if not lines:
+            continue
+        succ = {i: [int(j) for j in np.flatnonzero(rel[b, i] == int(PolygonRelation.SUCCESSOR))] for i in lines}
+        seg = _Segments.of(lines)
+        for a in np.flatnonzero(follower[b]):
+            speed = float(np.hypot(*vel[b, a]))
+            arcs = arc_lengths(speed, num_future, dt)  # [R, T_f]
+            paths = _paths(lines, succ, seg, x_now[b, a], float(theta[b, a]), float(arcs.max()) + 1.0, cfg)
+            if not paths:
+                continue
+            offset = x_now[b, a] - paths[0][0]  # [2] lateral offset from the straightest path's foot
+            c, s = np.cos(-theta[b, a]), np.sin(-theta[b, a])
+            pairs = [(r, q) for r in range(len(PROFILES)) for q in range(len(paths))][:K]
+            for k, (r, q) in enumerate(pairs):
+                pts = _roll(paths[q], arcs[r]) + fade * offset - x_now[b, a]  # [T_f, 2] scene frame, from the agent
+                loc[b, a, k] = np.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], -1)
+                on_lane[b, a, k] = True
+    out = torch.from_numpy(loc).to(device=fallback.device, dtype=fallback.dtype)
+    return out, torch.from_numpy(on_lane).to(fallback.device)
