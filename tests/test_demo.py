@@ -48,7 +48,7 @@ def test_quick_demo_writes_report_with_both_rows_and_figures(quick_runs):
     out, (first, _), _, _ = quick_runs
     report = (out / "report.md").read_text()
     header = next(line for line in report.splitlines() if line.startswith("| metric |"))
-    assert "IMR (K=6)" in header and "constant velocity (K=1)" in header
+    assert "IMR (K=6)" in header and "constant velocity (K=1)" in header and "lane following (K=6)" in header
     links = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", report)
     assert len(links) >= QUICK.num_gallery  # the gallery scenes (+ one refinement figure)
     for link in links:

@@ -50,6 +50,8 @@ ROWS: tuple[tuple[str, str, int | None, bool | None, str], ...] = (
     ("plausibility", "path_ratio", None, None, "path length / displacement (1 = straight; compare with the truth's below)"),
 )
 ORACLE = "oracle (limit)"
+# `imr.inference.baselines` name -> the demo's row label, in table order
+BASELINE_LABELS = {"constant_velocity": "constant velocity", "cv_multi": "constant turn rate", "lane": "lane following"}
 """The route-sidecar oracle's column (`imr.inference.oracle`): the limit, never bold."""
 HEADLINE = (("multi", "avgBrierMinFDE", 6), ("multi", "avgMinFDE", 6), ("single", "minFDE", 6),
             ("multi", "avgMinFDE", 1), ("single", "minFDE", 1))
@@ -101,8 +103,7 @@ def verdict(metrics: dict[str, dict], model: str = "IMR", baseline: str = "const
 
 def verdicts(metrics: dict[str, dict]) -> str:
     """The verdict against each baseline present, and the oracle-gap fractions."""
-    lines = [verdict(metrics, baseline=b) for b in ("constant velocity", "constant turn rate")
-             if "IMR" in metrics and b in metrics]
+    lines = [verdict(metrics, baseline=b) for b in BASELINE_LABELS.values() if "IMR" in metrics and b in metrics]
     if {"IMR", "constant turn rate", ORACLE} <= set(metrics):
         gaps = []
         for group, name in (("single", "minFDE6"), ("multi", "avgMinFDE6")):
@@ -235,6 +236,7 @@ def commands(r: DemoResult) -> str:
         f"imr predict --ckpt {run / 'checkpoints/last.ckpt'} --data {out / 'cache/val'} --out {out / 'predictions/imr.parquet'}",
         f"imr predict --baseline constant_velocity --data {out / 'cache/val'} --out {out / 'predictions/constant_velocity.parquet'}",
         f"imr predict --baseline cv_multi --data {out / 'cache/val'} --out {out / 'predictions/cv_multi.parquet'}",
+        f"imr predict --baseline lane --data {out / 'cache/val'} --out {out / 'predictions/lane.parquet'}",
         f"imr predict --baseline oracle --oracle multi --data {out / 'synth/val'} --out {out / 'predictions/oracle_multi.parquet'}",
         f"imr predict --baseline oracle --oracle single --data {out / 'synth/val'} --out {out / 'predictions/oracle_single.parquet'}",
         f"imr eval --pred {out / 'predictions/imr.parquet'} --data {out / 'synth/val'}",
@@ -269,7 +271,9 @@ Every predictor goes through the same `imr predict` → predictions file → `im
 {metrics_table(r.metrics)}
 
 Constant velocity has a single world, so its K=6 rows are its single-world values. Constant
-turn rate (`cv_multi`) is the hand-set 6-hypothesis baseline of `imr.inference.baselines`. Ground-truth
+turn rate (`cv_multi`) is the hand-set 6-hypothesis baseline of `imr.inference.baselines`; lane
+following (`lane`) drives each road vehicle along its lane-graph paths under hand-set speed
+profiles (`imr.model.lanes`), everyone else as constant turn rate. Ground-truth
 collision rate (reference): {first.get('multi', {}).get('gt_collision_rate', float('nan')):.3f}.
 The oracle (`imr predict --baseline oracle`) reads the synthetic world's route sidecar: its
 multi-agent rows are the 6 most probable joint route combinations (independent agents), its

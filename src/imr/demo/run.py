@@ -6,7 +6,7 @@ Stages (each prints a header on stderr and shows its own progress bar):
 3. prep train / 4. prep val    `imr.data.cache.prep` into ``OUT/cache/{train,val}``
 5. train                       `imr.training.train.train` of ``cfg.config`` into ``OUT/train/<key>``
 6. predict IMR                 `imr.inference.predict.predict` with ``checkpoints/last.ckpt`` on the val cache
-7. predict baselines           constant velocity (K=1) and the 6-hypothesis constant turn rate
+7. predict baselines           constant velocity (K=1), the 6-hypothesis constant turn rate and lane following
 8. predict oracle              `imr.inference.oracle` from the val route sidecars (the limit row)
 9. evaluate                    `imr.evaluation.evaluate.evaluate` (multi + single + synthetic +
                                plausibility) -> ``OUT/metrics.json``
@@ -42,7 +42,7 @@ import torch
 from imr.io import write_text
 from imr.constants import AV2_NUM_FUTURE
 from imr.demo.config import DemoConfig, DemoError
-from imr.demo.report import ORACLE, DemoResult, draw_gallery, write_report
+from imr.demo.report import BASELINE_LABELS, ORACLE, DemoResult, draw_gallery, write_report
 from imr.evaluation.evaluate import evaluate
 from imr.inference.baselines import Baseline
 from imr.inference.oracle import oracle_metrics
@@ -143,9 +143,9 @@ def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
         preds["IMR"], st["reused"] = predict_stage(
             model, val_scenes, pred_dir / "imr.parquet", stage_key("predict", train_m, cache_m["val"]),
             cfg.predict_batch_size, cfg.progress, source=f"imr:{ckpt}")
-    with stage("predict baselines", "constant velocity (K=1) and constant turn rate (K=6)", again) as st:
+    with stage("predict baselines", "constant velocity (K=1), constant turn rate and lane following (K=6)", again) as st:
         t_f, dt = num_future_of(val_scenes, AV2_NUM_FUTURE)
-        for name, label in (("constant_velocity", "constant velocity"), ("cv_multi", "constant turn rate")):
+        for name, label in BASELINE_LABELS.items():
             base = Baseline(name, t_f, 6, dt)
             preds[label], reused[label] = predict_stage(
                 base, val_scenes, pred_dir / f"{name}.parquet", stage_key("predict", repr(base), cache_m["val"]),
