@@ -1,4 +1,4 @@
-"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic|fan]``: one results experiment
+"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic|fan|refine|lane]``: one results experiment
 end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
 
 A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--forms", nargs="+", choices=CURVE_FORMS, default=None,
                         help="learning_curve only: train and score these forms (default all; fan = "
                              "the paper form with world_frames fan; refine = fan with refine offset and "
-                             "loss.regression mode); two "
+                             "loss.regression mode; lane = the kinematic form with model.anchor lane); two "
                              "processes with one form each into the same --out run side by side, and a "
                              "run with all of them then reuses them")
 

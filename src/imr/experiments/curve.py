@@ -1,8 +1,9 @@
 """``learning_curve``: val metrics against training steps and wall-clock, for the paper form, the
 paper form with its worlds in turned frames (``world_frames: fan``), that form with QCNet-style
 offset refinement and the mode loss alone (``refine``: the best paper form measured,
-docs/results.md) and the kinematic-anchor form of IMR, with the oracle and the two baselines as
-horizontal lines.
+docs/results.md), the kinematic-anchor form of IMR and that form with lane anchors (``lane``:
+road vehicles' worlds start on their lane-graph paths, `imr.model.lanes`), with the oracle and
+the two baselines as horizontal lines (and lane following in the reference table).
 
 Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
 checkpoint every ``budget.curve_every`` steps (``trainer.keep_step_checkpoints``), each carrying
@@ -36,6 +37,7 @@ FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, ove
     "refine": ("paper form, turned worlds, offset refinement, mode loss",
                ("loss.regression=mode", "model.anchor=none", "model.world_frames=fan",
                 "model.refine=offset")),
+    "lane": ("lane anchors (kinematic, road vehicles on their lane-graph paths)", IMR_DEFAULT + ("model.anchor=lane",)),
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),
@@ -116,7 +118,8 @@ def learning_curve(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experime
             "anchors": flatten(ws.baseline_metrics("cv_multi")[0]),
             "cv": flatten(ws.baseline_metrics("constant_velocity")[0])}
     base = {"oracle (sidecar routes, the limit)": refs["oracle"],
-            "constant turn rate (K=6)": refs["anchors"], "constant velocity (K=1)": refs["cv"]}
+            "constant turn rate (K=6)": refs["anchors"], "constant velocity (K=1)": refs["cv"],
+            "lane following (K=6)": flatten(ws.baseline_metrics("lane")[0])}
     curves = {}
     for form in b.curve_forms:
         label = FORMS[form][0]

@@ -208,7 +208,7 @@ class Workspace:
         return oracle_metrics(out["multi"], out["single"])
 
     def baseline_metrics(self, name: str) -> tuple[dict, Any]:
-        """Val-split metrics of the baseline ``name`` (constant_velocity or cv_multi, K=6)."""
+        """Val-split metrics of the baseline ``name`` (constant_velocity, cv_multi or lane; K=6)."""
         d = self.synth()
         scenes = open_scenes(d["cache"]["val"])
         t_f, dt = num_future_of(scenes, AV2_NUM_FUTURE)
