@@ -130,3 +130,26 @@ def test_lane_anchor_model_starts_on_the_lanes_and_baseline_uses_them():
     pred = Baseline("lane", T_F, 6, DT)(batch)
     assert torch.allclose(pred.loc[0, 0, 0].double(), lane_hypotheses(batch, _fan(batch), T_F, DT)[0][0, 0], atol=1e-4)
     assert torch.softmax(pred.world_logits[0].double(), 0).sum().item() == pytest.approx(1.0)
+
+
+def test_lane_hypotheses_stay_on_the_real_av2_drivable_area(av2_dirs):
+    """On the real AV2 samples, the lane worlds of every road vehicle found on a lane stay on the
+    map's drivable area (the official polygons, point in polygon) more than the kinematic fan's
+    same worlds do."""
+    from imr.data.av2 import read_scenario
+    from imr.data.dataset import SceneDataset, to_global
+    from imr.evaluation.drivable import inside_drivable_area
+    from imr.inference.predict import open_scenes
+
+    if not av2_dirs:
+        pytest.skip("no AV2 scenario folders in the shared data")
+    for d in av2_dirs:
+        batch = collate([SceneDataset(open_scenes(d))[0]])
+        fan = _fan(batch)
+        loc, on_lane = lane_hypotheses(batch, fan, T_F, DT)
+        m = on_lane[0].numpy()  # [A, K]
+        assert m[int(batch.focal_index[0])].any(), f"{d.name}: the focal agent found no lane"
+        areas = read_scenario(d).map.drivable_areas
+        lane_in = inside_drivable_area(to_global(loc.float(), batch)[0].numpy()[m], areas).mean()
+        fan_in = inside_drivable_area(to_global(fan.float(), batch)[0].numpy()[m], areas).mean()
+        assert lane_in >= 0.95 and lane_in >= fan_in, (d.name, lane_in, fan_in)
