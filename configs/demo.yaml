@@ -9,8 +9,11 @@
 #
 # Everything not written here is the paper recipe (configs/av2.yaml / the dataclass
 # defaults); this file shrinks the model and the schedule to fit the CPU budget, and starts
-# the K worlds from kinematic anchors (model.anchor, see imr.model.config): in the paper form
-# a 5-minute run does not get past constant velocity (docs/results.md).
+# the K worlds from anchors (model.anchor, see imr.model.config): in the paper form a
+# 5-minute run does not get past constant velocity (docs/results.md). `lane`: road vehicles'
+# worlds start on their lane-graph paths (imr.model.lanes), everyone else on the kinematic
+# fan; against `kinematic` it took the demo's DAC from 0.898 to 0.992 and its single minFDE6
+# from 7.33 to 4.45 m at the same 700 steps (docs/results.md, "The demo").
 name: demo
 data:
   source: synth
@@ -35,7 +38,7 @@ model:
   a2a_neighbors: 8
   pl2m_neighbors: 32
   a2m_neighbors: 16
-  anchor: kinematic
+  anchor: lane
   traj_patch: 3            # the paper config's re-encoder tokens (3 steps each): ~1.5x the steps
                            # per second, spent on more steps (docs/results.md, "The demo")
 optim:
