@@ -54,6 +54,7 @@ model:
   traj_patch: 3            # re-encoder tokens of 3 steps: a speed deviation (imr.model.config)
   min_scale: 0.1
   anchor: none             # the paper's output form: agent-frame positions, no anchors
+  anchor_query: false      # no anchors, so nothing to encode (lane anchors: imr.model.config)
   world_frames: agent      # the paper's; fan turns the worlds apart (a CPU-budget deviation: imr.model.config)
   refine: absolute         # the paper's: every iteration re-decodes whole positions (offset: QCNet's refinement)
   step_unit: metre         # the paper's: heads emit metres (speed: units of the agent's last step)

@@ -153,3 +153,26 @@ def test_lane_hypotheses_stay_on_the_real_av2_drivable_area(av2_dirs):
         lane_in = inside_drivable_area(to_global(loc.float(), batch)[0].numpy()[m], areas).mean()
         fan_in = inside_drivable_area(to_global(fan.float(), batch)[0].numpy()[m], areas).mean()
         assert lane_in >= 0.95 and lane_in >= fan_in, (d.name, lane_in, fan_in)
+
+
+def test_anchor_query_lets_each_world_see_its_anchor():
+    """With ``anchor_query`` the first iteration's queries depend on the anchors: two lane
+    worlds with different paths get different hidden states even before training, while the
+    untrained output still equals the anchors (the heads start at zero)."""
+    from imr.model import IMR
+    from imr.model.config import ModelConfig
+
+    batch = collate([_scene()])
+    kw = dict(hidden_dim=16, num_heads=2, head_dim=8, num_freq_bands=4, num_iterations=2,
+              num_layers_per_block=1, num_agent_layers=1, anchor="lane")
+    torch.manual_seed(0)
+    plain = IMR(ModelConfig(**kw)).eval()
+    torch.manual_seed(0)
+    seen = IMR(ModelConfig(**kw, anchor_query=True)).eval()
+    assert set(plain.state_dict()) == set(seen.state_dict())  # no new parameters
+    with torch.no_grad():
+        a, b = plain(batch), seen(batch)
+    anchors = anchor_trajectories(batch, "lane", 6, T_F)
+    assert torch.allclose(b.loc[0][0], anchors[0], atol=1e-5)
+    # the mode logits read the queries: with the anchors encoded they change
+    assert not torch.allclose(a.mode_logits, b.mode_logits, atol=1e-6)

@@ -144,6 +144,14 @@ class ModelConfig:
     decoder only (propose_refine refines offsets by construction). Measured: with the fan and
     the mode loss it takes the paper form's focal minFDE6 at the medium budget from 6.80 to
     4.79 m, level with the kinematic anchors (docs/results.md). Paper recipe: absolute."""
+    anchor_query: bool = False
+    """With an anchor, add the re-encoder's embedding of each world's anchor trajectory
+    (`imr.model.blocks.TrajectoryEncoder`, shared with the later iterations) to the first
+    iteration's queries, so a world's query knows where its anchor goes. With ``anchor: lane``
+    world ``k`` is a different path for each agent (its ``k``-th lane-graph path and profile),
+    which the learned world embedding alone cannot say; the kinematic anchors are the same
+    hypothesis for every agent, so their world embedding already does. Unused with
+    ``anchor: none``. Paper recipe: false (no anchors)."""
     step_unit: Literal["metre", "speed"] = "metre"
     """What one unit of the position heads' output is. ``metre`` (the paper): displacements and
     scale increments in metres. ``speed``: in units of the agent's own last observed step

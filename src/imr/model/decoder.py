@@ -2,6 +2,7 @@
 
 ```
 F = F_0 = mode_embedding[K] + role_embedding[scored?]          # [M, K, D] query rows
+         (+ traj_encoder(anchor) with anchor_query)
 for i in range(N):
     if i > 0: F = F_prev + traj_encoder(y.detach())
     h = F
@@ -70,6 +71,8 @@ class IterativeDecoder(nn.Module):
         output unit (`accumulate`)."""
         cfg = self.cfg
         f = self.query_init(ctx)  # [M, K, D]
+        if cfg.anchor_query and base is not None:  # each world's query sees its own anchor
+            f = f + maybe_checkpoint(cfg.recompute, self.traj_encoder, base)
         locs, scales = [], []
         f_prev, y = None, None
         for i in range(iterations):
