@@ -151,7 +151,9 @@ class ModelConfig:
     world ``k`` is a different path for each agent (its ``k``-th lane-graph path and profile),
     which the learned world embedding alone cannot say; the kinematic anchors are the same
     hypothesis for every agent, so their world embedding already does. Unused with
-    ``anchor: none``. Paper recipe: false (no anchors)."""
+    ``anchor: none``. Measured on the demo with lane anchors (one seed): better on the most
+    likely world and the joint metrics, level on the focal best of 6, a little worse on coverage
+    and DAC (docs/results.md, "The demo"); so the demo keeps it off. Paper recipe: false."""
     step_unit: Literal["metre", "speed"] = "metre"
     """What one unit of the position heads' output is. ``metre`` (the paper): displacements and
     scale increments in metres. ``speed``: in units of the agent's own last observed step
