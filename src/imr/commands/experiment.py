@@ -38,8 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "OUT/eth_ucy-<variant>")
     parser.add_argument("--forms", nargs="+", choices=CURVE_FORMS, default=None,
                         help="learning_curve only: train and score these forms (default all; fan = "
-                             "the paper form with world_frames fan; refine = fan with refine offset and "
-                             "loss.regression mode; lane = the kinematic form with model.anchor lane); two "
+                             "the paper form with world_frames fan; refine = fan with refine offset, "
+                             "loss.world_from_iteration 1 and loss.w_mode 1; lane = the kinematic form with model.anchor lane); two "
                              "processes with one form each into the same --out run side by side, and a "
                              "run with all of them then reuses them")
 

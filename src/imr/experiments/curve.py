@@ -1,9 +1,10 @@
 """``learning_curve``: val metrics against training steps and wall-clock, for the paper form, the
 paper form with its worlds in turned frames (``world_frames: fan``), that form with QCNet-style
-offset refinement and the mode loss alone (``refine``: the best paper form measured,
-docs/results.md), the kinematic-anchor form of IMR and that form with lane anchors (``lane``:
-road vehicles' worlds start on their lane-graph paths, `imr.model.lanes`), with the oracle and
-the two baselines as horizontal lines (and lane following in the reference table).
+offset refinement, the world term on the refining iterations only and equal mode / world
+weights (``refine``: the best paper form measured, docs/results.md), the kinematic-anchor form
+of IMR and that form with lane anchors (``lane``: road vehicles' worlds start on their
+lane-graph paths, `imr.model.lanes`), with the oracle and the two baselines as horizontal lines
+(and lane following in the reference table).
 
 Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
 checkpoint every ``budget.curve_every`` steps (``trainer.keep_step_checkpoints``), each carrying
@@ -34,9 +35,9 @@ FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, ove
     "kinematic": ("kinematic anchors", IMR_DEFAULT),  # configs/experiments/synth.yaml's default
     "fan": ("paper form, worlds in turned frames (world_frames fan)",
             IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan")),
-    "refine": ("paper form, turned worlds, offset refinement, mode loss",
-               ("loss.regression=mode", "model.anchor=none", "model.world_frames=fan",
-                "model.refine=offset")),
+    "refine": ("paper form, turned worlds, offset refinement, world term from iteration 1, w_mode 1",
+               IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan", "model.refine=offset",
+                              "loss.world_from_iteration=1", "loss.w_mode=1.0")),
     "lane": ("lane anchors (kinematic, road vehicles on their lane-graph paths)", IMR_DEFAULT + ("model.anchor=lane",)),
 }
 CURVE_COLUMNS = (
