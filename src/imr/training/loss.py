@@ -79,7 +79,9 @@ class LossConfig:
     world term starves the turned worlds, docs/results.md), and the later iterations, which
     refine offsets from it, are also trained jointly per scene, for consistent worlds. Measured
     with the fan and ``refine: offset`` at the medium budget: the joint avgMinFDE6 from 7.51
-    (mode loss only) to 5.64 m, the focal minFDE6 from 4.79 to 5.57 m (docs/results.md)."""
+    (mode loss only) to 5.64 m, the focal minFDE6 from 4.79 to 5.57 m; with ``w_mode: 1.0`` as
+    well, 5.17 and 3.57 m, both gap goals of issue 10 met (docs/results.md, "The best paper
+    form")."""
 
     def __post_init__(self) -> None:
         if self.world_from_iteration < 0:
