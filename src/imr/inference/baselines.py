@@ -23,6 +23,10 @@ goes through exactly the same code (`from_model_output`, predictions file, metri
   5     0.0          0.0           0.10         stopping (stays at the last position)
   ====  ===========  ============  ===========  ====================================
 
+- `lane_following` (``lane``): each road vehicle along its lane-graph paths under hand-set
+  speed profiles (`imr.model.lanes`, the same hypotheses as ``model.anchor: lane``), everyone
+  else and any world left over as `constant_velocity_multi`, with its probabilities.
+
 ``dt`` is the step length (``1 / AV2_FREQ_HZ`` by default; ``1 / ETH_UCY_FREQ_HZ`` for ETH/UCY).
 Agents that are padding or not valid at ``T_h - 1`` get zeros. The Laplace ``scale`` is 1.
 Wrap either function in `Baseline` to get an object with the model's call signature.
@@ -93,7 +97,7 @@ def constant_velocity_multi(batch: Batch, num_future: int, num_modes: int = 6, d
 
 def lane_following(batch: Batch, num_future: int, num_modes: int = 6, dt: float = 1.0 / AV2_FREQ_HZ) -> Prediction:
     """Road vehicles along the lane graph (`imr.model.lanes.lane_hypotheses`: their paths under
-    keep / brake / accelerate / stop profiles), everyone else and any world left over as
+    the ease / keep / brake / accelerate / stop profiles of `imr.model.lanes.PROFILES`), everyone else and any world left over as
     `constant_velocity_multi`; the world and mode probabilities are cv_multi's, by world index."""
     fan = constant_velocity_multi(batch, num_future, num_modes, dt)
     loc, _ = lane_hypotheses(batch, fan.loc[0].double(), num_future, dt)  # [B, A, K, T_f, 2]

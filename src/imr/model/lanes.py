@@ -4,11 +4,11 @@ For every road vehicle (`LANE_FOLLOWER_TYPES`) of a `Batch`, `lane_hypotheses` f
 lanes it is on (a centreline segment within ``max_distance`` metres whose direction is within
 ``max_heading`` of the agent's heading), walks the lane graph's successors from there until a
 path is long enough for the horizon (or ends), and rolls each path out under a few
-longitudinal profiles (`PROFILES`: keep the speed, brake, accelerate, stop). The ``K``
+longitudinal profiles (`PROFILES`: ease off, keep the speed, brake, accelerate, stop). The ``K``
 hypotheses of an agent are its (path, profile) pairs in a fixed order: profiles outer, paths
 inner (paths by increasing total heading change, so world 0 is the straightest path at the
-current speed), so an agent with three paths gets all three at its speed and then all three
-braking. An agent with no lane, a pedestrian, or one with fewer than ``K`` pairs is filled up
+first profile), so an agent with three paths gets all three easing off and then all three
+at constant speed. An agent with no lane, a pedestrian, or one with fewer than ``K`` pairs is filled up
 with the constant-turn-rate hypotheses of `imr.model.anchors` (a fallback, flagged in
 ``on_lane``).
 
