@@ -29,6 +29,7 @@ import torch
 
 from imr.batch import Batch
 from imr.constants import AV2_FREQ_HZ, ObjectType, PointSide, PolygonRelation, PolygonType
+from imr.geometry import to_local
 
 # who follows lanes: the AV2 road vehicles (pedestrians and the rest keep the kinematic fan)
 LANE_FOLLOWER_TYPES: frozenset[int] = frozenset(
@@ -164,13 +165,9 @@ def arc_lengths(speed: float, num_future: int, dt: float) -> np.ndarray:
     t = np.arange(1, num_future + 1) * dt  # [T_f]
     out = []
     for _, acc in PROFILES:
-        if acc < 0 and speed + acc * t[-1] < 0:
-            t_stop = speed / -acc
-            tt = np.minimum(t, t_stop)
-        else:
-            tt = t
+        tt = np.minimum(t, speed / -acc) if acc < 0 else t  # a braking profile stops at v = 0
         out.append(speed * tt + 0.5 * acc * tt * tt)
-    return np.maximum(np.stack(out), 0.0)
+    return np.stack(out)
 
 
 def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: float = 1.0 / AV2_FREQ_HZ,
@@ -206,11 +203,10 @@ def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: f
             if not paths:
                 continue
             offset = x_now[b, a] - paths[0][0]  # [2] lateral offset from the straightest path's foot
-            c, s = np.cos(-theta[b, a]), np.sin(-theta[b, a])
             pairs = [(r, q) for r in range(len(PROFILES)) for q in range(len(paths))][:K]
             for k, (r, q) in enumerate(pairs):
-                pts = _roll(paths[q], arcs[r]) + fade * offset - x_now[b, a]  # [T_f, 2] scene frame, from the agent
-                loc[b, a, k] = np.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], -1)
+                pts = _roll(paths[q], arcs[r]) + fade * offset  # [T_f, 2] scene frame
+                loc[b, a, k] = to_local(pts, x_now[b, a], theta[b, a])
                 on_lane[b, a, k] = True
     out = torch.from_numpy(loc).to(device=fallback.device, dtype=fallback.dtype)
     return out, torch.from_numpy(on_lane).to(fallback.device)
