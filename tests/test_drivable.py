@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from imr.evaluation.drivable import (
-    MIN_RATIO_DISPLACEMENT_M, drivable_compliance, inside_drivable_area, path_ratio,
+    MIN_RATIO_DISPLACEMENT_M, drivable_compliance, heading_change, inside_drivable_area, path_ratio,
 )
 
 SQUARE = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [0.0, 0.0]])
@@ -53,6 +53,38 @@ def test_path_ratio_straight_zigzag_and_still():
     expected = (np.hypot(1.0, 1.0) * 20) / 20.0  # every step 1 m forward and 1 m sideways
     assert r[1, 0] == pytest.approx(expected, rel=1e-2)
     assert np.isnan(r[2, 0]) and np.linalg.norm(still[-1]) < MIN_RATIO_DISPLACEMENT_M
+
+
+def test_heading_change_tells_a_turn_from_a_wiggle():
+    start = np.zeros((4, 2))
+    straight = np.stack([np.linspace(1, 20, 20), np.zeros(20)], -1)
+    zigzag = straight.copy()
+    zigzag[::2, 1] = 1.0  # every step turns by 90 degrees (+45, -45, ...)
+    phi = np.linspace(0, np.pi / 2, 21)[1:]  # a quarter circle of radius 20 m in 20 steps from (0, 0)
+    arc = np.stack([20 * np.sin(phi), 20 * (1 - np.cos(phi))], -1)
+    still = np.full((20, 2), 0.1)
+    h = heading_change(np.stack([straight, zigzag, arc, still])[:, None], start)  # [4, 1]
+    assert h[0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert h[1, 0] == pytest.approx(90.0)
+    assert h[2, 0] == pytest.approx(90.0 / 20)  # the chord turns by the arc's step angle
+    assert np.isnan(h[3, 0])
+    # the same quarter circle has a path ratio well above 1: heading change is what tells them apart
+    assert path_ratio(arc[None, None], start[:1])[0, 0] > 1.1
+    # invariant to turning and moving the scene
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, -s_], [s_, c]])
+    moved = np.stack([straight, zigzag, arc, still]) @ rot.T + np.array([30.0, -12.0])
+    h2 = heading_change(moved[:, None], start @ rot.T + np.array([30.0, -12.0]))
+    np.testing.assert_allclose(h2, h, atol=1e-9)
+
+
+def test_heading_change_skips_steps_too_short_to_have_a_direction():
+    start = np.zeros((1, 2))
+    x = np.linspace(1, 20, 20)
+    traj = np.stack([x, np.zeros(20)], -1)
+    traj[10:] -= [0.99, 0.0]  # step 10 moves 1 cm (no direction): pairs with it are left out
+    traj[10:, 1] += 0.005  # and a 5 mm side step in it would read as a ~30-degree turn otherwise
+    assert heading_change(traj[None, None], start)[0, 0] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_inside_matches_matplotlib_path_on_the_real_av2_maps(av2_dirs):
@@ -109,5 +141,6 @@ def test_evaluate_reports_plausibility_on_synthetic_folders(tmp_path):
     assert same["num_road_vehicles"] > 0
     assert same["dac"] == pytest.approx(same["gt_dac"]) and same["gt_dac"] > 0.8
     assert same["path_ratio"] == pytest.approx(same["gt_path_ratio"])
+    assert same["heading_change"] == pytest.approx(same["gt_heading_change"]) and same["gt_heading_change"] > 0
     away = evaluate(pset(500.0), gt)["plausibility"]
     assert away["dac"] == 0.0 and away["offroad_end_weighted"] == pytest.approx(1.0)

@@ -394,3 +394,26 @@ def test_eth_scene_subset_is_checked(tmp_path):
     with pytest.raises(ValueError, match="curve_forms"):
         run_experiment("learning_curve", tmp_path, "tiny", forms=["sideways"])
     assert not any(tmp_path.iterdir())  # checked before anything is made
+
+
+def test_cached_metrics_are_recomputed_when_the_scorer_changed(tmp_path, monkeypatch):
+    import imr.experiments.runner as runner
+    from imr.experiments.budgets import TINY
+    from imr.pipeline.markers import write_marker
+
+    pred = tmp_path / "p.parquet"
+    pred.write_text("x")
+    write_marker(pred, {"key": "k1", "done": True})
+    ws = runner.Workspace(tmp_path, TINY, open(tmp_path / "log", "w"))
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"n": len(calls)}
+
+    assert ws.metrics(pred, compute) == {"n": 1}
+    assert ws.metrics(pred, compute) == {"n": 1} and len(calls) == 1  # cached
+    monkeypatch.setattr(runner, "METRICS_VERSION", runner.METRICS_VERSION + 1)
+    assert ws.metrics(pred, compute) == {"n": 2}  # the scorer changed: recomputed
+    write_marker(pred, {"key": "k2", "done": True})
+    assert ws.metrics(pred, compute) == {"n": 3}  # new predictions: recomputed

@@ -48,6 +48,7 @@ ROWS: tuple[tuple[str, str, int | None, bool | None, str], ...] = (
     ("plausibility", "dac_weighted", None, True, "road vehicles: worlds inside the drivable area (p-weighted)"),
     ("plausibility", "offroad_end_weighted", None, False, "road vehicles: world end points off it (p-weighted)"),
     ("plausibility", "path_ratio", None, None, "path length / displacement (1 = straight; compare with the truth's below)"),
+    ("plausibility", "heading_change", None, None, "change of direction per step [deg] (a wiggle is large; the truth's below)"),
 )
 ORACLE = "oracle (limit)"
 # `imr.inference.baselines` name -> the demo's row label, in table order
@@ -279,7 +280,9 @@ The oracle (`imr predict --baseline oracle`) reads the synthetic world's route s
 multi-agent rows are the 6 most probable joint route combinations (independent agents), its
 single-agent rows the focal agent's own alternatives; it is the limit, not a competitor.
 Drivable area of the ground truth (reference): DAC {first.get('plausibility', {}).get('gt_dac', float('nan')):.3f},
-path ratio {first.get('plausibility', {}).get('gt_path_ratio', float('nan')):.3f}.
+path ratio {first.get('plausibility', {}).get('gt_path_ratio', float('nan')):.3f}, heading change
+{first.get('plausibility', {}).get('gt_heading_change', float('nan')):.2f} degrees per step (the synthetic tracks carry
+centimetre noise, which a slow agent's direction of travel magnifies).
 All numbers: `metrics.json`.
 
 ## Training

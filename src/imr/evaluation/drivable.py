@@ -9,6 +9,10 @@
 - `path_ratio`: path length over straight-line displacement from the start to the end point
   (1 = a straight line; a zig-zag is larger), for trajectories that move at least
   `MIN_RATIO_DISPLACEMENT_M`.
+- `heading_change`: mean absolute change of the direction of travel from one step to the next,
+  in degrees (a zig-zag is large, a smooth 90-degree turn over 60 steps is 1.5), for the same
+  trajectories. It tells a wiggle from a turn, which `path_ratio` cannot: a true route that
+  turns has a path ratio above 1 but a small heading change.
 
 Who is counted is decided by the caller (`imr.evaluation.evaluate`): scored road vehicles
 (`ROAD_VEHICLE_TYPES`), never pedestrians, who walk off the drivable area by design.
@@ -27,6 +31,9 @@ ROAD_VEHICLE_TYPES: frozenset[int] = frozenset(
 """Object types expected to stay on the drivable area (cyclists may ride off it, on paths)."""
 MIN_RATIO_DISPLACEMENT_M = 5.0
 """Trajectories that move less than this (start to end) have no meaningful path ratio."""
+MIN_HEADING_STEP_M = 0.05
+"""Steps shorter than this (0.5 m/s at 10 Hz) have no meaningful direction of travel; they are
+left out of `heading_change`."""
 
 
 def _inside_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
@@ -89,3 +96,21 @@ def path_ratio(traj: np.ndarray, start: np.ndarray) -> np.ndarray:
     disp = np.linalg.norm(path[:, :, -1] - path[:, :, 0], axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(disp >= MIN_RATIO_DISPLACEMENT_M, length / disp, np.nan)
+
+
+def heading_change(traj: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``traj [N, K, T, 2]``, ``start [N, 2]`` -> ``[N, K]`` mean |change of direction| per step
+    in degrees, over consecutive step pairs both at least `MIN_HEADING_STEP_M` long; NaN where the
+    displacement is under `MIN_RATIO_DISPLACEMENT_M` or no such pair exists."""
+    traj = np.asarray(traj, dtype=np.float64)
+    path = np.concatenate([np.broadcast_to(start[:, None, None, :], (*traj.shape[:2], 1, 2)), traj], 2)
+    step = np.diff(path, axis=2)  # [N, K, T, 2]
+    moving = np.linalg.norm(step, axis=-1) >= MIN_HEADING_STEP_M  # [N, K, T]
+    theta = np.arctan2(step[..., 1], step[..., 0])
+    turn = np.abs(np.angle(np.exp(1j * np.diff(theta, axis=2))))  # [N, K, T - 1], wrapped to [0, pi]
+    pair = moving[..., 1:] & moving[..., :-1]
+    n = pair.sum(-1)
+    disp = np.linalg.norm(path[:, :, -1] - path[:, :, 0], axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.degrees(np.where(pair, turn, 0.0).sum(-1) / n)
+    return np.where((disp >= MIN_RATIO_DISPLACEMENT_M) & (n > 0), mean, np.nan)

@@ -24,7 +24,8 @@ share of (agent, world) trajectories that stay inside the drivable area at every
 ``offroad_end`` / ``offroad_end_weighted`` = the share of end points off it, and ``gt_dac`` /
 ``gt_offroad_end`` for the ground truth; over every scored actor, ``path_ratio`` = mean path
 length over start-to-end displacement (trajectories moving at least 5 m; 1 = straight) and
-``gt_path_ratio``.
+``gt_path_ratio``; ``heading_change`` = mean absolute change of direction per step in degrees
+(the same trajectories; a wiggle is large, a smooth turn small) and ``gt_heading_change``.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from imr.constants import AV2_MISS_THRESHOLD_M, SCORED_CATEGORIES
 from imr.data.av2 import read_scenario, scenario_folders
 from imr.data.cache import SceneCache
 from imr.data.scene import Scene
-from imr.evaluation.drivable import ROAD_VEHICLE_TYPES, drivable_compliance, path_ratio
+from imr.evaluation.drivable import ROAD_VEHICLE_TYPES, drivable_compliance, heading_change, path_ratio
 from imr.evaluation.metrics import (
     AdeOf,
     Pooling,
@@ -52,6 +53,9 @@ from imr.evaluation.metrics import (
 from imr.inference.predictions import PredictionSet, ScenePrediction, read_predictions
 
 Benchmark = Literal["multi", "single", "both"]
+METRICS_VERSION = 2
+"""Bumped whenever `evaluate` reports a new or changed number (2: ``heading_change``); metrics
+cached by an earlier version (`imr.experiments.runner.Workspace.metrics`) are recomputed."""
 
 
 class EvaluationError(ValueError):
@@ -257,6 +261,8 @@ class _Plausibility:
         self.num_vehicles = 0
         self.ratios: list[np.ndarray] = []
         self.gt_ratios: list[np.ndarray] = []
+        self.turns: list[np.ndarray] = []
+        self.gt_turns: list[np.ndarray] = []
         self.num_actors = 0
 
     def add(self, scene: Scene, scored: np.ndarray, traj: np.ndarray, gt: np.ndarray,
@@ -265,6 +271,8 @@ class _Plausibility:
         start = scene.agents.position[scored, scene.num_history - 1]  # [M, 2]
         self.ratios.append(path_ratio(traj, start).ravel())
         self.gt_ratios.append(path_ratio(gt[:, None], start).ravel())
+        self.turns.append(heading_change(traj, start).ravel())
+        self.gt_turns.append(heading_change(gt[:, None], start).ravel())
         self.num_actors += len(scored)
         areas = scene.map.drivable_areas
         road = np.isin(scene.agents.type[scored], list(ROAD_VEHICLE_TYPES))
@@ -285,9 +293,10 @@ class _Plausibility:
         out: dict = {}
         if self.num_vehicles:
             out |= {k: float(v / self.num_vehicles) for k, v in self.sums.items()}
-        ratios, gt_ratios = np.concatenate(self.ratios), np.concatenate(self.gt_ratios)
-        out["path_ratio"] = float(np.nanmean(ratios)) if np.isfinite(ratios).any() else float("nan")
-        out["gt_path_ratio"] = float(np.nanmean(gt_ratios)) if np.isfinite(gt_ratios).any() else float("nan")
+        for name, parts in (("path_ratio", self.ratios), ("gt_path_ratio", self.gt_ratios),
+                            ("heading_change", self.turns), ("gt_heading_change", self.gt_turns)):
+            v = np.concatenate(parts)
+            out[name] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
         return out | {"num_road_vehicles": self.num_vehicles}
 
 

@@ -30,7 +30,7 @@ from typing import Any, TextIO
 import torch
 
 from imr.constants import AV2_NUM_FUTURE
-from imr.evaluation.evaluate import evaluate
+from imr.evaluation.evaluate import METRICS_VERSION, evaluate
 from imr.experiments.budgets import Budget
 from imr.inference.baselines import Baseline
 from imr.io import write_text
@@ -177,15 +177,16 @@ class Workspace:
         return pset
 
     def metrics(self, pred_path: Path, compute) -> dict:
-        """``compute()`` cached in ``<pred>.metrics.json`` under the predictions' marker key."""
+        """``compute()`` cached in ``<pred>.metrics.json`` under the predictions' marker key and
+        `METRICS_VERSION` (a cache written before the scorer changed is recomputed)."""
         key = (read_marker(pred_path) or {}).get("key")
         out = pred_path.with_name(pred_path.stem + ".metrics.json")
         if key is not None and out.is_file():
             cached = json.loads(out.read_text())
-            if cached.get("key") == key:
+            if cached.get("key") == key and cached.get("version") == METRICS_VERSION:
                 return cached["metrics"]
         result = compute()
-        write_json(out, {"key": key, "metrics": result})
+        write_json(out, {"key": key, "version": METRICS_VERSION, "metrics": result})
         return result
 
     def model_metrics(self, run: TrainedRun, iterations: int | None = None) -> tuple[dict, Any, Path]:

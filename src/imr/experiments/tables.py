@@ -72,6 +72,7 @@ MULTI_COLUMNS = ("multi/avgBrierMinFDE6", "multi/avgMinFDE6", "multi/avgMinADE6"
 SINGLE_COLUMNS = ("single/brier-minFDE6", "single/minFDE6", "single/minADE6", "single/MR6",
                   "single/minFDE1", "single/minADE1", "single/MR1")
 EXTRA_COLUMNS = ("synthetic/mode_coverage", "synthetic/mode_coverage_weighted", "multi/collision_rate",
-                 "plausibility/dac_weighted", "plausibility/gt_dac", "plausibility/path_ratio")
+                 "plausibility/dac_weighted", "plausibility/gt_dac", "plausibility/path_ratio",
+                 "plausibility/heading_change")
 EXTRA_HEADERS = ("coverage", "coverage (p-weighted)", "collision rate", "DAC (p-weighted)",
-                 "DAC of the truth", "path ratio")
+                 "DAC of the truth", "path ratio", "heading change [deg/step]")
