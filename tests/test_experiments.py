@@ -257,12 +257,15 @@ def test_ensemble_rows(tiny_runs):
 def test_anchor_ablation_rows_and_shared_default_run(tiny_runs):
     out, reports = tiny_runs
     r = _results(out, "anchor_ablation")
-    assert set(r["per_seed"]) == {"none", "kinematic"}
-    assert "| IMR, anchor=none (paper form) |" in reports["anchor_ablation"].read_text()
+    assert set(r["per_seed"]) == {"none", "none_best", "kinematic", "lane"}
+    text = reports["anchor_ablation"].read_text()
+    assert "| IMR, anchor=none (paper form) |" in text and "| IMR, anchor=lane |" in text
+    assert "| lane following (K=6) |" in text  # the hand-set lane baseline is a reference row
     # the kinematic run is the shared IMR default (trained once for every experiment)
     la = _results(out, "loss_ablation")
     assert r["per_seed"]["kinematic"][0]["multi"] == la["per_seed"]["mode_world"][0]["multi"]
     assert r["per_seed"]["none"][0]["multi"] != r["per_seed"]["kinematic"][0]["multi"]
+    assert r["per_seed"]["none_best"][0]["multi"] != r["per_seed"]["none"][0]["multi"]
 
 
 def test_eth_ucy_k20_rows(tiny_runs):

@@ -24,21 +24,20 @@ from imr.evaluation.evaluate import evaluate
 from imr.experiments.budgets import CURVE_FORMS
 from imr.experiments.plots import curve_plot
 from imr.experiments.runner import TrainedRun, Workspace
-from imr.experiments.specs import IMR_DEFAULT, ExperimentResult
+from imr.experiments.specs import BEST_PAPER_FORM, IMR_DEFAULT, LANE_FORM, PAPER_FORM, ExperimentResult
 from imr.experiments.tables import flatten
 from imr.inference.checkpoint import load_model, safe_torch_load
 from imr.inference.predict import open_scenes
 from imr.pipeline.markers import stage_key
 
 FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, overrides)
-    "paper": ("paper form (anchor none)", IMR_DEFAULT + ("model.anchor=none",)),
+    "paper": ("paper form (anchor none)", PAPER_FORM),
     "kinematic": ("kinematic anchors", IMR_DEFAULT),  # configs/experiments/synth.yaml's default
     "fan": ("paper form, worlds in turned frames (world_frames fan)",
-            IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan")),
+            PAPER_FORM + ("model.world_frames=fan",)),
     "refine": ("paper form, turned worlds, offset refinement, world term from iteration 1, w_mode 1",
-               IMR_DEFAULT + ("model.anchor=none", "model.world_frames=fan", "model.refine=offset",
-                              "loss.world_from_iteration=1", "loss.w_mode=1.0")),
-    "lane": ("lane anchors (kinematic, road vehicles on their lane-graph paths)", IMR_DEFAULT + ("model.anchor=lane",)),
+               BEST_PAPER_FORM),
+    "lane": ("lane anchors (kinematic, road vehicles on their lane-graph paths)", LANE_FORM),
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),

@@ -43,6 +43,11 @@ LOSSES = ("mode", "world", "mode_world")
 IMR_DEFAULT = ("loss.regression=mode_world",)  # the shared spelling of the default run
 PROPOSE_REFINE = IMR_DEFAULT + ("model.decoder=propose_refine",)
 TRAJ_PATCH = IMR_DEFAULT + ("model.traj_patch=3",)  # configs/av2.yaml's re-encoder tokens
+# The output forms compared by the anchor ablation and the learning curve (one spelling each):
+PAPER_FORM = IMR_DEFAULT + ("model.anchor=none",)  # the heads emit agent-frame positions
+BEST_PAPER_FORM = PAPER_FORM + ("model.world_frames=fan", "model.refine=offset", "loss.world_from_iteration=1",
+                                "loss.w_mode=1.0")  # the best paper form measured (docs/results.md)
+LANE_FORM = IMR_DEFAULT + ("model.anchor=lane",)  # road vehicles' worlds start on their lane-graph paths
 RUN_COLUMNS = ("run/train_seconds", "run/steps")
 
 
@@ -66,8 +71,10 @@ def baseline_rows(ws: Workspace) -> dict[str, dict]:
     """Table rows of the route-sidecar oracle (the limit) and the two model-free baselines."""
     cv, _ = ws.baseline_metrics("constant_velocity")
     ctr, _ = ws.baseline_metrics("cv_multi")
+    lane, _ = ws.baseline_metrics("lane")
     return {"oracle (sidecar routes, the limit)": single(ws.oracle_metrics()),
-            "constant velocity (K=1)": single(cv), "constant turn rate (K=6)": single(ctr)}
+            "constant velocity (K=1)": single(cv), "constant turn rate (K=6)": single(ctr),
+            "lane following (K=6)": single(lane)}
 
 
 def metric_tables(rows: dict[str, dict], with_run: bool = True) -> list[str]:
@@ -227,19 +234,25 @@ def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Exp
 
 # --- 4. anchor ablation -------------------------------------------------------------------
 
-ANCHORS = ("none", "kinematic")
+ANCHORS: dict[str, tuple[str, tuple[str, ...]]] = {  # row name -> (table label, overrides)
+    "none": ("IMR, anchor=none (paper form)", PAPER_FORM),
+    "none_best": ("IMR, anchor=none, best recipe (turned worlds, offset refinement, world term from "
+                  "iteration 1, w_mode 1)", BEST_PAPER_FORM),
+    "kinematic": ("IMR, anchor=kinematic", IMR_DEFAULT),
+    "lane": ("IMR, anchor=lane", LANE_FORM),
+}
 
 
 def anchor_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:
-    """``model.anchor`` in {none (the paper form), kinematic (the CPU-budget default of
-    configs/experiments/synth.yaml)}: what the output form is worth at this budget."""
+    """The output form: ``model.anchor`` none (the paper form, plain and with the best recipe
+    measured), kinematic (the CPU-budget default of configs/experiments/synth.yaml) and lane:
+    what each is worth at this budget."""
     res = ExperimentResult("anchor_ablation")
     per = {}
-    for anchor in ANCHORS:
-        ov = IMR_DEFAULT if anchor == "kinematic" else IMR_DEFAULT + (f"model.anchor={anchor}",)
-        per[anchor] = [with_run_info(ws.model_metrics(r)[0], r)
-                       for r in (ws.train_synth(ov, s, f"anchor={anchor} seed={s}") for s in seeds)]
-    rows = {f"IMR, anchor={a}" + (" (paper form)" if a == "none" else ""): aggregate(v) for a, v in per.items()}
+    for name, (_, ov) in ANCHORS.items():
+        per[name] = [with_run_info(ws.model_metrics(r)[0], r)
+                     for r in (ws.train_synth(ov, s, f"anchor={name} seed={s}") for s in seeds)]
+    rows = {ANCHORS[name][0]: aggregate(v) for name, v in per.items()}
     res.sections += metric_tables(rows | baseline_rows(ws))
     res.data = {"rows": rows, "per_seed": per, "seeds": list(seeds)}
     return res
