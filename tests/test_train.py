@@ -19,7 +19,7 @@ from imr.inference.checkpoint import safe_torch_load
 from imr.config import to_dict
 from imr.training.datamodule import EpochSampler, MissingCacheError
 from imr.training.module import NonFiniteLossError
-from imr.training.optim import param_groups, warmup_cosine
+from imr.training.optim import build_optimizer, param_groups, warmup_cosine
 from imr.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -133,6 +133,33 @@ def test_param_groups_of_the_real_model_at_the_paper_config():
         assert must in spared, must
     assert "decoder.traj_encoder.lstm.weight_hh_l0" in decay["names"]
     assert len(decay["names"]) + len(spared) == sum(1 for _ in model.parameters())
+
+
+def test_fused_adamw_takes_the_same_steps_as_the_loop():
+    """`build_optimizer` picks the fused kernel on the CPU; five steps of it on the real model's
+    groups (decay and no decay) land where five steps of the per-tensor loop do."""
+    from imr.model.imr import IMR
+    from imr.training.run_config import load_run_config
+
+    cfg = load_run_config(Path(__file__).parents[1] / "configs" / "demo.yaml")
+    torch.manual_seed(0)
+    a = IMR(cfg.model)
+    b = IMR(cfg.model)
+    b.load_state_dict(a.state_dict())
+    start = [p.detach().clone() for p in a.parameters()]
+    fused = build_optimizer(a, 1e-2, 0.1, (0.9, 0.999), 1e-8)
+    loop = torch.optim.AdamW(param_groups(b, 0.1), lr=1e-2, betas=(0.9, 0.999), eps=1e-8, foreach=False)
+    assert fused.defaults["fused"] and not loop.defaults["fused"]
+    g = torch.Generator().manual_seed(1)
+    for _ in range(5):
+        for pa, pb in zip(a.parameters(), b.parameters()):
+            pa.grad = torch.randn(pa.shape, generator=g)
+            pb.grad = pa.grad.clone()
+        fused.step()
+        loop.step()
+    for (name, pa), pb, p0 in zip(a.named_parameters(), b.parameters(), start):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
+        assert (pa - p0).abs().max() > 1e-3, f"{name} did not move"
 
 
 def test_warmup_cosine_hand_values():

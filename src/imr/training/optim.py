@@ -109,7 +109,19 @@ def warmup_cosine(
     return factor
 
 
+FUSED_ADAMW_DEVICES = ("cpu", "cuda")
+"""Device types whose fused AdamW kernel `build_optimizer` uses (others take the per-tensor loop)."""
+
+
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float],
                     eps: float) -> torch.optim.AdamW:
-    """AdamW over `param_groups` (decay only where `decays` says so)."""
-    return torch.optim.AdamW(param_groups(model, weight_decay), lr=lr, betas=betas, eps=eps)
+    """AdamW over `param_groups` (decay only where `decays` says so).
+
+    The fused kernel where every parameter's device has one (CPU and CUDA do): the same update
+    in one pass over each parameter instead of a dozen elementwise ops; on the paper config's
+    21.6 M parameters, one thread, 38 ms a step against the per-tensor loop's 118 ms
+    (docs/benchmarks.md, "AdamW")."""
+    groups = param_groups(model, weight_decay)
+    params = [p for g in groups for p in g["params"]]
+    fused = bool(params) and all(p.is_floating_point() and p.device.type in FUSED_ADAMW_DEVICES for p in params)
+    return torch.optim.AdamW(groups, lr=lr, betas=betas, eps=eps, fused=fused or None)
