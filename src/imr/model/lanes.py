@@ -145,14 +145,14 @@ def _paths(lines: dict[int, np.ndarray], succ: dict[int, list[int]], seg: _Segme
 
 
 def _roll(path: np.ndarray, arc: np.ndarray) -> np.ndarray:
-    """Points at arc lengths ``arc [T]`` along ``path [n, 2]``, straight on past its end."""
+    """Points ``[..., 2]`` at arc lengths ``arc [...]`` along ``path [n, 2]``, straight on past its end."""
     seg = np.hypot(*np.diff(path, axis=0).T)
     keep = np.concatenate([[True], seg > 1e-6])
     path, seg = path[keep], seg[seg > 1e-6]
     if len(path) < 2:
-        return np.repeat(path[:1], len(arc), 0)
+        return np.broadcast_to(path[0], (*arc.shape, 2)).copy()
     cum = np.concatenate([[0.0], np.cumsum(seg)])
-    pts = np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1)  # [T, 2]
+    pts = np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1)  # [..., 2]
     beyond = arc > cum[-1]
     tail = (path[-1] - path[-2]) / seg[-1]
     pts[beyond] = path[-1] + (arc[beyond] - cum[-1])[:, None] * tail
@@ -204,9 +204,11 @@ def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: f
                 continue
             offset = x_now[b, a] - paths[0][0]  # [2] lateral offset from the straightest path's foot
             pairs = [(r, q) for r in range(len(PROFILES)) for q in range(len(paths))][:K]
-            for k, (r, q) in enumerate(pairs):
-                pts = _roll(paths[q], arcs[r]) + fade * offset  # [T_f, 2] scene frame
-                loc[b, a, k] = to_local(pts, x_now[b, a], theta[b, a])
-                on_lane[b, a, k] = True
+            profile, path_of = np.array(pairs).T  # [n] each: world k = (profile, path) pairs[k]
+            pts = np.empty((len(pairs), num_future, 2))  # [n, T_f, 2] scene frame
+            for q in np.unique(path_of):  # each path rolled once, under all its profiles
+                pts[path_of == q] = _roll(paths[q], arcs[profile[path_of == q]])
+            loc[b, a, : len(pairs)] = to_local(pts + fade * offset, x_now[b, a], theta[b, a])
+            on_lane[b, a, : len(pairs)] = True
     out = torch.from_numpy(loc).to(device=fallback.device, dtype=fallback.dtype)
     return out, torch.from_numpy(on_lane).to(fallback.device)
