@@ -58,6 +58,7 @@ model:
   world_frames: agent      # the paper's; fan turns the worlds apart (a CPU-budget deviation: imr.model.config)
   refine: absolute         # the paper's: every iteration re-decodes whole positions (offset: QCNet's refinement)
   step_unit: metre         # the paper's: heads emit metres (speed: units of the agent's last step)
+  displacement_basis: 0    # the paper's: a free displacement per step (6: each segment on 6 polynomials, imr.model.config)
   activation_checkpointing: except_decoder_blocks  # batch 32 on one 80 GB GPU; keeping the
                                                   # decoder's activations: ~1/4 less step time
 loss:

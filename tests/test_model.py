@@ -55,7 +55,8 @@ def dummy_loss(p) -> torch.Tensor:
 
 @torch.no_grad()
 @pytest.mark.parametrize("kw", [{"decoder": "iterative"}, {"decoder": "propose_refine"},
-                                {"traj_patch": 3}], ids=["iterative", "propose_refine", "patch3"])
+                                {"traj_patch": 3}, {"displacement_basis": 2}],
+                         ids=["iterative", "propose_refine", "patch3", "basis2"])
 def test_moving_and_rotating_the_scene_leaves_agent_frame_outputs_unchanged(kw):
     cfg = tiny(**kw)
     m = model(cfg, torch.float64)
@@ -578,3 +579,4 @@ def test_agent_encoder_computes_only_the_steps_the_decoder_reads(layers):
         if lo[-1] > 0:
             assert (part[:, :, :lo[-1]] == 0).all()
     assert full.abs().sum() > 0
+

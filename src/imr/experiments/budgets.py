@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 from imr.training.model_size import FULL_MODEL, SMALL_MODEL, TINY_MODEL, model_overrides
 
-CURVE_FORMS = ("paper", "kinematic", "fan", "refine", "lane")
+CURVE_FORMS = ("paper", "kinematic", "fan", "refine", "lane", "smooth")
 """The forms ``learning_curve`` can train (the keys of `imr.experiments.curve.FORMS`)."""
 
 

@@ -3,7 +3,8 @@ paper form with its worlds in turned frames (``world_frames: fan``), that form w
 offset refinement, the world term on the refining iterations only and equal mode / world
 weights (``refine``: the best paper form measured, docs/results.md), the kinematic-anchor form
 of IMR and that form with lane anchors (``lane``: road vehicles' worlds start on their
-lane-graph paths, `imr.model.lanes`), with the oracle and the two baselines as horizontal lines
+lane-graph paths, `imr.model.lanes`), the refine form with smooth displacements (``smooth``:
+`imr.model.config.ModelConfig.displacement_basis`), with the oracle and the two baselines as horizontal lines
 (and lane following in the reference table).
 
 Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
@@ -38,6 +39,8 @@ FORMS: dict[str, tuple[str, tuple[str, ...]]] = {  # --forms name -> (label, ove
     "refine": ("paper form, turned worlds, offset refinement, world term from iteration 1, w_mode 1",
                BEST_PAPER_FORM),
     "lane": ("lane anchors (kinematic, road vehicles on their lane-graph paths)", LANE_FORM),
+    "smooth": ("the refine form with each segment's displacements on 6 polynomials",
+               BEST_PAPER_FORM + ("model.displacement_basis=6",)),
 }
 CURVE_COLUMNS = (
     ("multi/avgBrierMinFDE6", "avgBrierMinFDE6"), ("multi/avgMinFDE6", "avgMinFDE6"),

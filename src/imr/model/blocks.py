@@ -77,6 +77,16 @@ class InteractionBlock(nn.Module):
         return self_attention(self.m2m, h)
 
 
+def polynomial_projection(steps: int, degree: int) -> torch.Tensor:
+    """``[steps, steps]`` orthogonal projection onto the polynomials of degree < ``degree`` in
+    the step index (an orthonormal basis by QR of the Vandermonde matrix, in float64). It is
+    symmetric, keeps constants (so the sum over the steps), and is the identity when
+    ``degree >= steps``."""
+    t = torch.linspace(-1.0, 1.0, steps, dtype=torch.float64)
+    basis, _ = torch.linalg.qr(torch.vander(t, min(degree, steps), increasing=True))  # [steps, M]
+    return (basis @ basis.T).float()
+
+
 class SegmentHead(nn.Module):
     """Per-step displacements and Laplace-scale increments of one segment, in metres:
     ``h [..., D] -> (delta, inc)``, each ``[..., T, 2]`` (``inc > 0``), in float32 under any
@@ -98,6 +108,12 @@ class SegmentHead(nn.Module):
         self.steps = steps
         self.loc = Float32MLP(d, d, steps * 2)
         self.scale = Float32MLP(d, d, steps * 2)
+        block, degree = cfg.segment_length, cfg.displacement_basis
+        self.block = block if 0 < degree < block and steps % block == 0 else 0
+        # [block, block] projection of each block of displacements (ModelConfig.displacement_basis);
+        # not in the state dict, so checkpoints load with it on or off
+        self.register_buffer("smooth", polynomial_projection(block, degree) if self.block else None,
+                             persistent=False)
 
     def zero_offsets(self) -> None:
         """Zero the last displacement layer: with an anchor, an untrained head emits the anchor."""
@@ -106,6 +122,10 @@ class SegmentHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         delta = self.loc(h).unflatten(-1, (self.steps, 2))  # [..., T, 2] metres per step
+        if self.block:  # each block of displacements onto its low-degree polynomials
+            blocks = delta.unflatten(-2, (self.steps // self.block, self.block))  # [..., T/L, L, 2]
+            with torch.autocast(device_type=delta.device.type, enabled=False):  # metres: float32
+                delta = (self.smooth @ blocks).flatten(-3, -2)
         inc = nn.functional.elu(self.scale(h).unflatten(-1, (self.steps, 2))) + 1.0
         return delta, inc
 

@@ -171,6 +171,18 @@ class ModelConfig:
     """With ``step_unit: speed``, the smallest unit in metres per step (0.2 m per 0.1 s = 2 m/s
     at AV2's 10 Hz), so an agent standing still at ``T_h - 1`` can still be predicted to drive
     off. Unused with ``metre``."""
+    displacement_basis: int = 0
+    """Project every 20-step block (``segment_length`` steps) of a head's per-step
+    displacements onto the first ``displacement_basis`` polynomials of the step index
+    (`imr.model.blocks.polynomial_projection`; 0, or at least ``segment_length``: off, one free
+    output per step, the paper's head). A fixed linear map after the heads' last layer: no new
+    parameters, every block's summed displacement (so the segment's end point) is kept exactly,
+    and it can be switched on for a model trained without it. Why: the paper form emits each
+    step's displacement on its own, and at the medium budget its worlds wiggle (a mean change
+    of direction of 21.7 degrees a step against the routes' 0.6); projected onto 6 polynomials
+    the same predictions keep every FDE and turn 3.2 degrees a step, while the true futures of
+    the shared AV2 scenarios move by 5 mm on average under the same projection
+    (docs/results.md, "Smooth displacements"). Paper recipe: 0."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
     """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;
@@ -205,6 +217,8 @@ class ModelConfig:
         if self.step_unit == "speed" and not self.step_unit_floor > 0:
             raise ValueError(f"ModelConfig: step_unit 'speed' needs step_unit_floor > 0 metres per step, "
                              f"got {self.step_unit_floor}")
+        if self.displacement_basis < 0:
+            raise ValueError(f"ModelConfig: displacement_basis must be >= 0 polynomials (0 = off), got {self.displacement_basis}")
         if not self.anchor_min_step >= 0:
             raise ValueError(f"ModelConfig: anchor_min_step must be >= 0 metres per step, got {self.anchor_min_step}")
         for name in ("hidden_dim", "num_heads", "head_dim", "num_modes", "num_iterations",
