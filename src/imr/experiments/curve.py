@@ -3,9 +3,9 @@ paper form with its worlds in turned frames (``world_frames: fan``), that form w
 offset refinement, the world term on the refining iterations only and equal mode / world
 weights (``refine``: the best paper form measured, docs/results.md), the kinematic-anchor form
 of IMR and that form with lane anchors (``lane``: road vehicles' worlds start on their
-lane-graph paths, `imr.model.lanes`), the refine form with smooth displacements (``smooth``:
-`imr.model.config.ModelConfig.displacement_basis`), with the oracle and the two baselines as horizontal lines
-(and lane following in the reference table).
+lane-graph paths, `imr.model.lanes`), and the refine form with smooth displacements
+(``smooth``: `imr.model.config.ModelConfig.displacement_basis`), with the oracle and the two
+baselines as horizontal lines (and lane following in the reference table).
 
 Each form trains once (``budget.max_steps``, cosine schedule over all of them) and keeps a
 checkpoint every ``budget.curve_every`` steps (``trainer.keep_step_checkpoints``), each carrying

@@ -44,7 +44,7 @@ IMR_DEFAULT = ("loss.regression=mode_world",)  # the shared spelling of the defa
 PROPOSE_REFINE = IMR_DEFAULT + ("model.decoder=propose_refine",)
 TRAJ_PATCH = IMR_DEFAULT + ("model.traj_patch=3",)  # configs/av2.yaml's re-encoder tokens
 # The output forms compared by the anchor ablation and the learning curve (one spelling each):
-PAPER_FORM = IMR_DEFAULT + ("model.anchor=none",)  # the heads emit agent-frame positions
+PAPER_FORM = IMR_DEFAULT + ("model.anchor=none",)  # the heads emit agent-frame displacements, no anchors
 BEST_PAPER_FORM = PAPER_FORM + ("model.world_frames=fan", "model.refine=offset", "loss.world_from_iteration=1",
                                 "loss.w_mode=1.0")  # the best paper form measured (docs/results.md)
 LANE_FORM = IMR_DEFAULT + ("model.anchor=lane",)  # road vehicles' worlds start on their lane-graph paths
@@ -68,7 +68,7 @@ def with_run_info(metrics: dict, run) -> dict:
 
 
 def baseline_rows(ws: Workspace) -> dict[str, dict]:
-    """Table rows of the route-sidecar oracle (the limit) and the two model-free baselines."""
+    """Table rows of the route-sidecar oracle (the limit) and the three hand-set baselines."""
     cv, _ = ws.baseline_metrics("constant_velocity")
     ctr, _ = ws.baseline_metrics("cv_multi")
     lane, _ = ws.baseline_metrics("lane")

@@ -172,8 +172,8 @@ class ModelConfig:
     at AV2's 10 Hz), so an agent standing still at ``T_h - 1`` can still be predicted to drive
     off. Unused with ``metre``."""
     displacement_basis: int = 0
-    """Project every 20-step block (``segment_length`` steps) of a head's per-step
-    displacements onto the first ``displacement_basis`` polynomials of the step index
+    """Project every block of ``segment_length`` steps (20 at the paper config) of a head's
+    per-step displacements onto the first ``displacement_basis`` polynomials of the step index
     (`imr.model.blocks.polynomial_projection`; 0, or at least ``segment_length``: off, one free
     output per step, the paper's head). A fixed linear map after the heads' last layer: no new
     parameters, every block's summed displacement (so the segment's end point) is kept exactly,
