@@ -181,8 +181,10 @@ class ModelConfig:
     step's displacement on its own, and at the medium budget its worlds wiggle (a mean change
     of direction of 21.7 degrees a step against the routes' 0.6); projected onto 6 polynomials
     the same predictions keep every FDE and turn 3.2 degrees a step, while the true futures of
-    the shared AV2 scenarios move by 5 mm on average under the same projection
-    (docs/results.md, "Smooth displacements"). Paper recipe: 0."""
+    the shared AV2 scenarios move by 5 mm on average under the same projection. Trained with
+    it (medium budget, one seed) the worlds are smooth from the start but no more accurate, so
+    the measured use is at inference on a per-step model (docs/results.md, "Smooth
+    displacements"). Paper recipe: 0."""
     # --- memory -----------------------------------------------------------------------------
     activation_checkpointing: Literal["none", "except_decoder_blocks", "all"] = "none"
     """What backward recomputes (torch.utils.checkpoint) instead of keeping: ``none``;
