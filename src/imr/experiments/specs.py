@@ -86,7 +86,8 @@ def metric_tables(rows: dict[str, dict], with_run: bool = True) -> list[str]:
         "Mode coverage of the synthetic route alternatives (end point within 2 m), share of "
         "(actor, world) pairs in a collision over all K worlds, drivable-area compliance of the "
         "scored road vehicles' worlds (p-weighted; ground truth in the last row's reference "
-        "column), path length over displacement (1 = straight), training time and steps:\n\n"
+        "column), path length over displacement (1 = straight), change of direction per step (a "
+        "wiggle is large), training time and steps:\n\n"
         + markdown_table(rows, extra, list(EXTRA_HEADERS + ("train s", "steps"))[: len(extra)]),
     ]
 
