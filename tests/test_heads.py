@@ -8,23 +8,9 @@ import pytest
 import torch
 
 from batch_factory import random_batch
-from imr.model import IMR, ModelConfig
-from imr.training.model_size import TINY_MODEL
+from test_model import T_F, T_H, model, tiny  # the tiny model and scene sizes of the model tests
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-T_H, T_F = 8, 6
-
-
-def tiny(**kw) -> ModelConfig:
-    return ModelConfig(**(TINY_MODEL.fields() | dict(
-        num_history=T_H, num_future=T_F, num_modes=3, num_iterations=2, num_segments=2, time_span=3,
-        decoder_history_span=4, pl2pl_neighbors=4, pl2a_neighbors=4, a2a_neighbors=3, pl2m_neighbors=5,
-        a2m_neighbors=3, dropout=0.0) | kw))
-
-
-def model(cfg: ModelConfig, dtype=torch.float32, seed: int = 0) -> IMR:
-    torch.manual_seed(seed)
-    return IMR(cfg).to(dtype).eval()
 
 
 def test_polynomial_projection_keeps_low_degrees_and_sums_and_drops_wiggles():
