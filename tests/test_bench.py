@@ -127,7 +127,8 @@ def test_model_cli_tiny(av2_dirs, capsys, tmp_path):
     assert rc == 0
     text = capsys.readouterr().out
     for row in ("parameters", "matmul fp32", "inference (eval, no_grad)",
-                "train step (fwd+bwd+AdamW)", "top ops by self time", "sub-module forward time"):
+                "train step (fwd+bwd+AdamW)", "top ops by self time", "sub-module forward time",
+                "dispatched aten ops"):
         assert row in text
     r = json.loads(out.read_text())
     assert (r["batch"], r["scenes"]) == (2, 1) and r["params"] > 0
@@ -239,3 +240,25 @@ def test_fit_cli_memorises_two_scenes(capsys, tmp_path):
     assert curve[-1]["minFDE6"] < 0.7 * curve[0]["minFDE6"], curve
     assert "minFDE6" in capsys.readouterr().out
     assert main(["bench", "fit", "--steps", "0"]) == 2
+
+
+def test_module_op_counts_attribute_each_op_to_its_innermost_module():
+    class Inner(torch.nn.Module):
+        def forward(self, x):
+            return torch.relu(x) * 3.0  # 2 ops
+
+    class Outer(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner = Inner()
+            self.skip = torch.nn.Identity()
+
+        def forward(self, x):
+            y = self.skip(x + 1.0)  # 1 op here, none in Identity
+            return self.inner(y) - y  # 2 in inner, 1 here
+
+    model, x = Outer(), torch.randn(4)
+    counts = dict(bench_model.module_op_counts(model, lambda: model(x)))
+    assert counts == {"": 2, "inner": 2}
+    counts = dict(bench_model.module_op_counts(model, lambda: model(x), depth=0))
+    assert counts == {"": 4}  # no module is open at depth 0

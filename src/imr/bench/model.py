@@ -21,7 +21,8 @@ One batch of scenes (the ``--raw`` scenarios, repeated cyclically to fill ``--ba
 ``--compile decoder_layers`` compiles each decoder interaction layer first (the measured
 alternative to eager mode; docs/benchmarks.md). ``--profile`` adds the top ops
 (torch.profiler, self time) and the forward time of the model's sub-modules (forward hooks)
-of one inference and one train step.
+of one inference and one train step, and the number of aten ops each sub-module dispatches in
+a forward (`module_op_counts`).
 """
 
 from __future__ import annotations
@@ -31,11 +32,12 @@ import contextlib
 import resource
 import statistics
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from imr.batch import Batch
@@ -163,6 +165,42 @@ def module_times(model: torch.nn.Module, fn: Callable[[], None], depth: int = 2
     return sorted(times.items(), key=lambda kv: -kv[1])
 
 
+class _OpCounter(TorchDispatchMode):
+    """Counts the aten ops dispatched below autograd, each under the innermost open module."""
+
+    def __init__(self, stack: list[str]) -> None:
+        super().__init__()
+        self.stack, self.counts = stack, Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.counts[self.stack[-1]] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def module_op_counts(model: torch.nn.Module, fn: Callable[[], None], depth: int = 2
+                     ) -> list[tuple[str, int]]:
+    """Aten ops dispatched by the forward passes of ``fn()``, per sub-module up to ``depth``
+    dots deep, each op counted once under the innermost such module ("" = outside any), sorted.
+
+    On a small model the number of ops, not their FLOPs, bounds a CPU step (each costs
+    microseconds of dispatch, and about as much again in the backward); views count too."""
+    stack = [""]
+    handles = []
+    for name, mod in model.named_modules():
+        if not name or name.count(".") >= depth:
+            continue
+        handles += [mod.register_forward_pre_hook(lambda _m, _x, name=name: stack.append(name)),
+                    mod.register_forward_hook(lambda _m, _x, _y: stack.pop() and None)]
+    counter = _OpCounter(stack)
+    try:
+        with counter:
+            fn()
+    finally:
+        for h in handles:
+            h.remove()
+    return counter.counts.most_common()
+
+
 def profile(bench: Bench, top: int) -> dict:
     """Top ops by self time and sub-module forward times (one pass each of inference and a
     train step, profiler and module hooks together)."""
@@ -177,6 +215,8 @@ def profile(bench: Bench, top: int) -> dict:
                     for e in ops[:top]],
             "modules": [(n, s * 1e3) for n, s in mods[:top]],
         }
+    ops = module_op_counts(bench.model, lambda: bench.infer(grad=True))
+    out["forward_ops"] = {"total": sum(c for _, c in ops), "modules": ops[:top]}
     return out
 
 
@@ -324,6 +364,11 @@ def print_table(r: dict) -> None:
 
 def print_profile(prof: dict) -> None:
     for phase, p in prof.items():
+        if phase == "forward_ops":
+            print(f"\nforward (grad on): {p['total']} dispatched aten ops, by innermost sub-module")
+            for name, count in p["modules"]:
+                print(f"  {count:10d}  {name or '(outside sub-modules)'}")
+            continue
         print(f"\n{phase}: top ops by self time")
         for key, ms, share, count in p["ops"]:
             print(f"  {ms:10.1f} ms {share:6.1%} {count:>7}x  {key}")
