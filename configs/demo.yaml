@@ -42,9 +42,8 @@ model:
   traj_patch: 3            # the paper config's re-encoder tokens (3 steps each): ~1.5x the steps
                            # per second, spent on more steps (docs/results.md, "The demo")
   decoder_history_span: 10 # the decoder reads the last 1 s of history (paper: 3 s), so the agent
-                           # encoder computes 10 steps instead of 30: 0.68x the train-step FLOPs;
-                           # at the same training time (900 steps against 700) equal or better
-                           # on every headline metric (docs/results.md, "The demo")
+                           # encoder computes 10 steps instead of 30: 0.68x the train-step FLOPs,
+                           # spent on margin under the 15-minute limit (docs/results.md, "The demo")
 optim:
   lr: 2.0e-3
   weight_decay: 0.01
@@ -55,7 +54,8 @@ trainer:
   devices: 1
   precision: "32"
   max_epochs: -1
-  max_steps: 900           # ~0.6 s a step of 8 scenes on 2 idle cores: about 9 minutes
+  max_steps: 700           # 0.90 s a step of 8 scenes on 2 idle cores at the machine's slowest
+                           # measured (900 steps took 15 min 17 s of `imr demo`): ~12 minutes
   limit_val_batches: 4
   num_sanity_val_steps: 0
   checkpoint_every_n_steps: 100
