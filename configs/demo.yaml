@@ -54,8 +54,8 @@ trainer:
   devices: 1
   precision: "32"
   max_epochs: -1
-  max_steps: 700           # 0.90 s a step of 8 scenes on 2 idle cores at the machine's slowest
-                           # measured (900 steps took 15 min 17 s of `imr demo`): ~12 minutes
+  max_steps: 700           # 0.84 s a step of 8 scenes on 2 idle cores with the machine at its
+                           # slowest measured: 11 min 33 s of `imr demo` (900 steps: 15 min 17 s)
   limit_val_batches: 4
   num_sanity_val_steps: 0
   checkpoint_every_n_steps: 100

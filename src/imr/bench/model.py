@@ -183,14 +183,21 @@ def module_op_counts(model: torch.nn.Module, fn: Callable[[], None], depth: int 
     dots deep, each op counted once under the innermost such module ("" = outside any), sorted.
 
     On a small model the number of ops, not their FLOPs, bounds a CPU step (each costs
-    microseconds of dispatch, and about as much again in the backward); views count too."""
+    microseconds of dispatch); views count too."""
     stack = [""]
+
+    def enter(_m, _x, name: str) -> None:
+        stack.append(name)
+
+    def leave(_m, _x, _y) -> None:  # returns None: the module's output is kept
+        stack.pop()
+
     handles = []
     for name, mod in model.named_modules():
         if not name or name.count(".") >= depth:
             continue
-        handles += [mod.register_forward_pre_hook(lambda _m, _x, name=name: stack.append(name)),
-                    mod.register_forward_hook(lambda _m, _x, _y: stack.pop() and None)]
+        handles += [mod.register_forward_pre_hook(lambda m, x, name=name: enter(m, x, name)),
+                    mod.register_forward_hook(leave)]
     counter = _OpCounter(stack)
     try:
         with counter:
