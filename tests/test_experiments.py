@@ -202,12 +202,14 @@ def test_learning_curve_forms_subset_reuses_the_runs(tiny_runs):
     from imr.experiments.curve import FORMS
 
     out, _ = tiny_runs
-    before = _results(out, "learning_curve")["curves"][FORMS["kinematic"][0]]
+    full = _results(out, "learning_curve")["curves"]
+    before = full[FORMS["kinematic"][0]]
     log = out / "forms.log"
     with open(log, "w") as f:
         run_experiment("learning_curve", out, "tiny", forms=["kinematic"], log=f)
-    r = _results(out, "learning_curve")
+    r = _results(out, "learning_curve-forms=kinematic")  # its own table: the full one is kept
     assert list(r["curves"]) == [FORMS["kinematic"][0]] and r["curves"][FORMS["kinematic"][0]] == before
+    assert _results(out, "learning_curve")["curves"] == full and len(full) > 1
     assert "--forms kinematic" in r["command"]
     assert "reused" in log.read_text() and "done (" not in log.read_text()
     run_experiment("learning_curve", out, "tiny", log=open(out / "forms2.log", "w"))  # both again, reused
@@ -300,7 +302,7 @@ def test_eth_ucy_seeds_protocol_and_reuse(tiny_runs, monkeypatch):
     out, _ = tiny_runs
     first = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
     md = run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], protocol="sgan", log=open(out / "eth2.log", "w")).read_text()
-    r = _results(out, "eth_ucy")
+    r = _results(out, "eth_ucy-seeds=0+1,protocol=sgan")
     runs = r["per_scene"]["zara1"]["runs"]
     assert [x["seed"] for x in runs] == [0, 1] and runs[0]["run_dir"] == first["run_dir"]
     assert runs[0]["metrics"] == first["metrics"] and runs[1]["run_dir"] != first["run_dir"]
@@ -420,3 +422,16 @@ def test_cached_metrics_are_recomputed_when_the_scorer_changed(tmp_path, monkeyp
     assert ws.metrics(pred, compute) == {"n": 2}  # the scorer changed: recomputed
     write_marker(pred, {"key": "k2", "done": True})
     assert ws.metrics(pred, compute) == {"n": 3}  # new predictions: recomputed
+
+
+def test_variant_name_keeps_the_full_table_apart_from_narrowed_runs():
+    from imr.experiments.report import selection_items, variant_name
+
+    assert selection_items(None, None, None, None) == [] and variant_name("eth_ucy", [], []) == "eth_ucy"
+    sel = selection_items([0, 1], ["zara1", "univ"], "sgan", None)
+    assert sel == ["seeds=0+1", "scenes=zara1+univ", "protocol=sgan"]
+    assert variant_name("eth_ucy", ["model.hidden_dim=64"], sel) == \
+        "eth_ucy-model.hidden_dim=64,seeds=0+1,scenes=zara1+univ,protocol=sgan"
+    assert variant_name("learning_curve", [], selection_items([1], None, None, ["kinematic", "kinematic"])) == \
+        "learning_curve-forms=kinematic,seeds=1"
+    assert "/" not in variant_name("eth_ucy", ["data.train_cache=a/b"])

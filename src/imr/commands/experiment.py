@@ -20,7 +20,9 @@ NAMES = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "le
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=NAMES, help="which experiment")
     parser.add_argument("--out", type=Path, default=Path("runs/experiments"),
-                        help="output folder; sub-runs live in OUT/work/<budget> (default runs/experiments)")
+                        help="output folder; sub-runs live in OUT/work/<budget>, tables in OUT/<name>, or "
+                             "OUT/<name>-<options> when --seeds/--scenes/--protocol/--forms/--set narrow "
+                             "the run (default runs/experiments)")
     parser.add_argument("--budget", choices=tuple(BUDGETS), default="small",
                         help="data size, steps and model size (imr.experiments.budgets; default small; "
                              "medium: the learning curve's hour per run; converged: the ETH/UCY "

@@ -46,10 +46,29 @@ def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
     return shlex.join(cmd)
 
 
-def variant_name(name: str, overrides: Sequence[str]) -> str:
-    """The results folder of experiment ``name`` under ``overrides``: ``name`` itself, or e.g.
-    ``eth_ucy-loss.regression=mode`` (the overrides joined by ``,``; ``/`` replaced by ``_``)."""
-    return name if not overrides else name + "-" + ",".join(overrides).replace("/", "_")
+def variant_name(name: str, overrides: Sequence[str], selection: Sequence[str] = ()) -> str:
+    """The results folder of experiment ``name`` under ``overrides`` and a ``selection`` of
+    what was run (``key=value`` items, see `selection_items`): ``name`` itself, or e.g.
+    ``eth_ucy-loss.regression=mode`` or ``learning_curve-forms=kinematic,seeds=1`` (the items
+    joined by ``,``; ``/`` replaced by ``_``). An invocation that runs a subset so writes its
+    own table instead of overwriting the full one."""
+    items = [*overrides, *selection]
+    return name if not items else name + "-" + ",".join(items).replace("/", "_")
+
+
+def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
+                    protocol: str | None, forms: Sequence[str] | None) -> list[str]:
+    """``key=value`` items for the options that narrow an invocation (lists joined by ``+``)."""
+    items = []
+    if forms:
+        items.append("forms=" + "+".join(dict.fromkeys(forms)))
+    if seeds:
+        items.append("seeds=" + "+".join(str(s) for s in seeds))
+    if scenes:
+        items.append("scenes=" + "+".join(scenes))
+    if protocol is not None:
+        items.append("protocol=" + protocol)
+    return items
 
 
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
@@ -57,12 +76,14 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
                    protocol: str | None = None, forms: Sequence[str] | None = None,
                    overrides: Sequence[str] | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
-    the path of ``out/<name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
+    the path of ``out/<variant_name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
     eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
     scenes; ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of the main table;
     ``forms`` (learning_curve only, `CURVE_FORMS`) the forms trained and scored; ``overrides``
     (eth_ucy only, ``KEY=VALUE`` run-config overrides, an ablation variant) go into every run's
-    config, and the result into ``out/<variant_name>``."""
+    config, and the result into ``out/<variant_name>``; so do the tables of an invocation
+    narrowed by ``seeds``, ``scenes``, ``protocol`` or ``forms`` (e.g.
+    ``out/learning_curve-forms=kinematic,seeds=1``), so that it never overwrites another's."""
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
@@ -91,7 +112,7 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds}.get(name, b.seeds)
     use_seeds = tuple(seeds) if seeds else default_seeds
     ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log)
-    exp_dir = out / variant_name(name, overrides or ())
+    exp_dir = out / variant_name(name, overrides or (), selection_items(seeds, scenes, protocol, forms))
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = table[name](ws, exp_dir, use_seeds)
