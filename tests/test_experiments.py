@@ -344,7 +344,7 @@ def test_eth_ucy_set_trains_an_ablation_variant_into_its_own_folder(tiny_runs):
 def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
     import dataclasses
 
-    from imr.experiments.budgets import CONVERGED, TINY
+    from imr.experiments.budgets import CONVERGED, PLATEAU, TINY
     from imr.experiments.eth import batches_per_epoch, eth_cache, eth_config
     from imr.experiments.runner import Workspace
 
@@ -355,6 +355,10 @@ def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
     n = batches_per_epoch(ws, caches["train"])
     assert cfg.trainer.max_steps == 3 * n and cfg.seed == 2 and cfg.trainer.limit_val_batches == 1.0
     assert CONVERGED.eth_seeds == (0, 1, 2) and CONVERGED.eth_epochs and CONVERGED.eth_val_batches is None
+    # the plateau plan is the converged one with fewer epochs, nothing else: its tables compare
+    assert PLATEAU.eth_epochs < CONVERGED.eth_epochs and PLATEAU.name != CONVERGED.name
+    assert dataclasses.replace(PLATEAU, name=CONVERGED.name, eth_epochs=CONVERGED.eth_epochs,
+                               eth_max_steps=CONVERGED.eth_max_steps) == CONVERGED
     with pytest.raises(ValueError, match="eth_protocol"):
         dataclasses.replace(TINY, eth_protocol="trajnet")
 

@@ -1,4 +1,4 @@
-"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic|fan|refine|lane]``: one results experiment
+"""``imr experiment NAME --out DIR [--budget tiny|small|medium|full|converged|plateau] [--seeds ...] [--protocol peers|sgan] [--forms paper|kinematic|fan|refine|lane]``: one results experiment
 end to end (synth -> prep -> train -> predict -> eval -> tables and plots), see `imr.experiments`.
 
 A second run into the same ``--out`` reuses every finished sub-run and only rebuilds the tables.
@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", choices=tuple(BUDGETS), default="small",
                         help="data size, steps and model size (imr.experiments.budgets; default small; "
                              "medium: the learning curve's hour per run; converged: the ETH/UCY "
-                             "training plan, hours of CPU)")
+                             "learning curves, hours of CPU; plateau: the ETH/UCY plan cut to "
+                             "where those curves flatten)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="training seeds (default: the budget's; for ensemble: the members)")
     parser.add_argument("--scenes", nargs="+", default=None,

@@ -1,6 +1,6 @@
 """`Budget`: how much data, training and model one experiment run gets, in one place.
 
-Three frozen budgets (`BUDGETS`); every experiment reads its sizes from the one it is given, so
+Frozen budgets (`BUDGETS`); every experiment reads its sizes from the one it is given, so
 a table is always "this budget", never a mix:
 
 - ``tiny``: the CI check (tests/test_experiments.py): a handful of scenes, 2 training steps of
@@ -16,6 +16,8 @@ a table is always "this budget", never a mix:
   the whole val/ split every epoch (the learning curve, and best.ckpt selected on it), three
   seeds, a bootstrap interval over test pedestrians. Hours of CPU: run it scene by scene
   (``--scenes``); every finished run is reused by the next invocation.
+- ``plateau``: ``converged`` cut to ``PLATEAU_EPOCHS``, where the learning curves of two
+  scenes flattened on val: the per-scene, three-seed tables and the ablations at half the CPU.
 
 Every run trains on one torch thread by default (``Budget.threads``), against thread
 oversubscription on a machine whose cores are busy; the run lengths and thread timings behind
@@ -152,6 +154,13 @@ CONVERGED = Budget(
     eth_val_every=10**9, eth_model=SMALL_MODEL.overrides(),
     eth_seeds=(0, 1, 2), eth_val_batches=None, predict_batch_size=16,
 )
+# The ETH/UCY plateau plan: the converged plan cut to the epoch where both learning curves
+# (zara1, univ at CONVERGED_EPOCHS) stopped improving on val (docs/results.md §5). A new budget
+# rather than a smaller CONVERGED_EPOCHS, so the curve runs keep their keys and stay reusable.
+PLATEAU_EPOCHS = 15
+PLATEAU = dataclasses.replace(
+    CONVERGED, name="plateau", eth_max_steps=PLATEAU_EPOCHS * 200, eth_epochs=PLATEAU_EPOCHS,
+)
 # The learning curve's budget: >= 4000 training scenes and about an hour of training per run
 # on one core of the 2-core machine (two runs side by side), the demo's model (configs/demo.yaml:
 # 32 wide, no dropout, 3-step trajectory tokens; ~0.9 s a step of 8 scenes on one idle thread).
@@ -159,7 +168,7 @@ MEDIUM = dataclasses.replace(
     SMALL, name="medium", num_train=4000, max_steps=3600, seeds=(0,), curve_every=300,
     val_batches=1, model=SMALL.model + model_overrides(dropout=0.0, traj_patch=3),
 )
-BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, MEDIUM, FULL, CONVERGED)}
+BUDGETS: dict[str, Budget] = {b.name: b for b in (TINY, SMALL, MEDIUM, FULL, CONVERGED, PLATEAU)}
 
 
 def get_budget(name: str) -> Budget:
