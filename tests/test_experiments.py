@@ -288,7 +288,8 @@ def test_eth_ucy_k20_rows(tiny_runs):
         assert r["per_scene"][scene]["constant_velocity"][proto]["num_worlds"] == 1
     assert [c["step"] for c in run["curve"]] == [1, 2]  # validated after every batch (tiny)
     md = reports["eth_ucy"].read_text()
-    assert "| IMR (this project, K=20) |" in md and "EqMotion" in md and "train s" in md
+    assert "| IMR (this project, K=20) |" in md and "EqMotion" in md and "train CPU s" in md
+    assert run["train_cpu_seconds"] > 0 and run["train_seconds"] > 0  # a fresh run: both clocks known
     assert md.index("protocol **peers**") < md.index("protocol **sgan**")
     assert (out / "eth_ucy" / "eth_ucy_learning_curve.png").is_file()
 
@@ -439,3 +440,13 @@ def test_variant_name_keeps_the_full_table_apart_from_narrowed_runs():
     assert variant_name("learning_curve", [], selection_items([1], None, None, ["kinematic", "kinematic"])) == \
         "learning_curve-forms=kinematic,seeds=1"
     assert "/" not in variant_name("eth_ucy", ["data.train_cache=a/b"])
+
+
+def test_train_clocks_of_old_and_new_markers():
+    from imr.experiments.eth import train_clocks
+
+    # a marker from before the clocks spanned resumes: a resumed run's seconds are its last call's
+    assert train_clocks({"train_seconds": 50.0, "resumed": True}) == {"train_seconds": None, "train_cpu_seconds": None}
+    assert train_clocks({"train_seconds": 50.0, "resumed": False}) == {"train_seconds": 50.0, "train_cpu_seconds": None}
+    new = {"train_seconds": 80.0, "train_cpu_seconds": 70.0, "resumed": True}
+    assert train_clocks(new) == {"train_seconds": 80.0, "train_cpu_seconds": 70.0}

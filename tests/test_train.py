@@ -258,7 +258,10 @@ def test_killed_mid_epoch_resumes_to_identical_weights(cache, tmp_path):
     assert mid["global_step"] == 3 and mid["loops"]["fit_loop"]["state_dict"]["combined_loader"][0]["batches"] == 1
     train(tiny_config(cache, tmp_path, common), resume=crashed)
     a, b = final_weights(ref), final_weights(crashed)
-    assert safe_torch_load(crashed / "checkpoints" / "last.ckpt")["global_step"] == 6
+    end = safe_torch_load(crashed / "checkpoints" / "last.ckpt")
+    assert end["global_step"] == 6
+    # both clocks span the resume: the final figures include the killed call's seconds
+    assert 0 < mid["train_cpu_seconds"] < end["train_cpu_seconds"] and 0 < mid["train_seconds"] < end["train_seconds"]
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert {p.name for p in (crashed / "checkpoints").iterdir()} >= {"last.ckpt", "best.ckpt", "epoch=2.ckpt"}
@@ -349,3 +352,16 @@ def test_trainer_silences_lightnings_leafspec_deprecation_only(tmp_path):
     messages = [str(w.message) for w in seen]
     assert not any("LeafSpec" in m for m in messages)
     assert "another FutureWarning" in messages
+
+
+def test_train_clock_marks_the_cpu_seconds_of_a_checkpoint_from_before_it_unknown():
+    from imr.training.train import TrainClock
+
+    clock = TrainClock()
+    clock.load_state_dict({"seconds": 12.5})  # a checkpoint written before the CPU clock
+    assert clock.seconds == 12.5 and math.isnan(clock.cpu_seconds)
+    clock.load_state_dict({"seconds": 12.5, "cpu_seconds": 3.0})
+    ckpt: dict = {}
+    clock.on_train_start(None, None)
+    clock.on_save_checkpoint(None, None, ckpt)
+    assert ckpt["train_seconds"] >= 12.5 and ckpt["train_cpu_seconds"] >= 3.0

@@ -93,6 +93,15 @@ def eth_cache(ws: Workspace, scene: str, split: str) -> tuple[Path, dict]:
     return out, write_marker(out, {"key": key, "done": True, "num_scenes": summary.num_scenes})
 
 
+def train_clocks(marker: dict) -> dict[str, float | None]:
+    """``train_seconds`` (wall) and ``train_cpu_seconds`` of a finished run's marker, None where
+    unknown: a marker written before the clocks spanned resumes holds a resumed run's last call
+    only, and has no CPU figure."""
+    spans_resumes = "train_cpu_seconds" in marker
+    wall = marker["train_seconds"] if spans_resumes or not marker.get("resumed") else None
+    return {"train_seconds": wall, "train_cpu_seconds": marker.get("train_cpu_seconds")}
+
+
 def batches_per_epoch(ws: Workspace, train_cache: Path) -> int:
     """Training batches in one epoch of ``train_cache`` at the budget's batch size."""
     return max(1, math.ceil(len(SceneCache(train_cache)) / ws.budget.eth_batch_size))
@@ -170,7 +179,7 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
         metrics = ws.metrics(path, lambda: protocol_metrics(pset, test, b.eth_bootstrap)
                              | {"predict_seconds": time.perf_counter() - t0})
         runs.append({"seed": seed, "metrics": metrics, "checkpoint": ckpt.name, "run_dir": str(run.run_dir),
-                     "train_seconds": run.marker["train_seconds"], "steps": run.marker["global_step"],
+                     **train_clocks(run.marker), "steps": run.marker["global_step"],
                      "curve": learning_curve(run.run_dir, per_epoch)})
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))

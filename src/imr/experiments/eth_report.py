@@ -52,15 +52,20 @@ def _table(rows: Mapping[str, Mapping[str, tuple[float, float]]], cols: list[str
     return "\n".join(lines)
 
 
+def _known_mean(values: list[float | None]) -> str:
+    """Mean seconds of a scene's runs, "–" unless every run's figure is known."""
+    return "–" if not values or any(v is None for v in values) else f"{np.mean(values):.0f}"
+
+
 def detail_table(per_scene: Mapping[str, dict]) -> str:
     """Per scene and protocol: the three ADE definitions, FDE, joint, bootstrap interval, CV, training."""
     head = ("| scene | protocol | pedestrians (windows) | minADE20 | AV2 ADE20 | minFDE20 | joint ADE20/FDE20 | "
-            "95 % interval ADE / FDE | CV ADE1/FDE1 | seeds | epochs | train s |")
+            "95 % interval ADE / FDE | CV ADE1/FDE1 | seeds | epochs | train wall s | train CPU s |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for s, p in per_scene.items():
         runs = p["runs"]
         epochs = np.mean([r["steps"] for r in runs]) / p["steps_per_epoch"]
-        secs = np.mean([r["train_seconds"] for r in runs])
+        wall, cpu = (_known_mean([r.get(k) for r in runs]) for k in ("train_seconds", "train_cpu_seconds"))
         for proto in PROTOCOLS:
             m0 = runs[0]["metrics"][proto]
             ci = [np.mean([r["metrics"][proto].get(f"{k}{K}_ci", [np.nan, np.nan]) for r in runs], 0)
@@ -71,7 +76,7 @@ def detail_table(per_scene: Mapping[str, dict]) -> str:
                      _pm(*seed_mean(runs, proto, f"minFDE{K}")),
                      f"{seed_mean(runs, proto, f'jointADE{K}')[0]:.3f}/{seed_mean(runs, proto, f'jointFDE{K}')[0]:.3f}",
                      f"[{ci[0][0]:.3f}, {ci[0][1]:.3f}] / [{ci[1][0]:.3f}, {ci[1][1]:.3f}]",
-                     f"{cv['minADE1']:.3f}/{cv['minFDE1']:.3f}", str(len(runs)), f"{epochs:.2f}", f"{secs:.0f}"]
+                     f"{cv['minADE1']:.3f}/{cv['minFDE1']:.3f}", str(len(runs)), f"{epochs:.2f}", wall, cpu]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -8,6 +8,7 @@ experiments compose them.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import time
@@ -134,7 +135,11 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     if not last.is_file():
         raise RuntimeError(f"training ended without {last}; see the Lightning output above")
     ckpt = safe_torch_load(last)
-    info = {"key": key, "done": True, "train_seconds": seconds, "resumed": resume,
+    # the checkpoint's clocks span every resume (`imr.training.train.TrainClock`); this call's
+    # own seconds only where the checkpoint predates them
+    cpu = float(ckpt.get("train_cpu_seconds", math.nan))
+    info = {"key": key, "done": True, "train_seconds": float(ckpt.get("train_seconds", seconds)),
+            "train_cpu_seconds": None if math.isnan(cpu) else cpu, "resumed": resume,
             "global_step": int(ckpt.get("global_step", -1)), "epoch": int(ckpt.get("epoch", -1)),
             "checkpoint": str(last), "created": time.time()}
     return run_dir, write_marker(run_dir, info), False

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import datetime
 import logging
+import math
 import os
 import time
 import warnings
@@ -108,28 +109,37 @@ def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint
 
 
 class TrainClock(Callback):
-    """Training wall-clock seconds, carried across resumes: every checkpoint stores the seconds
-    spent in ``fit`` so far under ``"train_seconds"`` (validation included, start-up not)."""
+    """Training seconds, carried across resumes: every checkpoint stores the wall-clock seconds
+    spent in ``fit`` so far under ``"train_seconds"`` and this process's CPU seconds (all
+    threads) under ``"train_cpu_seconds"`` (validation included, start-up not). The CPU figure
+    is the run's cost on a shared machine: it does not grow while the process is paused
+    (SIGSTOP) or waits for a core."""
 
     def __init__(self) -> None:
-        self.offset = 0.0
-        self._start: float | None = None
+        self.offset = self.cpu_offset = 0.0
+        self._start: tuple[float, float] | None = None  # (perf_counter, process_time)
 
     @property
     def seconds(self) -> float:
-        return self.offset + (time.perf_counter() - self._start if self._start is not None else 0.0)
+        return self.offset + (time.perf_counter() - self._start[0] if self._start is not None else 0.0)
+
+    @property
+    def cpu_seconds(self) -> float:
+        return self.cpu_offset + (time.process_time() - self._start[1] if self._start is not None else 0.0)
 
     def on_train_start(self, trainer, pl_module) -> None:
-        self._start = time.perf_counter()
+        self._start = (time.perf_counter(), time.process_time())
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
-        checkpoint["train_seconds"] = self.seconds
+        checkpoint["train_seconds"], checkpoint["train_cpu_seconds"] = self.seconds, self.cpu_seconds
 
     def state_dict(self) -> dict:
-        return {"seconds": self.seconds}
+        return {"seconds": self.seconds, "cpu_seconds": self.cpu_seconds}
 
     def load_state_dict(self, state: dict) -> None:
-        self.offset, self._start = float(state.get("seconds", 0.0)), None
+        # checkpoints from before the CPU clock carry no "cpu_seconds": NaN marks it unknown
+        self.offset, self.cpu_offset = float(state.get("seconds", 0.0)), float(state.get("cpu_seconds", math.nan))
+        self._start = None
 
 
 class _NoAdvertisement(logging.Filter):
