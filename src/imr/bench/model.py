@@ -33,7 +33,7 @@ import resource
 import statistics
 import time
 from collections import Counter, defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
@@ -141,14 +141,18 @@ class Bench:
         return int(counter.get_total_flops())
 
 
+def submodules(model: torch.nn.Module, depth: int) -> Iterator[tuple[str, torch.nn.Module]]:
+    """``(name, module)`` of every sub-module under fewer than ``depth`` dots (the root excluded):
+    the modules `module_times` and `module_op_counts` report on."""
+    return ((n, m) for n, m in model.named_modules() if n and n.count(".") < depth)
+
+
 def module_times(model: torch.nn.Module, fn: Callable[[], None], depth: int = 2
                  ) -> list[tuple[str, float]]:
     """Forward seconds of every sub-module up to ``depth`` dots deep during ``fn()``, sorted."""
     times: dict[str, float] = defaultdict(float)
     handles, starts = [], {}
-    for name, mod in model.named_modules():
-        if not name or name.count(".") >= depth:
-            continue
+    for name, mod in submodules(model, depth):
 
         def pre(_m, _x, name=name):
             starts[name] = time.perf_counter()
@@ -193,9 +197,7 @@ def module_op_counts(model: torch.nn.Module, fn: Callable[[], None], depth: int 
         stack.pop()
 
     handles = []
-    for name, mod in model.named_modules():
-        if not name or name.count(".") >= depth:
-            continue
+    for name, mod in submodules(model, depth):
         handles += [mod.register_forward_pre_hook(lambda m, x, name=name: enter(m, x, name)),
                     mod.register_forward_hook(leave)]
     counter = _OpCounter(stack)
