@@ -53,8 +53,8 @@ def _table(rows: Mapping[str, Mapping[str, tuple[float, float]]], cols: list[str
 
 
 def _known_mean(values: list[float | None]) -> str:
-    """Mean seconds of a scene's runs, "–" unless every run's figure is known."""
-    return "–" if not values or any(v is None for v in values) else f"{np.mean(values):.0f}"
+    """Mean seconds of a scene's runs, "—" unless every run's figure is known."""
+    return "—" if not values or any(v is None for v in values) else f"{np.mean(values):.0f}"
 
 
 def detail_table(per_scene: Mapping[str, dict]) -> str:
