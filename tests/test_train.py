@@ -365,3 +365,20 @@ def test_train_clock_marks_the_cpu_seconds_of_a_checkpoint_from_before_it_unknow
     clock.on_train_start(None, None)
     clock.on_save_checkpoint(None, None, ckpt)
     assert ckpt["train_seconds"] >= 12.5 and ckpt["train_cpu_seconds"] >= 3.0
+
+
+def test_every_epoch_checkpoint_already_counts_that_epochs_score_among_the_best(cache, tmp_path):
+    """A run resumed from last.ckpt must remember the best epoch so far, or a later, worse epoch
+    overwrites best.ckpt: the monitored state inside epoch=N.ckpt / last.ckpt includes epoch N."""
+    import csv
+
+    cfg = tiny_config(cache, tmp_path, ["trainer.max_epochs=2"])
+    run = train(cfg, run_dir=tmp_path / "run")
+    rows = list(csv.DictReader(open(run / "csv" / "metrics.csv")))
+    scores = [float(r[cfg.trainer.monitor]) for r in rows if r.get(cfg.trainer.monitor)]
+    assert len(scores) == 2
+    for n, name in ((0, "epoch=0.ckpt"), (1, "epoch=1.ckpt"), (1, "last.ckpt")):
+        states = safe_torch_load(run / "checkpoints" / name)["callbacks"]
+        (best,) = [v for k, v in states.items() if k.startswith("ModelCheckpoint") and "'monitor': None" not in k]
+        assert best["best_model_score"] is not None, name
+        assert float(best["best_model_score"]) == pytest.approx(min(scores[: n + 1]), abs=1e-6), name

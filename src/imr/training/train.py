@@ -94,11 +94,17 @@ def write_config(cfg: RunConfig, path: Path) -> None:
 
 
 def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint]:
-    """Per-epoch (epoch=N + last), best-by-monitor, and optional every-n-steps (last)."""
+    """Best-by-monitor, per-epoch (epoch=N + last), and optional every-n-steps (last).
+
+    The best one comes first: callbacks of one kind run in list order at the end of an epoch,
+    and every checkpoint stores every callback's state, so last.ckpt then records this epoch's
+    score among the best so far. In the other order a run resumed from last.ckpt forgot a best
+    epoch and let a later, worse one overwrite best.ckpt (seen on an ETH/UCY run: best.ckpt held
+    epoch 22 at val minFDE20 0.3406 while epoch 17 had 0.3403)."""
     common = dict(dirpath=ckpt_dir, enable_version_counter=False, auto_insert_metric_name=False)
     out = [
-        ModelCheckpoint(filename="epoch={epoch}", save_top_k=-1, every_n_epochs=1, save_last=True, **common),
         ModelCheckpoint(filename="best", monitor=cfg.trainer.monitor, mode="min", save_top_k=1, **common),
+        ModelCheckpoint(filename="epoch={epoch}", save_top_k=-1, every_n_epochs=1, save_last=True, **common),
     ]
     every = cfg.trainer.checkpoint_every_n_steps
     if every > 0:  # keep_step_checkpoints: step=N.ckpt kept beside last (save_top_k=-1)
