@@ -443,7 +443,7 @@ def test_variant_name_keeps_the_full_table_apart_from_narrowed_runs():
 
 
 def test_train_clocks_of_old_and_new_markers():
-    from imr.experiments.eth import train_clocks
+    from imr.pipeline.stages import train_clocks
 
     # a marker from before the clocks spanned resumes: a resumed run's seconds are its last call's
     assert train_clocks({"train_seconds": 50.0, "resumed": True}) == {"train_seconds": None, "train_cpu_seconds": None}

@@ -46,6 +46,7 @@ from imr.inference.baselines import Baseline
 from imr.inference.checkpoint import load_model
 from imr.paths import shared_data_dir
 from imr.pipeline.markers import done, stage_key, write_marker
+from imr.pipeline.stages import train_clocks
 from imr.training.run_config import RunConfig
 
 ETH_CONFIG = REPO_ROOT / "configs" / "eth_ucy.yaml"
@@ -91,15 +92,6 @@ def eth_cache(ws: Workspace, scene: str, split: str) -> tuple[Path, dict]:
         path, reason = summary.failures[0]
         raise RuntimeError(f"{raw}: {summary.num_failed} ETH/UCY files could not be cached (first: {path}: {reason})")
     return out, write_marker(out, {"key": key, "done": True, "num_scenes": summary.num_scenes})
-
-
-def train_clocks(marker: dict) -> dict[str, float | None]:
-    """``train_seconds`` (wall) and ``train_cpu_seconds`` of a finished run's marker, None where
-    unknown: a marker written before the clocks spanned resumes holds a resumed run's last call
-    only, and has no CPU figure."""
-    spans_resumes = "train_cpu_seconds" in marker
-    wall = marker["train_seconds"] if spans_resumes or not marker.get("resumed") else None
-    return {"train_seconds": wall, "train_cpu_seconds": marker.get("train_cpu_seconds")}
 
 
 def batches_per_epoch(ws: Workspace, train_cache: Path) -> int:

@@ -145,6 +145,15 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     return run_dir, write_marker(run_dir, info), False
 
 
+def train_clocks(marker: dict) -> dict[str, float | None]:
+    """``train_seconds`` (wall) and ``train_cpu_seconds`` of a `train_stage` marker, None where
+    unknown: a marker written before the clocks spanned resumes holds a resumed run's last call
+    only, and has no CPU figure."""
+    spans_resumes = "train_cpu_seconds" in marker
+    wall = marker["train_seconds"] if spans_resumes or not marker.get("resumed") else None
+    return {"train_seconds": wall, "train_cpu_seconds": marker.get("train_cpu_seconds")}
+
+
 def oracle_stage(raw: Path, raw_marker: dict, out_dir: Path, kind: str) -> tuple:
     """The route-sidecar oracle of ``kind`` on the scenario folders ``raw`` in
     ``out_dir/oracle_<kind>.parquet`` (reused if its marker matches). Returns ``(PredictionSet,
