@@ -65,6 +65,10 @@ CASES = {
                                 "invalid choice"),
     "experiment-scenes-not-eth": (["experiment", "loss_ablation", "--out", "{dir}/e", "--scenes", "eth",
                                    "--budget", "tiny"], "experiment", "--scenes", "eth_ucy"),
+    "experiment-variants-not-ablation": (["experiment", "eth_ucy", "--out", "{dir}/e", "--variants", "loss=mode",
+                                          "--budget", "tiny"], "experiment", "--variants", "eth_ablation only"),
+    "experiment-unknown-variant": (["experiment", "eth_ablation", "--out", "{dir}/e", "--variants", "loss=l1"],
+                                   "experiment", "--variants", "invalid choice"),
     # bench
     "bench-bad-yaml": (["bench", "model", "--config", "{dir}/bad.yaml"], "bench model", "{dir}/bad.yaml",
                        "not valid YAML"),

@@ -342,6 +342,43 @@ def test_eth_ucy_set_trains_an_ablation_variant_into_its_own_folder(tiny_runs):
         run_experiment("loss_ablation", out, "tiny", overrides=["loss.regression=mode"])
 
 
+def test_eth_ablation_reuses_the_eth_ucy_runs_and_chooses_on_val(tiny_runs, monkeypatch):
+    """The tiny budget's two loss variants: ``loss=mode_world`` spells the default out and is the
+    ``eth_ucy`` run itself, ``loss=mode`` is the ``eth_ucy --set loss.regression=mode`` run; the
+    choice is the variant of the lower val minFDE20; ``--variants`` narrows it into its own folder
+    and trains nothing new; bad variants and the option elsewhere are errors before any work."""
+    import imr.pipeline.stages
+    from imr.experiments import run_experiment
+
+    out, reports = tiny_runs
+    r = _results(out, "eth_ablation")
+    default = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
+    runs = {v: p["zara1"]["runs"][0] for v, p in r["per_variant"].items()}
+    assert r["order"] == ["loss=mode_world", "loss=mode"] and set(runs) == set(r["order"])
+    assert runs["loss=mode_world"]["run_dir"] == default["run_dir"]
+    assert runs["loss=mode"]["run_dir"] != default["run_dir"]
+    assert "regression: mode\n" in (Path(runs["loss=mode"]["run_dir"]) / "config.yaml").read_text()
+    vals = {v: min(c["minFDE20"] for c in run["curve"]) for v, run in runs.items()}
+    assert r["chosen"] == {"loss": min(vals, key=vals.get)}
+    md = reports["eth_ablation"].read_text()
+    assert "(chosen)" in md and "`loss.regression=mode`" in md
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(imr.pipeline.stages, "train", no_training)
+    run_experiment("eth_ucy", out, "tiny", overrides=["loss.regression=mode"], log=open(out / "abl1.log", "w"))
+    mode = _results(out, "eth_ucy-loss.regression=mode")["per_scene"]["zara1"]["runs"][0]
+    assert mode["run_dir"] == runs["loss=mode"]["run_dir"]
+    md = run_experiment("eth_ablation", out, "tiny", variants=["loss=mode"], log=open(out / "abl2.log", "w")).read_text()
+    assert "--variants loss=mode" in md and list(_results(out, "eth_ablation-variants=loss=mode")["chosen"]) == ["loss"]
+    with pytest.raises(ValueError, match="eth_variants"):
+        run_experiment("eth_ablation", out / "never", "tiny", variants=["loss=huber"])
+    with pytest.raises(ValueError, match="--variants is for eth_ablation"):
+        run_experiment("eth_ucy", out / "never", "tiny", variants=["loss=mode"])
+    assert not (out / "never").exists()
+
+
 def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
     import dataclasses
 

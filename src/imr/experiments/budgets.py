@@ -4,8 +4,8 @@ Frozen budgets (`BUDGETS`); every experiment reads its sizes from the one it is 
 a table is always "this budget", never a mix:
 
 - ``tiny``: the CI check (tests/test_experiments.py): a handful of scenes, 2 training steps of
-  `TINY_MODEL`, one seed (two for the ensemble). Numbers are meaningless; it proves the
-  pipeline runs end to end.
+  `TINY_MODEL`, one seed (two for the ensemble), two loss variants in ``eth_ablation``.
+  Numbers are meaningless; it proves the pipeline runs end to end.
 - ``small``: sized for a shared 2-core CPU (`SMALL_MODEL`, the demo's 32-wide model with N = 3
   decoder iterations, reduced neighbour sets, 120 steps of 8 scenes on 800 synthetic scenes).
   Far from the paper's recipe: compare rows with each other, not with the paper.
@@ -33,6 +33,10 @@ from imr.training.model_size import FULL_MODEL, SMALL_MODEL, TINY_MODEL, model_o
 
 CURVE_FORMS = ("paper", "kinematic", "fan", "refine", "lane", "smooth")
 """The forms ``learning_curve`` can train (the keys of `imr.experiments.curve.FORMS`)."""
+ETH_VARIANTS = ("loss=mode_world", "loss=mode", "loss=world", "anchor=kinematic", "anchor=kinematic_nofloor",
+                "anchor=none", "width=32", "width=64", "width=128")
+"""The variants ``eth_ablation`` can train, ``<ablation>=<value>`` (the keys of
+`imr.experiments.eth_ablation.VARIANTS`)."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +100,8 @@ class Budget:
     """learning_curve: keep and score a checkpoint every this many steps (0 = max_steps / 4)"""
     curve_forms: tuple[str, ...] = CURVE_FORMS
     """learning_curve: the forms trained and scored (`CURVE_FORMS`; ``--forms``)"""
+    eth_variants: tuple[str, ...] = ETH_VARIANTS
+    """eth_ablation: the variants trained and compared (`ETH_VARIANTS`; ``--variants``)"""
     # --- machine --------------------------------------------------------------------------
     threads: int = 1
     """torch intra-op threads while the experiment runs"""
@@ -111,6 +117,8 @@ class Budget:
             raise ValueError(f"budget {self.name}: needs >= 1 seed, >= 1 ETH/UCY seed and >= 2 ensemble seeds")
         if not self.curve_forms or not set(self.curve_forms) <= set(CURVE_FORMS):
             raise ValueError(f"budget {self.name}: curve_forms must be among {CURVE_FORMS}, got {self.curve_forms}")
+        if not self.eth_variants or not set(self.eth_variants) <= set(ETH_VARIANTS):
+            raise ValueError(f"budget {self.name}: eth_variants must be among {ETH_VARIANTS}, got {self.eth_variants}")
         if self.eth_protocol not in ("peers", "sgan"):  # imr.data.eth_ucy.PROTOCOLS, not imported here
             raise ValueError(f"budget {self.name}: eth_protocol must be 'peers' or 'sgan', got {self.eth_protocol!r}")
 
@@ -124,6 +132,7 @@ TINY = Budget(
     seeds=(0,), ensemble_seeds=(0, 1), val_batches=1, num_figure_scenes=1, latency_repeats=1, latency_batches=1,
     eth_scenes=("zara1",), eth_max_rows=400, eth_max_steps=2, eth_batch_size=2, eth_val_every=1,
     eth_model=TINY_MODEL.overrides(), predict_batch_size=4, eth_val_batches=2, eth_bootstrap=50,
+    eth_variants=("loss=mode_world", "loss=mode"),
 )
 SMALL = Budget(
     name="small", num_train=800, num_val=200, max_steps=120, batch_size=8,

@@ -14,6 +14,7 @@ from typing import Callable, Sequence, TextIO
 from imr.experiments.budgets import get_budget
 from imr.experiments.curve import learning_curve
 from imr.experiments.eth import check_overrides, eth_ucy
+from imr.experiments.eth_ablation import eth_ablation
 from imr.experiments.runner import Workspace, write_json
 from imr.io import write_text
 from imr.experiments.specs import SYNTH_EXPERIMENTS
@@ -21,16 +22,18 @@ from imr.pipeline.machine import machine_info
 
 
 def _experiments() -> dict[str, Callable]:
-    return {**SYNTH_EXPERIMENTS, "learning_curve": learning_curve, "eth_ucy": eth_ucy}
+    return {**SYNTH_EXPERIMENTS, "learning_curve": learning_curve, "eth_ucy": eth_ucy, "eth_ablation": eth_ablation}
 
 
 EXPERIMENTS = ("loss_ablation", "decoder_ablation", "ensemble", "anchor_ablation", "learning_curve",
-               "eth_ucy")
+               "eth_ucy", "eth_ablation")
+ETH_EXPERIMENTS = ("eth_ucy", "eth_ablation")  # the ones --scenes and --set apply to
 
 
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
                  scenes: Sequence[str] | None = None, protocol: str | None = None,
-                 forms: Sequence[str] | None = None, overrides: Sequence[str] | None = None) -> str:
+                 forms: Sequence[str] | None = None, overrides: Sequence[str] | None = None,
+                 variants: Sequence[str] | None = None) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
@@ -41,6 +44,8 @@ def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
         cmd += ["--protocol", protocol]
     if forms:
         cmd += ["--forms", *forms]
+    if variants:
+        cmd += ["--variants", *variants]
     for kv in overrides or ():
         cmd += ["--set", kv]
     return shlex.join(cmd)
@@ -57,11 +62,14 @@ def variant_name(name: str, overrides: Sequence[str], selection: Sequence[str] =
 
 
 def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
-                    protocol: str | None, forms: Sequence[str] | None) -> list[str]:
+                    protocol: str | None, forms: Sequence[str] | None,
+                    variants: Sequence[str] | None = None) -> list[str]:
     """``key=value`` items for the options that narrow an invocation (lists joined by ``+``)."""
     items = []
     if forms:
         items.append("forms=" + "+".join(dict.fromkeys(forms)))
+    if variants:
+        items.append("variants=" + "+".join(dict.fromkeys(variants)))
     if seeds:
         items.append("seeds=" + "+".join(str(s) for s in seeds))
     if scenes:
@@ -74,15 +82,17 @@ def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
                    log: TextIO | None = None, scenes: Sequence[str] | None = None,
                    protocol: str | None = None, forms: Sequence[str] | None = None,
-                   overrides: Sequence[str] | None = None) -> Path:
+                   overrides: Sequence[str] | None = None, variants: Sequence[str] | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
     the path of ``out/<variant_name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
     eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
-    scenes; ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of the main table;
-    ``forms`` (learning_curve only, `CURVE_FORMS`) the forms trained and scored; ``overrides``
-    (eth_ucy only, ``KEY=VALUE`` run-config overrides, an ablation variant) go into every run's
-    config, and the result into ``out/<variant_name>``; so do the tables of an invocation
-    narrowed by ``seeds``, ``scenes``, ``protocol`` or ``forms`` (e.g.
+    scenes (eth_ablation too); ``protocol`` (eth_ucy only, ``peers`` or ``sgan``) the test set of
+    the main table; ``forms`` (learning_curve only, `CURVE_FORMS`) the forms trained and scored;
+    ``variants`` (eth_ablation only, `ETH_VARIANTS`) the variants trained and compared;
+    ``overrides`` (eth_ucy and eth_ablation, ``KEY=VALUE`` run-config overrides: an ablation
+    variant, or the base the eth_ablation variants change) go into every run's config, and the
+    result into ``out/<variant_name>``; so do the tables of an invocation narrowed by ``seeds``,
+    ``scenes``, ``protocol``, ``forms`` or ``variants`` (e.g.
     ``out/learning_curve-forms=kinematic,seeds=1``), so that it never overwrites another's."""
     table = _experiments()
     if name not in table:
@@ -90,8 +100,8 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     b = get_budget(budget)
     if scenes:
         unknown = sorted(set(scenes) - set(b.eth_scenes))
-        if name != "eth_ucy" or unknown:
-            raise ValueError(f"--scenes is for eth_ucy, a subset of {list(b.eth_scenes)}; got {list(scenes)}")
+        if name not in ETH_EXPERIMENTS or unknown:
+            raise ValueError(f"--scenes is for eth_ucy and eth_ablation, a subset of {list(b.eth_scenes)}; got {list(scenes)}")
         b = dataclasses.replace(b, eth_scenes=tuple(s for s in b.eth_scenes if s in scenes))
     if protocol is not None:
         if name != "eth_ucy":
@@ -101,24 +111,28 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
         if name != "learning_curve":
             raise ValueError(f"--forms is for learning_curve only; got it for {name}")
         b = dataclasses.replace(b, curve_forms=tuple(dict.fromkeys(forms)))  # Budget checks the names
+    if variants:
+        if name != "eth_ablation":
+            raise ValueError(f"--variants is for eth_ablation only; got it for {name}")
+        b = dataclasses.replace(b, eth_variants=tuple(dict.fromkeys(variants)))  # Budget checks the names
     if overrides:
-        if name != "eth_ucy":
-            raise ValueError(f"--set is for eth_ucy only (its ablation variants); got it for {name}")
+        if name not in ETH_EXPERIMENTS:
+            raise ValueError(f"--set is for eth_ucy and eth_ablation only (ablation variants); got it for {name}")
         check_overrides(tuple(overrides))
         b = dataclasses.replace(b, eth_overrides=tuple(overrides))
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
-    default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds}.get(name, b.seeds)
+    default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds, "eth_ablation": b.eth_seeds}.get(name, b.seeds)
     use_seeds = tuple(seeds) if seeds else default_seeds
     ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log)
-    exp_dir = out / variant_name(name, overrides or (), selection_items(seeds, scenes, protocol, forms))
+    exp_dir = out / variant_name(name, overrides or (), selection_items(seeds, scenes, protocol, forms, variants))
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides)
+    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides, variants)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",
