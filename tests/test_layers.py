@@ -209,22 +209,29 @@ def test_gather_senders():
     assert out[0, 0, 0].tolist() == [9.0, 10.0, 11.0] and out[0, 1, 1].tolist() == [3.0, 4.0, 5.0]
 
 
-def test_scene_attention_equals_attention_on_gathered_keys():
-    """`forward_scene` (rows scored per scene on a dense table) = `forward` on keys gathered
-    per row plus the K-shared part: values and parameter gradients (float64, so rounding
-    does not hide a wrong term), a scene without rows and a row without senders."""
+@pytest.mark.parametrize("overhead", [0, 10**9, None], ids=["tile-per-scene", "one-tile", "default"])
+def test_scene_attention_equals_attention_on_gathered_keys(overhead):
+    """`forward_scene` (rows scored per tile of scenes on dense tables) = `forward` on keys
+    gathered per row plus the K-shared part: values and parameter gradients (float64, so
+    rounding does not hide a wrong term), a scene without rows, a row without senders, and
+    however the scenes are cut into tiles."""
     layer = _attn().double()
     g = torch.Generator().manual_seed(8)
-    scene = torch.tensor([0, 0, 0, 2, 2, 2, 2])  # scene 1 has no rows; rows sorted by scene
+    scene = torch.tensor([0, 0, 0, 2, 2, 2, 2, 3])  # scene 1 has no rows; rows sorted by scene
     m, kk, e = scene.shape[0], 3, 3
-    first = torch.tensor([0, 3, 3])
+    first = torch.tensor([0, 3, 3, 7])
     senders = first[scene, None] + torch.randint(0, 3, (m, e), generator=g)  # same scene
-    senders[3:] = 3 + torch.randint(0, 4, (4, e), generator=g)
+    senders[3:7] = 3 + torch.randint(0, 4, (4, e), generator=g)
+    senders[7] = 7
     valid = torch.rand(m, e, generator=g) > 0.3
     valid[1] = False
-    rows = scene_rows(scene, 3, senders)
-    assert rows.width == 4
-    assert torch.equal(rows.from_dense(rows.to_dense(senders)), senders)  # round trip
+    kw = {} if overhead is None else {"overhead": overhead}
+    rows = scene_rows(scene, 4, senders, cells=kk * 2, **kw)
+    widths = [(t.num_scenes, t.width) for t in rows.tiles]
+    if overhead == 0:
+        assert widths == [(1, 3), (1, 4), (1, 1)]  # scene 1's empty tile is dropped
+    elif overhead == 10**9:
+        assert widths == [(4, 4)]
     x = torch.randn(m, kk, 8, generator=g, dtype=torch.float64, requires_grad=True)  # [M, K, D]
     ks, vs = (torch.randn(m, e, 8, generator=g, dtype=torch.float64) for _ in range(2))
     k, v = layer.kv_senders(x)  # [M, K, H*d]
@@ -237,6 +244,22 @@ def test_scene_attention_equals_attention_on_gathered_keys():
     for a, b in zip(*grads):
         if a is not None or b is not None:
             torch.testing.assert_close(a, b)
+
+
+def test_tile_scenes_cuts_where_the_tables_shrink_more_than_a_tile_costs():
+    """Hand-computed: one crowded scene among small ones gets its own tile once a tile costs
+    less than the padding it saves; scenes without rows cost nothing."""
+    from imr.model.senders import tile_scenes
+
+    counts = [2, 2, 10, 2, 2]
+    # one tile: 5 * 100 = 500 cells + 1 overhead; [2,2] [10] [2,2]: 8 + 100 + 8 + 3 overheads
+    assert tile_scenes(counts, cells=1, overhead=1) == [(0, 2), (2, 3), (3, 5)]
+    assert tile_scenes(counts, cells=1, overhead=1000) == [(0, 5)]  # 500 + 1000 < 116 + 3000
+    assert tile_scenes([3, 0, 0, 3], cells=1, overhead=100) == [(0, 4)]  # 4 * 9 + 100 < 2 * (9 + 100)
+    assert tile_scenes([3, 0, 0, 3], cells=1, overhead=10)[::3] == [(0, 1), (3, 4)]  # 38 < 46
+    tiles = tile_scenes([0, 0, 3], cells=1, overhead=100)  # the empty scenes cost nothing apart
+    assert tiles[-1] == (2, 3) and [t[0] for t in tiles[1:]] == [t[1] for t in tiles[:-1]] and tiles[0][0] == 0
+    assert tile_scenes([], cells=1) == []
 
 
 def test_dense_self_attention_equals_masked_path_with_all_valid():

@@ -189,28 +189,19 @@ class RelationAttention(nn.Module):
         values shared by the K worlds (relation projections, `split_heads` layout),
         ``valid [M, E]`` -> ``[M, K, D]``. Equals `forward` with keys ``kv_senders(x)[senders]
         + k_shared`` (same for values) without gathering ``[M, K, E, H*d]`` sender keys:
-        every row is scored against all W rows of its scene with one batched matmul on the
-        dense ``[B, K, H, W, d]`` layout, and the E scores it uses are picked from those
-        (less memory and time than the gathered form: docs/benchmarks.md).
+        every row is scored against all W rows of its scene with one batched matmul per tile of
+        scenes (`SceneRows.scores`), and the E scores it uses are picked from those (less memory
+        and time than the gathered form: docs/benchmarks.md).
         """
         xd = self.norm_dst(x)
-        m, kk = x.shape[:2]
-        h, d, w = self.num_heads, self.head_dim, rows.width
+        h, d = self.num_heads, self.head_dim
         q = self.to_q(xd).unflatten(-1, (h, d))  # [M, K, H, d]
         k, v = (t.unflatten(-1, (h, d)) for t in self.kv_senders(x))  # [M, K, H, d]
-        def dense(t: torch.Tensor) -> torch.Tensor:  # [M, K, H, C] -> [B, K, H, W, C]
-            return rows.to_dense(t).permute(0, 2, 3, 1, 4)
-
-        def rowwise(t: torch.Tensor) -> torch.Tensor:  # [B, K, H, W, C] -> [M, K, H, C]
-            return rows.from_dense(t.permute(0, 3, 1, 2, 4))
-
-        slot = rows.slot[:, None, None, :].expand(m, kk, h, -1)  # [M, K, H, E]
-        sim = rowwise(torch.matmul(dense(q), dense(k).transpose(-1, -2))).gather(-1, slot)
+        sim = rows.scores(q, k)  # [M, K, H, E]
         sim = sim + torch.matmul(q.transpose(1, 2), k_shared.transpose(-1, -2)).transpose(1, 2)
         attn = self.attn_drop(masked_softmax(sim * self.scale, valid[:, None, None, :]))
         msg = torch.matmul(attn.transpose(1, 2), v_shared).transpose(1, 2)  # [M, K, H, d]
-        a = attn.new_zeros(m, kk, h, w).scatter_add(-1, slot, attn)  # [M, K, H, W]
-        msg = msg + rowwise(torch.matmul(dense(a), dense(v)))  # [M, K, H, d]
+        msg = msg + rows.messages(attn, v)  # [M, K, H, d]
         return self._finish(x, xd, msg.flatten(-2))
 
     def _finish(self, x: torch.Tensor, xd: torch.Tensor, msg: torch.Tensor) -> torch.Tensor:

@@ -118,7 +118,7 @@ class DecoderRelations(nn.Module):
         return DecoderContext(
             rows=rows, num_scenes=b, num_agents=a, x_t=x_t, t_valid=t_valid, r_t=r_t,
             x_pl=x_pl_flat, pl_idx=pl_idx, pl_valid=pl_valid, r_pl=r_pl,
-            a_rows=scene_rows(scene, b, row_of[a_src]),
+            a_rows=scene_rows(scene, b, row_of[a_src], cells=cfg.num_modes * cfg.num_heads),
             a_valid=a_valid, r_a=r_a, is_scored=scored.reshape(b * a)[rows].long(),
             scorer_mask=scorer_mask,
         )
