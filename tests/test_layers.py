@@ -271,6 +271,25 @@ def test_dense_self_attention_equals_masked_path_with_all_valid():
     torch.testing.assert_close(self_attention(layer, x), ref)
 
 
+def test_dense_self_attention_paths_agree_in_values_and_gradients():
+    """Dense (no mask) attention takes the fused kernel without dropout and the explicit
+    softmax path with dropout on CPU: the same numbers either way. A drop probability below 2^-16 keeps every entry (`keep_mask`) but
+    takes the explicit path, so the two training paths are compared exactly."""
+    fused = _attn(has_relation=False).double().train()
+    explicit = _attn(has_relation=False).double().train()
+    explicit.attn_drop.p = explicit.out_drop.p = 1e-9
+    x = torch.randn(4, 6, 8, generator=torch.Generator().manual_seed(3), dtype=torch.float64,
+                    requires_grad=True)  # rows of 6 < one vector
+    outs = [self_attention(layer, x) for layer in (fused, explicit)]
+    torch.testing.assert_close(outs[0], outs[1])
+    grads = [torch.autograd.grad(o.square().sum(), [x, *layer.parameters()])
+             for o, layer in zip(outs, (fused, explicit))]
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+    with torch.no_grad():
+        torch.testing.assert_close(self_attention(fused.eval(), x), outs[0])
+
+
 def test_trimmed_neighbor_sets_keep_every_valid_pair():
     g = torch.Generator().manual_seed(10)
     pos = torch.rand(2, 30, 2, generator=g) * 100

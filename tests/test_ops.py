@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from imr.model.ops import MASK_BITS, Dropout, dropout, keep_mask, masked_softmax, take_rows
+from imr.model.ops import MASK_BITS, Dropout, cpu_vector_width, dropout, keep_mask, masked_softmax, softmax, take_rows
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -124,3 +124,22 @@ def test_cpu_dropout_equals_the_masked_form_and_saves_only_the_mask():
         torch.manual_seed(5)
         dropout(x, 0.2, training=True)
     assert [t.dtype for t in saved] == [torch.bool]  # not x, not a float copy of the mask
+
+
+@pytest.mark.parametrize("n", [1, 4, 12, 15, 16, 20])
+@pytest.mark.parametrize("dim", [-1, -2])
+def test_softmax_equals_torch_softmax_below_and_above_the_vector_width(n, dim):
+    """Values and input gradients match ``torch.softmax`` (float64) on both sides of
+    `cpu_vector_width`, where the two kernels differ, along any axis; a row of large
+    logits stays finite."""
+    g = torch.Generator().manual_seed(n)
+    shape = (3, n, 5) if dim == -2 else (3, 5, n)
+    x = (torch.randn(*shape, generator=g, dtype=torch.float64) * 4).requires_grad_()
+    w = torch.randn(*shape, generator=g, dtype=torch.float64)
+    y, ref = softmax(x, dim), torch.softmax(x, dim)
+    torch.testing.assert_close(y, ref)
+    (gy,), (gr,) = (torch.autograd.grad((o * w).sum(), x) for o in (y, ref))
+    torch.testing.assert_close(gy, gr)
+    big = torch.full((2, n), 1e4).index_fill_(1, torch.tensor([0]), 2e4)
+    assert torch.isfinite(softmax(big)).all() and torch.allclose(softmax(big)[:, 0], torch.ones(2))
+    assert cpu_vector_width() in (8, 16)

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from imr.model.config import ModelConfig
 from imr.model.layers import Pairs
-from imr.model.ops import Dropout, masked_softmax, segment_softmax, take_rows
+from imr.model.ops import Dropout, masked_softmax, segment_softmax, softmax, take_rows
 from imr.model.senders import GroupedSenders, SceneRows
 
 
@@ -171,12 +171,18 @@ class RelationAttention(nn.Module):
         h, d = self.num_heads, self.head_dim
         q = self.to_q(xd).unflatten(-1, (h, d)).transpose(-3, -2)  # [..., H, G, d]
         kh, vh = (k, v) if split else (self._heads(k), self._heads(v))  # [..., H, E, d]
-        if valid is None:  # dense attention: the fused kernel
-            msg = F.scaled_dot_product_attention(
-                q, kh, vh, dropout_p=self.attn_drop.p if self.training else 0.0)
+        drop = self.attn_drop.p if self.training else 0.0
+        if valid is None and (drop == 0.0 or q.device.type != "cpu"):
+            # dense attention without dropout (or off the CPU): the fused kernel
+            msg = F.scaled_dot_product_attention(q, kh, vh, dropout_p=drop)
             return self._finish(x, xd, msg.transpose(-3, -2).flatten(-2))
+        # On CPU, with dropout the fused kernel falls back to unfused ops (and torch's slow
+        # softmax over short rows), slower than these (docs/benchmarks.md).
         sim = torch.matmul(q, kh.transpose(-1, -2)) * self.scale  # [..., H, G, E]
-        attn = self.attn_drop(masked_softmax(sim, valid.unsqueeze(-2).unsqueeze(-2)))
+        if valid is None:
+            attn = self.attn_drop(softmax(sim))
+        else:
+            attn = self.attn_drop(masked_softmax(sim, valid.unsqueeze(-2).unsqueeze(-2)))
         msg = torch.matmul(attn, vh).transpose(-3, -2).flatten(-2)  # [..., G, H*d]
         return self._finish(x, xd, msg)
 

@@ -7,12 +7,16 @@
 - `Dropout`: on CPU, keep-masks come from 15-bit integers (two per ``int32`` of
   ``Tensor.random_``), cheaper than ``bernoulli_`` (timings in docs/benchmarks.md). On other
   devices it is ``F.dropout`` (fused there).
+- `softmax`: ``torch.softmax``, but over an axis shorter than one SIMD vector on CPU the same
+  sums as whole-tensor ops (torch's kernel is ~4x slower there).
 - `take_rows`: ``x[idx]`` by ``index_select``, whose backward is cheaper.
 - `segment_softmax`: a softmax over each receiver's senders when senders are listed flat with
   their receiver's index (no padding).
 """
 
 from __future__ import annotations
+
+import functools
 
 import torch
 import torch.nn as nn
@@ -25,6 +29,12 @@ zeroed afterwards, so they are exact zeros as before."""
 
 MASK_BITS = 15
 """Random bits per CPU dropout decision: the drop probability is rounded to a multiple of 2^-15."""
+
+
+def _softmax_grad(y: torch.Tensor, g: torch.Tensor, dim: int) -> torch.Tensor:
+    """The input gradient of a softmax from its output ``y`` alone: ``y * (g - sum(g * y))``."""
+    gy = g * y
+    return gy.sub_(y * gy.sum(dim=dim, keepdim=True))
 
 
 class _MaskedSoftmax(torch.autograd.Function):
@@ -40,8 +50,40 @@ class _MaskedSoftmax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         (y,) = ctx.saved_tensors
-        gy = g * y
-        return gy.sub_(y * gy.sum(dim=ctx.dim, keepdim=True)), None, None
+        return _softmax_grad(y, g, ctx.dim), None, None
+
+
+class _Softmax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, dim: int) -> torch.Tensor:
+        y = x - x.amax(dim=dim, keepdim=True)
+        y.clamp_min_(EXP_FLOOR).exp_()
+        y.div_(y.sum(dim=dim, keepdim=True))
+        ctx.save_for_backward(y)
+        ctx.dim = dim
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (y,) = ctx.saved_tensors
+        return _softmax_grad(y, g, ctx.dim), None
+
+
+@functools.cache
+def cpu_vector_width() -> int:
+    """float32 lanes of the SIMD kernels this torch runs on this CPU (16 with AVX-512, else 8)."""
+    return 16 if "AVX512" in torch.backends.cpu.get_cpu_capability() else 8
+
+
+def softmax(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """``torch.softmax(x, dim)``, except on CPU over an axis shorter than one SIMD vector
+    (`cpu_vector_width`), where torch's kernel runs about 4x slower than these four
+    whole-tensor ops (2 M floats in rows of 4-15: 36-45 ms against 8-11 ms on one AVX-512
+    thread; from 16 on torch's is 2-3x faster; docs/benchmarks.md). Exponents are clamped at
+    `EXP_FLOOR`, as in `masked_softmax`."""
+    if x.device.type == "cpu" and x.shape[dim] < cpu_vector_width():
+        return _Softmax.apply(x, dim)
+    return torch.softmax(x, dim)
 
 
 def masked_softmax(sim: torch.Tensor, valid: torch.Tensor, dim: int = -1) -> torch.Tensor:
