@@ -31,17 +31,17 @@ MASK_BITS = 15
 """Random bits per CPU dropout decision: the drop probability is rounded to a multiple of 2^-15."""
 
 
-def _softmax_grad(y: torch.Tensor, g: torch.Tensor, dim: int) -> torch.Tensor:
-    """The input gradient of a softmax from its output ``y`` alone: ``y * (g - sum(g * y))``."""
-    gy = g * y
-    return gy.sub_(y * gy.sum(dim=dim, keepdim=True))
+class _Softmax(torch.autograd.Function):
+    """Softmax over ``dim``, restricted to ``valid`` unless it is None; the backward needs only the output."""
 
-
-class _MaskedSoftmax(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, sim: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
-        y = torch.where(valid, sim, torch.finfo(sim.dtype).min)
-        y.sub_(y.amax(dim=dim, keepdim=True)).clamp_min_(EXP_FLOOR).exp_().mul_(valid)
+    def forward(ctx, sim: torch.Tensor, valid: torch.Tensor | None, dim: int) -> torch.Tensor:
+        if valid is None:
+            y = sim - sim.amax(dim=dim, keepdim=True)
+            y.clamp_min_(EXP_FLOOR).exp_()
+        else:
+            y = torch.where(valid, sim, torch.finfo(sim.dtype).min)
+            y.sub_(y.amax(dim=dim, keepdim=True)).clamp_min_(EXP_FLOOR).exp_().mul_(valid)
         y.div_(y.sum(dim=dim, keepdim=True).clamp_min_(torch.finfo(sim.dtype).tiny))
         ctx.save_for_backward(y)
         ctx.dim = dim
@@ -50,23 +50,15 @@ class _MaskedSoftmax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         (y,) = ctx.saved_tensors
-        return _softmax_grad(y, g, ctx.dim), None, None
+        gy = g * y
+        return gy.sub_(y * gy.sum(dim=ctx.dim, keepdim=True)), None, None
 
 
-class _Softmax(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, dim: int) -> torch.Tensor:
-        y = x - x.amax(dim=dim, keepdim=True)
-        y.clamp_min_(EXP_FLOOR).exp_()
-        y.div_(y.sum(dim=dim, keepdim=True))
-        ctx.save_for_backward(y)
-        ctx.dim = dim
-        return y
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        (y,) = ctx.saved_tensors
-        return _softmax_grad(y, g, ctx.dim), None
+def masked_softmax(sim: torch.Tensor, valid: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Softmax of ``sim`` over ``dim`` restricted to ``valid`` (bool, broadcastable to
+    ``sim``'s shape). Invalid entries are exactly 0; a row with no valid entry gives all
+    zeros (finite, with zero gradients), not NaN."""
+    return _Softmax.apply(sim, valid, dim)
 
 
 @functools.cache
@@ -82,15 +74,8 @@ def softmax(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
     thread; from 16 on torch's is 2-3x faster; docs/benchmarks.md). Exponents are clamped at
     `EXP_FLOOR`, as in `masked_softmax`."""
     if x.device.type == "cpu" and x.shape[dim] < cpu_vector_width():
-        return _Softmax.apply(x, dim)
+        return _Softmax.apply(x, None, dim)
     return torch.softmax(x, dim)
-
-
-def masked_softmax(sim: torch.Tensor, valid: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """Softmax of ``sim`` over ``dim`` restricted to ``valid`` (bool, broadcastable to
-    ``sim``'s shape). Invalid entries are exactly 0; a row with no valid entry gives all
-    zeros (finite, with zero gradients), not NaN."""
-    return _MaskedSoftmax.apply(sim, valid, dim)
 
 
 def keep_mask(shape: torch.Size, p: float, device: torch.device) -> tuple[torch.Tensor, float]:
