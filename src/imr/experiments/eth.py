@@ -40,11 +40,11 @@ from imr.constants import ETH_UCY_FREQ_HZ, ETH_UCY_NUM_FUTURE
 from imr.data.cache import SceneCache, prep
 from imr.experiments.eth_metrics import protocol_metrics
 from imr.experiments.eth_report import add_sections
-from imr.experiments.runner import CPU_TRAINER, REPO_ROOT, Workspace
+from imr.experiments.runner import CPU_TRAINER, Workspace
 from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
 from imr.inference.checkpoint import load_model
-from imr.paths import shared_data_dir
+from imr.paths import REPO_ROOT, shared_data_dir
 from imr.pipeline.markers import done, stage_key, write_marker
 from imr.pipeline.stages import train_clocks
 from imr.training.run_config import RunConfig

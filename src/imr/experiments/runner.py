@@ -37,6 +37,7 @@ from imr.io import write_text
 from imr.inference.checkpoint import load_model
 from imr.inference.predict import num_future_of, open_scenes, predict
 from imr.inference.predictions import read_predictions
+from imr.paths import REPO_ROOT
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 from imr.inference.oracle import oracle_metrics
 from imr.pipeline.stages import (
@@ -44,7 +45,6 @@ from imr.pipeline.stages import (
 )
 from imr.training.run_config import load_run_config
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 SYNTH_CONFIG = REPO_ROOT / "configs" / "experiments" / "synth.yaml"
 VAL_OFFSET = 1_000_000  # first synthetic val index (train uses 0..num_train-1), as the demo
 CPU_TRAINER = (

@@ -22,10 +22,10 @@ from imr.inference.checkpoint import safe_torch_load
 from imr.inference.oracle import predict_oracle
 from imr.inference.predict import open_scenes, predict
 from imr.inference.predictions import read_predictions
+from imr.paths import REPO_ROOT
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 
 KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {
     ("model", "world_frames"): "agent", ("model", "refine"): "absolute",
