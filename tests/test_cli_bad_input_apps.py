@@ -69,6 +69,8 @@ CASES = {
                                           "--budget", "tiny"], "experiment", "--variants", "eth_ablation only"),
     "experiment-unknown-variant": (["experiment", "eth_ablation", "--out", "{dir}/e", "--variants", "loss=l1"],
                                    "experiment", "--variants", "invalid choice"),
+    "experiment-ledger-is-a-file": (["experiment", "eth_ucy", "--out", "{dir}/e", "--ledger", "{dir}/afile",
+                                     "--budget", "tiny"], "experiment", "{dir}/afile", "not a folder"),
     # bench
     "bench-bad-yaml": (["bench", "model", "--config", "{dir}/bad.yaml"], "bench model", "{dir}/bad.yaml",
                        "not valid YAML"),

@@ -379,6 +379,40 @@ def test_eth_ablation_reuses_the_eth_ucy_runs_and_chooses_on_val(tiny_runs, monk
     assert not (out / "never").exists()
 
 
+def test_run_ledger_carries_finished_runs_to_a_fresh_workspace(tiny_runs, monkeypatch):
+    """``--ledger``: a run finished (or reused) in one workspace is recorded with its metrics,
+    curve and commit; an invocation into another ``--out`` with the same ledger trains nothing
+    and reports the same numbers, saying where each run came from; a broken record is an error
+    naming its file; the option is for the ETH/UCY experiments only."""
+    import imr.pipeline.stages
+    from imr.experiments import run_experiment
+
+    out, _ = tiny_runs
+    ledger = out / "ledger"
+    run_experiment("eth_ucy", out, "tiny", ledger=ledger, log=open(out / "led1.log", "w"))
+    first = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
+    (path,) = ledger.glob("*.json")
+    rec = json.loads(path.read_text())
+    assert rec["run"]["metrics"] == first["metrics"] and rec["about"]["scene"] == "zara1"
+    assert rec["about"]["seed"] == 0 and len(rec["about"]["commit"] or "x" * 40) == 40
+
+    def no_training(*a, **k):
+        raise AssertionError("a run in the ledger was trained again")
+
+    monkeypatch.setattr(imr.pipeline.stages, "train", no_training)
+    fresh = out / "elsewhere"
+    md = run_experiment("eth_ucy", fresh, "tiny", ledger=ledger, log=open(out / "led2.log", "w")).read_text()
+    again = _results(fresh, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
+    assert again["metrics"] == first["metrics"] and again["curve"] == first["curve"]
+    assert again["ledger"]["commit"] == rec["about"]["commit"] and "| zara1 | 0 | ledger |" in md
+    assert "--ledger" in md and not (fresh / "work" / "tiny" / "eth_ucy" / "train").exists()
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match=path.name):
+        run_experiment("eth_ucy", fresh, "tiny", ledger=ledger, log=open(out / "led3.log", "w"))
+    with pytest.raises(ValueError, match="--ledger is for eth_ucy"):
+        run_experiment("loss_ablation", out, "tiny", ledger=ledger)
+
+
 def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
     import dataclasses
 

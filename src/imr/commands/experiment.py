@@ -50,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="eth_ablation only: train and compare these variants (default all: the loss, the "
                              "anchors, the width; imr.experiments.eth_ablation.VARIANTS); the choice per ablation "
                              "is read on val")
+    parser.add_argument("--ledger", type=Path, default=None,
+                        help="eth_ucy and eth_ablation: a run ledger folder (e.g. results/ledger in the repository): "
+                             "a run recorded there is not trained again, and every run finished is recorded "
+                             "(its metrics, curve, clocks, commit), so tables gather runs of several sittings")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes,
                                 protocol=args.protocol, forms=args.forms, overrides=args.overrides,
-                                variants=args.variants)
+                                variants=args.variants, ledger=args.ledger)
     except (OSError, ValueError, PrepError) as e:  # bad options, unwritable --out, a cache in use
         return fail("experiment", e)
     print(report)

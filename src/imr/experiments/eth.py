@@ -21,7 +21,8 @@ Seeds (``Budget.eth_seeds`` or ``--seeds``): one run each; tables give the mean 
 (± the std with two or more) and the 95 % bootstrap interval over pedestrians (mean over
 seeds of its endpoints). Learning curves: the val/minADE20 and val/minFDE20 the runs logged
 (``csv/metrics.csv``) against epochs. Every sub-run (cache, training, predictions, metrics) is
-reused by the next invocation with the same budget and ``--out``.
+reused by the next invocation with the same budget and ``--out``; with a run ledger
+(``--ledger``, `imr.experiments.ledger`) a finished run is also reused where its folder is gone.
 
 The published rows are read from the shared data README (not copied into the code).
 """
@@ -40,6 +41,7 @@ from imr.constants import ETH_UCY_FREQ_HZ, ETH_UCY_NUM_FUTURE
 from imr.data.cache import SceneCache, prep
 from imr.experiments.eth_metrics import protocol_metrics
 from imr.experiments.eth_report import add_sections
+from imr.experiments.ledger import LEDGER_FIELDS, ledger_key, read_record, write_record
 from imr.experiments.runner import CPU_TRAINER, Workspace
 from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
@@ -163,7 +165,13 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
     per_epoch = batches_per_epoch(ws, caches["train"])
     runs = []
     for seed in seeds:
-        run = ws.train(eth_config(ws, scene, caches, seed), markers["train"], markers["val"], f"eth_ucy {scene} seed {seed}")
+        cfg = eth_config(ws, scene, caches, seed)
+        key = None if ws.ledger is None else ledger_key(cfg, markers, "best.ckpt")
+        if key is not None and (rec := read_record(ws.ledger, key)) is not None:
+            ws.say(f"eth_ucy {scene} seed {seed}: from the ledger ({ws.ledger / key}.json, {rec['about']['recorded']})")
+            runs.append({**rec["run"], "ledger": {k: rec["about"].get(k) for k in LEDGER_FIELDS}})
+            continue
+        run = ws.train(cfg, markers["train"], markers["val"], f"eth_ucy {scene} seed {seed}")
         ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
         t0 = time.perf_counter()
         pset, path = ws.predict(load_model(ckpt), test, stage_key("predict", run.marker, markers["test"], ckpt.name),
@@ -173,6 +181,10 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
         runs.append({"seed": seed, "metrics": metrics, "checkpoint": ckpt.name, "run_dir": str(run.run_dir),
                      **train_clocks(run.marker), "steps": run.marker["global_step"],
                      "curve": learning_curve(run.run_dir, per_epoch)})
+        if key is not None:
+            about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides)}
+            rec = write_record(ws.ledger, key, runs[-1], about)
+            runs[-1]["ledger"] = {k: rec["about"].get(k) for k in LEDGER_FIELDS}
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
     cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))

@@ -23,7 +23,7 @@ import numpy as np
 
 from imr.experiments.budgets import ETH_VARIANTS
 from imr.experiments.eth import check_overrides, scene_runs
-from imr.experiments.eth_report import K, seed_mean
+from imr.experiments.eth_report import K, provenance_table, seed_mean
 from imr.experiments.runner import Workspace
 from imr.experiments.specs import ExperimentResult
 
@@ -120,8 +120,8 @@ def eth_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experiment
         check_overrides(ws.budget.eth_overrides + VARIANTS[v])  # every variant's keys, before any work
     per_variant = {}
     for v in variants:
-        vws = Workspace(ws.root, dataclasses.replace(ws.budget, eth_overrides=ws.budget.eth_overrides + VARIANTS[v]),
-                        ws.log)
+        vws = dataclasses.replace(ws, budget=dataclasses.replace(ws.budget, eth_overrides=ws.budget.eth_overrides
+                                                                   + VARIANTS[v]))
         vws.say(f"eth_ablation {v}")
         per_variant[v] = {scene: scene_runs(vws, scene, seeds) for scene in ws.budget.eth_scenes}
     summaries = {v: variant_summary(p) for v, p in per_variant.items()}
@@ -132,6 +132,8 @@ def eth_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experiment
         "held-out scene's val/ split at the epoch best.ckpt holds; test: the peers' protocol, seed mean ± std). "
         "Chosen per ablation: the lowest val minFDE20, mean over the scenes; the test columns choose nothing.\n\n"
         + ablation_table(summaries, chosen))
+    res.sections.append("Where each run comes from:\n\n" + provenance_table(
+        {f"{v}, {scene}": p for v, per in per_variant.items() for scene, p in per.items()}))
     res.data = {"order": list(variants), "variants": {v: list(VARIANTS[v]) for v in variants}, "summaries": summaries, "chosen": chosen,
                 "per_variant": per_variant}
     return res

@@ -81,6 +81,21 @@ def detail_table(per_scene: Mapping[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def provenance_table(per_scene: Mapping[str, dict]) -> str:
+    """Per run: trained by this invocation's workspace (its folder) or read from the run ledger
+    (the commit it ran and when it was recorded, `imr.experiments.ledger`)."""
+    lines = ["| scene | seed | source | commit | recorded |", "|---|---|---|---|---|"]
+    for s, p in per_scene.items():
+        for r in p["runs"]:
+            led = r.get("ledger")
+            if led is None:
+                lines.append(f"| {s} | {r['seed']} | workspace `{r['run_dir']}` | — | — |")
+            else:
+                commit = (led.get("commit") or "unknown")[:10] + (" (uncommitted changes)" if led.get("dirty") else "")
+                lines.append(f"| {s} | {r['seed']} | ledger | {commit} | {led.get('recorded')} |")
+    return "\n".join(lines)
+
+
 def curve_table(per_scene: Mapping[str, dict]) -> str:
     """Val minADE20/minFDE20 against epochs (first seed's run of every scene)."""
     lines = ["| scene | epoch | val minADE20 (AV2) | val minFDE20 |", "|---|---|---|---|"]
@@ -107,6 +122,8 @@ def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict]
     res.sections.append("Per scene and protocol (seed mean ± std; interval: 95 % bootstrap over test pedestrians, "
                         "mean over seeds; AV2 ADE = ADE of the lowest-FDE mode; joint = per-window best of 20):\n\n"
                         + detail_table(per_scene))
+    res.sections.append("Where each run comes from (a ledger record is a run finished in an earlier sitting; "
+                        "`imr.experiments.ledger`):\n\n" + provenance_table(per_scene))
     res.sections.append("Learning curves (validation on the held-out scene's val/ split during training; "
                         "best.ckpt is the lowest val minFDE20):\n\n" + curve_table(per_scene))
     res.data = {"per_scene": per_scene, "published": published, "ours": ours, "headline": headline}

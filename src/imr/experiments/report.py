@@ -33,7 +33,7 @@ ETH_EXPERIMENTS = ("eth_ucy", "eth_ablation")  # the ones --scenes and --set app
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
                  scenes: Sequence[str] | None = None, protocol: str | None = None,
                  forms: Sequence[str] | None = None, overrides: Sequence[str] | None = None,
-                 variants: Sequence[str] | None = None) -> str:
+                 variants: Sequence[str] | None = None, ledger: str | os.PathLike | None = None) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
@@ -46,6 +46,8 @@ def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
         cmd += ["--forms", *forms]
     if variants:
         cmd += ["--variants", *variants]
+    if ledger is not None:
+        cmd += ["--ledger", str(ledger)]
     for kv in overrides or ():
         cmd += ["--set", kv]
     return shlex.join(cmd)
@@ -82,7 +84,8 @@ def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
                    log: TextIO | None = None, scenes: Sequence[str] | None = None,
                    protocol: str | None = None, forms: Sequence[str] | None = None,
-                   overrides: Sequence[str] | None = None, variants: Sequence[str] | None = None) -> Path:
+                   overrides: Sequence[str] | None = None, variants: Sequence[str] | None = None,
+                   ledger: str | os.PathLike | None = None) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
     the path of ``out/<variant_name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
     eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
@@ -93,7 +96,9 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     variant, or the base the eth_ablation variants change) go into every run's config, and the
     result into ``out/<variant_name>``; so do the tables of an invocation narrowed by ``seeds``,
     ``scenes``, ``protocol``, ``forms`` or ``variants`` (e.g.
-    ``out/learning_curve-forms=kinematic,seeds=1``), so that it never overwrites another's."""
+    ``out/learning_curve-forms=kinematic,seeds=1``), so that it never overwrites another's.
+    ``ledger`` (eth_ucy and eth_ablation): the run ledger runs are read from and recorded in
+    (`imr.experiments.ledger`); it changes no result, so it is not part of the folder name."""
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
@@ -120,19 +125,25 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
             raise ValueError(f"--set is for eth_ucy and eth_ablation only (ablation variants); got it for {name}")
         check_overrides(tuple(overrides))
         b = dataclasses.replace(b, eth_overrides=tuple(overrides))
+    if ledger is not None:
+        if name not in ETH_EXPERIMENTS:
+            raise ValueError(f"--ledger is for eth_ucy and eth_ablation only; got it for {name}")
+        if Path(ledger).exists() and not Path(ledger).is_dir():
+            raise ValueError(f"--ledger {ledger}: not a folder")
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
     default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds, "eth_ablation": b.eth_seeds}.get(name, b.seeds)
     use_seeds = tuple(seeds) if seeds else default_seeds
-    ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log)
+    ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log,
+                   None if ledger is None else Path(ledger))
     exp_dir = out / variant_name(name, overrides or (), selection_items(seeds, scenes, protocol, forms, variants))
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides, variants)
+    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides, variants, ledger)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",

@@ -90,6 +90,8 @@ class Workspace:
     root: Path
     budget: Budget
     log: TextIO = field(default_factory=lambda: sys.stderr)
+    ledger: Path | None = None
+    """the run ledger ETH/UCY runs are read from and recorded in (`imr.experiments.ledger`), or None"""
     _synth: dict | None = None
     _truth: list | None = None
 
