@@ -395,6 +395,8 @@ def test_run_ledger_carries_finished_runs_to_a_fresh_workspace(tiny_runs, monkey
     rec = json.loads(path.read_text())
     assert rec["run"]["metrics"] == first["metrics"] and rec["about"]["scene"] == "zara1"
     assert rec["about"]["seed"] == 0 and len(rec["about"]["commit"] or "x" * 40) == 40
+    marker = json.loads((Path(first["run_dir"]) / ".demo-done.json").read_text())  # the train stage's
+    assert rec["about"]["trained_by"] == marker["code"]["commit"]  # what finished its training
 
     def no_training(*a, **k):
         raise AssertionError("a run in the ledger was trained again")

@@ -182,7 +182,8 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
                      **train_clocks(run.marker), "steps": run.marker["global_step"],
                      "curve": learning_curve(run.run_dir, per_epoch)})
         if key is not None:
-            about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides)}
+            about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides),
+                     "trained_by": (run.marker.get("code") or {}).get("commit")}
             rec = write_record(ws.ledger, key, runs[-1], about)
             runs[-1]["ledger"] = {k: rec["about"].get(k) for k in LEDGER_FIELDS}
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)

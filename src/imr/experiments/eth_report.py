@@ -84,15 +84,16 @@ def detail_table(per_scene: Mapping[str, dict]) -> str:
 def provenance_table(per_scene: Mapping[str, dict]) -> str:
     """Per run: trained by this invocation's workspace (its folder) or read from the run ledger
     (the commit it ran and when it was recorded, `imr.experiments.ledger`)."""
-    lines = ["| scene | seed | source | commit | recorded |", "|---|---|---|---|---|"]
+    lines = ["| scene | seed | source | trained by | recorded by | recorded |", "|---|---|---|---|---|---|"]
     for s, p in per_scene.items():
         for r in p["runs"]:
             led = r.get("ledger")
             if led is None:
-                lines.append(f"| {s} | {r['seed']} | workspace `{r['run_dir']}` | — | — |")
+                lines.append(f"| {s} | {r['seed']} | workspace `{r['run_dir']}` | — | — | — |")
             else:
+                trained = (led.get("trained_by") or "unknown")[:10]
                 commit = (led.get("commit") or "unknown")[:10] + (" (uncommitted changes)" if led.get("dirty") else "")
-                lines.append(f"| {s} | {r['seed']} | ledger | {commit} | {led.get('recorded')} |")
+                lines.append(f"| {s} | {r['seed']} | ledger | {trained} | {commit} | {led.get('recorded')} |")
     return "\n".join(lines)
 
 

@@ -18,18 +18,17 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import subprocess
 from pathlib import Path
 
 from imr.evaluation.evaluate import METRICS_VERSION
 from imr.experiments.runner import write_json
-from imr.paths import REPO_ROOT
-from imr.pipeline.machine import machine_info
+from imr.pipeline.machine import code_version, machine_info
 from imr.pipeline.markers import stage_key
 from imr.pipeline.stages import train_key
 
-LEDGER_FIELDS = ("commit", "dirty", "recorded")
-"""What a table shows of a run's record: the code it ran, and when it was recorded."""
+LEDGER_FIELDS = ("trained_by", "commit", "dirty", "recorded")
+"""What a table shows of a run's record: the code that finished its training (`train_stage`'s
+marker; None for a run trained before markers kept it), the code that recorded it, and when."""
 
 
 def ledger_key(run_cfg, markers: dict[str, dict], checkpoint: str) -> str:
@@ -38,19 +37,6 @@ def ledger_key(run_cfg, markers: dict[str, dict], checkpoint: str) -> str:
     settings = dataclasses.replace(run_cfg, data=data, run_root="", name="")
     return stage_key("ledger", train_key(settings, markers["train"], markers["val"]), markers["test"]["key"],
                      checkpoint, METRICS_VERSION)
-
-
-def code_version() -> dict:
-    """``{"commit": the repository's HEAD or None, "dirty": uncommitted changes or None}``."""
-    def git(*args: str) -> str | None:
-        try:
-            return subprocess.run(["git", "-C", str(REPO_ROOT), *args], capture_output=True, text=True,
-                                  check=True, timeout=30).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return None
-
-    status = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status)}
 
 
 def read_record(ledger: Path, key: str) -> dict | None:
@@ -70,7 +56,7 @@ def read_record(ledger: Path, key: str) -> dict | None:
 
 def write_record(ledger: Path, key: str, run: dict, about: dict) -> dict:
     """Write (atomically) and return the record of ``run``, with ``about`` (scene, seed,
-    overrides, budget) and the code version, date and machine of this process."""
+    overrides, budget, trained_by) and the code version, date and machine of this process."""
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     rec = {"key": key, "run": run, "about": {**about, **code_version(), "recorded": now, "machine": machine_info()}}
     ledger.mkdir(parents=True, exist_ok=True)

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from imr.paths import REPO_ROOT
 
 
 def machine_info() -> dict[str, Any]:
@@ -25,3 +28,17 @@ def machine_info() -> dict[str, Any]:
     return {"nproc": usable, "cpu_count": os.cpu_count(), "cpu": cpu, "os": platform.platform(),
             "python": platform.python_version(), "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(), "gpu": gpu}
+
+
+def code_version() -> dict:
+    """``{"commit": the repository's HEAD or None, "dirty": uncommitted changes to tracked files,
+    or None}`` (None where git or the repository is not there, e.g. an installed package)."""
+    def git(*args: str) -> str | None:
+        try:
+            return subprocess.run(["git", "-C", str(REPO_ROOT), *args], capture_output=True, text=True,
+                                  check=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status)}

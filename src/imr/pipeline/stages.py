@@ -23,6 +23,7 @@ from imr.inference.oracle import predict_oracle
 from imr.inference.predict import open_scenes, predict
 from imr.inference.predictions import read_predictions
 from imr.paths import REPO_ROOT
+from imr.pipeline.machine import code_version
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
 
@@ -138,7 +139,8 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     # the checkpoint's clocks span every resume (`imr.training.train.TrainClock`); this call's
     # own seconds only where the checkpoint predates them
     cpu = float(ckpt.get("train_cpu_seconds", math.nan))
-    info = {"key": key, "done": True, "train_seconds": float(ckpt.get("train_seconds", seconds)),
+    info = {"key": key, "done": True, "code": code_version(),  # what finished it (a resumed run may have begun on other code)
+            "train_seconds": float(ckpt.get("train_seconds", seconds)),
             "train_cpu_seconds": None if math.isnan(cpu) else cpu, "resumed": resume,
             "global_step": int(ckpt.get("global_step", -1)), "epoch": int(ckpt.get("epoch", -1)),
             "checkpoint": str(last), "created": time.time()}
