@@ -46,6 +46,7 @@ def test_the_choice_reads_val_only_averaged_over_scenes_and_per_ablation():
     table = ablation_table(summaries, chosen)
     assert table.count("(chosen)") == 4  # one mark per scene row of the two chosen variants
     assert "| loss | mode | `loss.regression=mode` | univ | 1 | 1.0 | 0.150 / 0.300 |" in table
+    assert choose({"width=64": summaries["width=64"]}) == {}  # one variant: no choice
     # a variant without a val figure on one scene is never chosen
     summaries["loss=mode"]["univ"]["val_minFDE20"] = float("nan")
     assert choose(summaries)["loss"] == "loss=mode_world"

@@ -371,7 +371,7 @@ def test_eth_ablation_reuses_the_eth_ucy_runs_and_chooses_on_val(tiny_runs, monk
     mode = _results(out, "eth_ucy-loss.regression=mode")["per_scene"]["zara1"]["runs"][0]
     assert mode["run_dir"] == runs["loss=mode"]["run_dir"]
     md = run_experiment("eth_ablation", out, "tiny", variants=["loss=mode"], log=open(out / "abl2.log", "w")).read_text()
-    assert "--variants loss=mode" in md and list(_results(out, "eth_ablation-variants=loss=mode")["chosen"]) == ["loss"]
+    assert "--variants loss=mode" in md and _results(out, "eth_ablation-variants=loss=mode")["chosen"] == {}  # nothing to compare
     with pytest.raises(ValueError, match="eth_variants"):
         run_experiment("eth_ablation", out / "never", "tiny", variants=["loss=huber"])
     with pytest.raises(ValueError, match="--variants is for eth_ablation"):

@@ -77,16 +77,18 @@ def variant_summary(per_scene: Mapping[str, dict]) -> dict[str, dict]:
 
 
 def choose(summaries: Mapping[str, Mapping[str, dict]]) -> dict[str, str]:
-    """``{ablation: variant}``: per ablation, the variant of the lowest mean over scenes of the
-    val minFDE20 (`variant_summary`); a variant missing a scene's val figure cannot be chosen,
-    and an ablation none of whose variants has every figure has no choice."""
+    """``{ablation: variant}``: per ablation of two or more variants, the variant of the lowest
+    mean over scenes of the val minFDE20 (`variant_summary`); a variant missing a scene's val
+    figure cannot be chosen, and an ablation none of whose variants has every figure has no choice."""
     best: dict[str, tuple[float, str]] = {}
+    counts: dict[str, int] = {}
     for variant, per_scene in summaries.items():
         v = np.mean([s["val_minFDE20"] for s in per_scene.values()]) if per_scene else np.nan
         a = ablation_of(variant)
+        counts[a] = counts.get(a, 0) + 1
         if v == v and (a not in best or v < best[a][0]):
             best[a] = (float(v), variant)
-    return {a: name for a, (_, name) in best.items()}
+    return {a: name for a, (_, name) in best.items() if counts[a] >= 2}
 
 
 def _pm(mean_std: tuple[float, float] | list) -> str:
@@ -134,6 +136,6 @@ def eth_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experiment
         + ablation_table(summaries, chosen))
     res.sections.append("Where each run comes from:\n\n" + provenance_table(
         {f"{v}, {scene}": p for v, per in per_variant.items() for scene, p in per.items()}))
-    res.data = {"order": list(variants), "variants": {v: list(VARIANTS[v]) for v in variants}, "summaries": summaries, "chosen": chosen,
-                "per_variant": per_variant}
+    res.data = {"order": list(variants), "variants": {v: list(VARIANTS[v]) for v in variants},
+                "summaries": summaries, "chosen": chosen, "per_variant": per_variant}
     return res
