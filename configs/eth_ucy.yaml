@@ -36,7 +36,10 @@ model:
   anchor: kinematic        # the 20 worlds start from 20 (speed, turn) hypotheses
   anchor_min_step: 0.2     # metres per 0.4 s step: a still pedestrian's anchors read 0.5 m/s along its heading
 loss:
-  regression: mode_world
+  # the per-agent term only (deviation from the paper's mode_world): the benchmark scores each
+  # pedestrian's best of 20, and on val mode beat mode_world on both ablation scenes (univ 0.303
+  # against 0.341 m minFDE20, zara1 0.346 against 0.348; docs/results.md section 5)
+  regression: mode
 optim:
   lr: 1.0e-3
   weight_decay: 0.01

@@ -326,13 +326,13 @@ def test_eth_ucy_set_trains_an_ablation_variant_into_its_own_folder(tiny_runs):
 
     out, _ = tiny_runs
     default = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
-    md = run_experiment("eth_ucy", out, "tiny", overrides=["loss.regression=mode"],
+    md = run_experiment("eth_ucy", out, "tiny", overrides=["loss.regression=world"],
                         log=open(out / "eth_set.log", "w")).read_text()
-    r = json.loads((out / "eth_ucy-loss.regression=mode" / "results.json").read_text())
+    r = json.loads((out / "eth_ucy-loss.regression=world" / "results.json").read_text())
     run = r["per_scene"]["zara1"]["runs"][0]
-    assert run["run_dir"] != default["run_dir"] and "--set loss.regression=mode" in md
-    assert "regression: mode\n" in (Path(run["run_dir"]) / "config.yaml").read_text()
-    assert "regression: mode_world\n" in (Path(default["run_dir"]) / "config.yaml").read_text()
+    assert run["run_dir"] != default["run_dir"] and "--set loss.regression=world" in md
+    assert "regression: world\n" in (Path(run["run_dir"]) / "config.yaml").read_text()
+    assert "regression: world\n" not in (Path(default["run_dir"]) / "config.yaml").read_text()
     with pytest.raises(ConfigError, match="loss.regresion"):
         run_experiment("eth_ucy", out / "never", "tiny", overrides=["loss.regresion=mode"])
     with pytest.raises(ConfigError, match="expected an integer"):
@@ -343,35 +343,39 @@ def test_eth_ucy_set_trains_an_ablation_variant_into_its_own_folder(tiny_runs):
 
 
 def test_eth_ablation_reuses_the_eth_ucy_runs_and_chooses_on_val(tiny_runs, monkeypatch):
-    """The tiny budget's two loss variants: ``loss=mode_world`` spells the default out and is the
-    ``eth_ucy`` run itself, ``loss=mode`` is the ``eth_ucy --set loss.regression=mode`` run; the
-    choice is the variant of the lower val minFDE20; ``--variants`` narrows it into its own folder
-    and trains nothing new; bad variants and the option elsewhere are errors before any work."""
+    """The tiny budget's two loss variants: the one that spells configs/eth_ucy.yaml's loss out
+    is the ``eth_ucy`` run itself, the other is the ``eth_ucy --set loss.regression=<it>`` run;
+    the choice is the variant of the lower val minFDE20; ``--variants`` narrows it into its own
+    folder and trains nothing new; bad variants and the option elsewhere are errors before any work."""
     import imr.pipeline.stages
+    from imr.config import load_yaml
     from imr.experiments import run_experiment
+    from imr.experiments.eth import ETH_CONFIG
 
     out, reports = tiny_runs
     r = _results(out, "eth_ablation")
     default = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
     runs = {v: p["zara1"]["runs"][0] for v, p in r["per_variant"].items()}
     assert r["order"] == ["loss=mode_world", "loss=mode"] and set(runs) == set(r["order"])
-    assert runs["loss=mode_world"]["run_dir"] == default["run_dir"]
-    assert runs["loss=mode"]["run_dir"] != default["run_dir"]
-    assert "regression: mode\n" in (Path(runs["loss=mode"]["run_dir"]) / "config.yaml").read_text()
+    same = "loss=" + load_yaml(ETH_CONFIG)["loss"]["regression"]
+    (other,) = set(runs) - {same}
+    assert runs[same]["run_dir"] == default["run_dir"] and runs[other]["run_dir"] != default["run_dir"]
+    loss = other.split("=")[1]
+    assert f"regression: {loss}\n" in (Path(runs[other]["run_dir"]) / "config.yaml").read_text()
     vals = {v: min(c["minFDE20"] for c in run["curve"]) for v, run in runs.items()}
     assert r["chosen"] == {"loss": min(vals, key=vals.get)}
     md = reports["eth_ablation"].read_text()
-    assert "(chosen)" in md and "`loss.regression=mode`" in md
+    assert "(chosen)" in md and "`loss.regression=mode`" in md and "`loss.regression=mode_world`" in md
 
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")
 
     monkeypatch.setattr(imr.pipeline.stages, "train", no_training)
-    run_experiment("eth_ucy", out, "tiny", overrides=["loss.regression=mode"], log=open(out / "abl1.log", "w"))
-    mode = _results(out, "eth_ucy-loss.regression=mode")["per_scene"]["zara1"]["runs"][0]
-    assert mode["run_dir"] == runs["loss=mode"]["run_dir"]
-    md = run_experiment("eth_ablation", out, "tiny", variants=["loss=mode"], log=open(out / "abl2.log", "w")).read_text()
-    assert "--variants loss=mode" in md and _results(out, "eth_ablation-variants=loss=mode")["chosen"] == {}  # nothing to compare
+    run_experiment("eth_ucy", out, "tiny", overrides=[f"loss.regression={loss}"], log=open(out / "abl1.log", "w"))
+    again = _results(out, f"eth_ucy-loss.regression={loss}")["per_scene"]["zara1"]["runs"][0]
+    assert again["run_dir"] == runs[other]["run_dir"]
+    md = run_experiment("eth_ablation", out, "tiny", variants=[other], log=open(out / "abl2.log", "w")).read_text()
+    assert f"--variants {other}" in md and _results(out, f"eth_ablation-variants={other}")["chosen"] == {}  # nothing to compare
     with pytest.raises(ValueError, match="eth_variants"):
         run_experiment("eth_ablation", out / "never", "tiny", variants=["loss=huber"])
     with pytest.raises(ValueError, match="--variants is for eth_ablation"):
