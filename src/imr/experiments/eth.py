@@ -41,7 +41,7 @@ from imr.constants import ETH_UCY_FREQ_HZ, ETH_UCY_NUM_FUTURE
 from imr.data.cache import SceneCache, prep
 from imr.experiments.eth_metrics import protocol_metrics
 from imr.experiments.eth_report import add_sections
-from imr.experiments.ledger import LEDGER_FIELDS, ledger_key, read_record, write_record
+from imr.experiments.ledger import ledger_key, provenance, read_record, write_record
 from imr.experiments.runner import CPU_TRAINER, Workspace
 from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
@@ -169,7 +169,7 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
         key = None if ws.ledger is None else ledger_key(cfg, markers, "best.ckpt")
         if key is not None and (rec := read_record(ws.ledger, key)) is not None:
             ws.say(f"eth_ucy {scene} seed {seed}: from the ledger ({ws.ledger / key}.json, {rec['about']['recorded']})")
-            runs.append({**rec["run"], "ledger": {k: rec["about"].get(k) for k in LEDGER_FIELDS}})
+            runs.append({**rec["run"], "ledger": provenance(rec)})
             continue
         run = ws.train(cfg, markers["train"], markers["val"], f"eth_ucy {scene} seed {seed}")
         ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
@@ -185,7 +185,7 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
             about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides),
                      "trained_by": (run.marker.get("code") or {}).get("commit")}
             rec = write_record(ws.ledger, key, runs[-1], about)
-            runs[-1]["ledger"] = {k: rec["about"].get(k) for k in LEDGER_FIELDS}
+            runs[-1]["ledger"] = provenance(rec)
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
     cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))

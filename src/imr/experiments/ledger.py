@@ -39,6 +39,11 @@ def ledger_key(run_cfg, markers: dict[str, dict], checkpoint: str) -> str:
                      checkpoint, METRICS_VERSION)
 
 
+def provenance(rec: dict) -> dict:
+    """The `LEDGER_FIELDS` of a record, as tables show them beside the run."""
+    return {k: rec["about"].get(k) for k in LEDGER_FIELDS}
+
+
 def read_record(ledger: Path, key: str) -> dict | None:
     """The record of ``key`` in ``ledger``, or None; a record that is not valid JSON or lacks a
     field is an error naming the file (it is never silently retrained over)."""

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import torch
 
 
-
 @dataclass
 class GroupedSenders:
     """Sender keys/values held per group instead of gathered per receiver.
@@ -57,7 +56,7 @@ TILE_OVERHEAD_CELLS = 45_000
 
 @dataclass
 class SceneTile:
-    """Scenes ``s0 .. s1-1`` whose rows ``r0 .. r1-1`` share one dense table of width ``width``."""
+    """``num_scenes`` consecutive scenes whose rows ``r0 .. r1-1`` share one dense table of width ``width``."""
 
     r0: int
     r1: int
