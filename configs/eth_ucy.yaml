@@ -12,21 +12,27 @@ data:
   source: eth_ucy
   train_cache: data/eth_ucy/zara1/train
   val_cache: data/eth_ucy/zara1/val
-  batch_size: 32
-  val_batch_size: 64
+  batch_size: 16
+  val_batch_size: 16
   num_workers: 0
 model:
-  hidden_dim: 64
+  # the 32-wide model every table of docs/results.md section 5 trains (`imr experiment eth_ucy
+  # --budget plateau` runs this file as it is); width 64 was level with it on univ's val
+  # (0.306 against 0.303 and 0.312 m minFDE20) at 1.7x the CPU time
+  hidden_dim: 32
   num_heads: 4
-  head_dim: 16
-  num_freq_bands: 32
+  head_dim: 8
+  num_freq_bands: 16
+  dropout: 0.1
+  ffn_ratio: 2
+  num_agent_layers: 1
   use_map: false
   num_history: 8
   num_future: 12
   num_modes: 20
   num_segments: 3          # 3 segments of 4 steps
   num_iterations: 3
-  num_layers_per_block: 2
+  num_layers_per_block: 1
   a2a_radius: 10.0         # metres: pedestrians interact at a few metres, not 50
   a2m_radius: 10.0
   a2a_neighbors: 16
@@ -45,6 +51,6 @@ optim:
   weight_decay: 0.01
   grad_clip_norm: 5.0
 trainer:
-  max_epochs: 100
+  max_epochs: 15          # the plateau of the zara1 and univ learning curves (docs/results.md section 5)
   monitor: val/minFDE20
   precision: "32"

@@ -61,3 +61,26 @@ def test_every_variant_spells_its_factor_out_and_the_budget_lists_them():
     for a in {ablation_of(v) for v in VARIANTS}:
         group = [VARIANTS[v] for v in VARIANTS if ablation_of(v) == a]
         assert len(set(group)) == len(group) >= 2
+
+
+@pytest.mark.parametrize("budget", ["converged", "plateau"])
+def test_the_converged_budgets_train_the_shipped_config(budget, tmp_path, monkeypatch):
+    """The runs behind docs/results.md section 5 are ``configs/eth_ucy.yaml`` as shipped: its model,
+    loss, optimiser and batch size, for its number of epochs (the plateau); the budget adds only
+    paths, the step count those epochs make, validation cadence and the seed."""
+    from imr.config import from_dict, load_yaml
+    from imr.experiments import eth
+    from imr.experiments.budgets import BUDGETS
+    from imr.experiments.runner import Workspace
+    from imr.training.run_config import RunConfig
+
+    monkeypatch.setattr(eth, "batches_per_epoch", lambda ws, cache: 7)
+    b = BUDGETS[budget]
+    caches = {s: tmp_path / s for s in ("train", "val")}
+    cfg = eth.eth_config(Workspace(tmp_path, b), "zara1", caches, seed=3)
+    shipped = from_dict(RunConfig, load_yaml(eth.ETH_CONFIG))
+    assert (cfg.model, cfg.loss, cfg.optim) == (shipped.model, shipped.loss, shipped.optim)
+    assert cfg.data.batch_size == shipped.data.batch_size == b.eth_batch_size
+    assert cfg.trainer.max_steps == 7 * b.eth_epochs and cfg.seed == 3
+    if budget == "plateau":
+        assert b.eth_epochs == shipped.trainer.max_epochs

@@ -81,7 +81,7 @@ class Budget:
     eth_val_every: int
     """validate (and update best.ckpt, selected on val/) every this many training batches"""
     eth_model: tuple[str, ...]
-    """``model.*`` overrides of the ETH/UCY runs"""
+    """``model.*`` overrides of the ETH/UCY runs (empty: ``configs/eth_ucy.yaml``'s model as shipped)"""
     eth_epochs: int | None = None
     """if set, each ETH/UCY run trains this many epochs of its training windows (replaces
     ``eth_max_steps``, which then only names the budget)"""
@@ -160,7 +160,7 @@ CONVERGED = Budget(
     latency_repeats=5, latency_batches=8,
     eth_scenes=("eth", "hotel", "univ", "zara1", "zara2"), eth_max_rows=None,
     eth_max_steps=CONVERGED_EPOCHS * 200, eth_epochs=CONVERGED_EPOCHS, eth_batch_size=16,
-    eth_val_every=10**9, eth_model=SMALL_MODEL.overrides(),
+    eth_val_every=10**9, eth_model=(),  # configs/eth_ucy.yaml's own model, the one its tables report
     eth_seeds=(0, 1, 2), eth_val_batches=None, predict_batch_size=16,
 )
 # The ETH/UCY plateau plan: the converged plan cut to the epoch where both learning curves
