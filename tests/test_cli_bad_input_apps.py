@@ -71,6 +71,8 @@ CASES = {
                                    "experiment", "--variants", "invalid choice"),
     "experiment-ledger-is-a-file": (["experiment", "eth_ucy", "--out", "{dir}/e", "--ledger", "{dir}/afile",
                                      "--budget", "tiny"], "experiment", "{dir}/afile", "not a folder"),
+    "experiment-recorded-without-ledger": (["experiment", "eth_ucy", "--out", "{dir}/e", "--recorded",
+                                            "--budget", "tiny"], "experiment", "--recorded", "give --ledger"),
     # bench
     "bench-bad-yaml": (["bench", "model", "--config", "{dir}/bad.yaml"], "bench model", "{dir}/bad.yaml",
                        "not valid YAML"),

@@ -52,6 +52,21 @@ def test_the_choice_reads_val_only_averaged_over_scenes_and_per_ablation():
     assert choose(summaries)["loss"] == "loss=mode_world"
 
 
+def test_a_variant_not_run_on_a_scene_is_shown_and_never_chosen():
+    """``--recorded`` before every run is finished: a scene without runs is "not run" in the
+    table and keeps its variant out of the choice; the others still compare."""
+    summaries = {
+        "anchor=kinematic": variant_summary({"zara1": {"runs": [_run([0.35], 0.38)]}, "univ": {"runs": [_run([0.30], 0.40)]}}),
+        "anchor=none": variant_summary({"zara1": {"runs": []}, "univ": {"runs": [_run([0.20], 0.30)]}}),
+    }
+    empty = summaries["anchor=none"]["zara1"]
+    assert empty["seeds"] == 0 and math.isnan(empty["val_minFDE20"]) and math.isnan(empty["test_minFDE20"][0])
+    assert choose(summaries) == {"anchor": "anchor=kinematic"}  # anchor=none's univ is better, zara1 not run
+    table = ablation_table(summaries, choose(summaries))
+    assert "| anchor | none | `model.anchor=none` | zara1 | 0 | not run |" in table
+    assert table.count("— (a scene not run)") == 2 and table.count("(chosen)") == 2
+
+
 def test_every_variant_spells_its_factor_out_and_the_budget_lists_them():
     assert tuple(VARIANTS) == ETH_VARIANTS
     for name, overrides in VARIANTS.items():

@@ -412,6 +412,19 @@ def test_run_ledger_carries_finished_runs_to_a_fresh_workspace(tiny_runs, monkey
     assert again["metrics"] == first["metrics"] and again["curve"] == first["curve"]
     assert again["ledger"]["commit"] == rec["about"]["commit"] and "| zara1 | 0 | ledger |" in md
     assert "--ledger" in md and not (fresh / "work" / "tiny" / "eth_ucy" / "train").exists()
+    # --recorded: the ledger's runs only, into its own folder; with none recorded, the scene is "not run"
+    md = run_experiment("eth_ucy", fresh, "tiny", ledger=ledger, recorded_only=True,
+                        log=open(out / "led4.log", "w")).read_text()
+    assert _results(fresh, "eth_ucy-recorded")["per_scene"]["zara1"]["runs"][0]["metrics"] == first["metrics"]
+    assert "--recorded" in md
+    md = run_experiment("eth_ucy", out / "none", "tiny", ledger=out / "empty", recorded_only=True,
+                        log=open(out / "led5.log", "w")).read_text()
+    ours = _results(out / "none", "eth_ucy-recorded")["ours"]["peers"]
+    assert _results(out / "none", "eth_ucy-recorded")["per_scene"]["zara1"]["runs"] == []
+    assert "zara1" not in ours["IMR (this project, K=20)"] and "zara1" in ours["constant velocity (this project, K=1)"]
+    assert "| zara1 | peers |" in md and "not run" in md and not (out / "none" / "work" / "tiny" / "eth_ucy" / "train").exists()
+    with pytest.raises(ValueError, match="give --ledger"):
+        run_experiment("eth_ucy", out / "none", "tiny", recorded_only=True)
     path.write_text("{not json")
     with pytest.raises(ValueError, match=path.name):
         run_experiment("eth_ucy", fresh, "tiny", ledger=ledger, log=open(out / "led3.log", "w"))

@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="eth_ucy and eth_ablation: a run ledger folder (e.g. results/ledger in the repository): "
                              "a run recorded there is not trained again, and every run finished is recorded "
                              "(its metrics, curve, clocks, commit), so tables gather runs of several sittings")
+    parser.add_argument("--recorded", dest="recorded_only", action="store_true",
+                        help="eth_ucy and eth_ablation, with --ledger: train nothing; tabulate the runs the "
+                             "ledger holds and show the others as not run (into OUT/<name>-recorded...)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = run_experiment(args.name, args.out, args.budget, args.seeds, scenes=args.scenes,
                                 protocol=args.protocol, forms=args.forms, overrides=args.overrides,
-                                variants=args.variants, ledger=args.ledger)
+                                variants=args.variants, ledger=args.ledger, recorded_only=args.recorded_only)
     except (OSError, ValueError, PrepError) as e:  # bad options, unwritable --out, a cache in use
         return fail("experiment", e)
     print(report)

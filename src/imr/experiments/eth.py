@@ -155,7 +155,8 @@ def learning_curve(run_dir: Path, steps_per_epoch: int) -> list[dict[str, float]
 
 
 def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
-    """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``."""
+    """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``.
+    With ``ws.recorded_only`` only the seeds the ledger holds (``runs`` may be empty)."""
     b = ws.budget
     caches, markers = {}, {}
     for split in ("train", "val", "test"):
@@ -170,6 +171,9 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
         if key is not None and (rec := read_record(ws.ledger, key)) is not None:
             ws.say(f"eth_ucy {scene} seed {seed}: from the ledger ({ws.ledger / key}.json, {rec['about']['recorded']})")
             runs.append({**rec["run"], "ledger": provenance(rec)})
+            continue
+        if ws.recorded_only:
+            ws.say(f"eth_ucy {scene} seed {seed}: not in the ledger, left out (recorded runs only)")
             continue
         run = ws.train(cfg, markers["train"], markers["val"], f"eth_ucy {scene} seed {seed}")
         ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)

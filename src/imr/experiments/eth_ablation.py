@@ -69,7 +69,8 @@ def variant_summary(per_scene: Mapping[str, dict]) -> dict[str, dict]:
             "seeds": len(runs),
             "val_epoch": float(np.mean([v["epoch"] for v in known])) if known else float("nan"),
             "val_minADE20": float(np.mean([v["minADE20"] for v in known])) if known else float("nan"),
-            "val_minFDE20": float(np.mean([v["minFDE20"] for v in known])) if len(known) == len(vals) else float("nan"),
+            "val_minFDE20": float(np.mean([v["minFDE20"] for v in known])) if known and len(known) == len(vals)
+            else float("nan"),
             **{f"test_{m}": seed_mean(runs, "peers", m) for m in (f"minADE{K}", f"minFDE{K}", f"jointFDE{K}")},
             "train_cpu_seconds": float(np.mean(cpu)) if cpu and None not in cpu else None,
         }
@@ -104,8 +105,13 @@ def ablation_table(summaries: Mapping[str, Mapping[str, dict]], chosen: Mapping[
     for variant, per_scene in summaries.items():
         a, value = variant.split("=", 1)
         mean = np.mean([s["val_minFDE20"] for s in per_scene.values()])
-        mark = f"**{mean:.3f}** (chosen)" if chosen.get(a) == variant else f"{mean:.3f}"
+        mark = ("— (a scene not run)" if mean != mean else
+                f"**{mean:.3f}** (chosen)" if chosen.get(a) == variant else f"{mean:.3f}")
         for scene, s in per_scene.items():
+            if not s["seeds"]:  # --recorded: no run of this variant and scene yet
+                lines.append(f"| {a} | {value} | `{' '.join(VARIANTS[variant])}` | {scene} | 0 | not run | — | — | — "
+                             f"| — | — | {mark} |")
+                continue
             cpu = "—" if s["train_cpu_seconds"] is None else f"{s['train_cpu_seconds']:.0f}"
             lines.append(f"| {a} | {value} | `{' '.join(VARIANTS[variant])}` | {scene} | {s['seeds']} | "
                          f"{s['val_epoch']:.1f} | {s['val_minADE20']:.3f} / {s['val_minFDE20']:.3f} | "

@@ -3,7 +3,9 @@
 ``per_scene[scene]`` is `imr.experiments.eth.scene_runs`: ``runs`` (one per seed, each with
 ``metrics[protocol]``, ``curve``, ``train_seconds``, ``steps``), ``constant_velocity``
 (``[protocol]``), ``steps_per_epoch`` and ``windows``. Seeds are averaged per scene first; the
-average column is the mean over the five scenes (as the published rows).
+average column is the mean over the five scenes (as the published rows), given only where every
+scene has a run. A scene without runs (``--recorded`` before its runs are finished) is shown as
+not run ("—"); its constant-velocity row is still scored.
 """
 
 from __future__ import annotations
@@ -21,7 +23,10 @@ K = 20  # the benchmark's samples per pedestrian
 
 
 def seed_mean(runs: list[dict], protocol: str, metric: str) -> tuple[float, float]:
-    """(mean, sample std; NaN with one seed) of ``metric`` under ``protocol`` over the seeds' runs."""
+    """(mean, sample std; NaN with one seed) of ``metric`` under ``protocol`` over the seeds' runs
+    (both NaN without runs)."""
+    if not runs:
+        return float("nan"), float("nan")
     v = np.array([r["metrics"][protocol][metric] for r in runs], np.float64)
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan")
 
@@ -35,13 +40,15 @@ def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[st
     scenes = list(per_scene)
     rows = {
         f"IMR (this project, K={K})": {s: (seed_mean(per_scene[s]["runs"], protocol, f"minADE{K}")[0],
-                                           seed_mean(per_scene[s]["runs"], protocol, f"minFDE{K}")[0]) for s in scenes},
+                                           seed_mean(per_scene[s]["runs"], protocol, f"minFDE{K}")[0])
+                                       for s in scenes if per_scene[s]["runs"]},
         "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"][protocol]["minADE1"],
                                                      per_scene[s]["constant_velocity"][protocol]["minFDE1"]) for s in scenes},
     }
     if tuple(sorted(scenes)) == tuple(sorted(ETH_UCY_SCENES)):
         for row in rows.values():
-            row["avg"] = tuple(float(np.mean([row[s][i] for s in scenes])) for i in (0, 1))
+            if all(s in row for s in scenes):  # no average over a subset of the scenes
+                row["avg"] = tuple(float(np.mean([row[s][i] for s in scenes])) for i in (0, 1))
     return rows
 
 
@@ -64,6 +71,12 @@ def detail_table(per_scene: Mapping[str, dict]) -> str:
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for s, p in per_scene.items():
         runs = p["runs"]
+        if not runs:
+            for proto in PROTOCOLS:
+                cv = p["constant_velocity"][proto]
+                lines.append(f"| {s} | {proto} | {cv['num_pedestrians']} ({cv['num_windows']}) | not run | — | — | — "
+                             f"| — | {cv['minADE1']:.3f}/{cv['minFDE1']:.3f} | 0 | — | — | — |")
+            continue
         epochs = np.mean([r["steps"] for r in runs]) / p["steps_per_epoch"]
         wall, cpu = (_known_mean([r.get(k) for r in runs]) for k in ("train_seconds", "train_cpu_seconds"))
         for proto in PROTOCOLS:
@@ -101,7 +114,7 @@ def curve_table(per_scene: Mapping[str, dict]) -> str:
     """Val minADE20/minFDE20 against epochs (first seed's run of every scene)."""
     lines = ["| scene | epoch | val minADE20 (AV2) | val minFDE20 |", "|---|---|---|---|"]
     for s, p in per_scene.items():
-        for c in p["runs"][0]["curve"]:
+        for c in (p["runs"][0]["curve"] if p["runs"] else []):
             lines.append(f"| {s} | {c['epoch']:.2f} | {c['minADE20']:.3f} | {c['minFDE20']:.3f} |")
     return "\n".join(lines)
 
@@ -128,8 +141,8 @@ def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict]
     res.sections.append("Learning curves (validation on the held-out scene's val/ split during training; "
                         "best.ckpt is the lowest val minFDE20):\n\n" + curve_table(per_scene))
     res.data = {"per_scene": per_scene, "published": published, "ours": ours, "headline": headline}
-    bars = {name: {s: row[s][1] for s in scenes} for name, row in {**published, **ours["peers"]}.items()}
+    bars = {name: {s: row[s][1] for s in scenes if s in row} for name, row in {**published, **ours["peers"]}.items()}
     res.figures.append(eth_bar_plot(out / "eth_ucy_minfde20.png", bars, scenes, "ETH/UCY leave-one-out, minFDE20 (peers' test set)"))
-    curves = {s: p["runs"][0]["curve"] for s, p in per_scene.items()}
+    curves = {s: p["runs"][0]["curve"] for s, p in per_scene.items() if p["runs"]}
     if any(len(c) > 1 for c in curves.values()):
         res.figures.append(eth_curve_plot(out / "eth_ucy_learning_curve.png", curves, "ETH/UCY val minFDE20 against epochs"))

@@ -33,7 +33,8 @@ ETH_EXPERIMENTS = ("eth_ucy", "eth_ablation")  # the ones --scenes and --set app
 def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
                  scenes: Sequence[str] | None = None, protocol: str | None = None,
                  forms: Sequence[str] | None = None, overrides: Sequence[str] | None = None,
-                 variants: Sequence[str] | None = None, ledger: str | os.PathLike | None = None) -> str:
+                 variants: Sequence[str] | None = None, ledger: str | os.PathLike | None = None,
+                 recorded_only: bool = False) -> str:
     """The ``imr experiment`` command that (re)generates this result."""
     cmd = ["imr", "experiment", name, "--out", str(out), "--budget", budget]
     if seeds:
@@ -48,6 +49,8 @@ def command_line(name: str, out: Path, budget: str, seeds: Sequence[int] | None,
         cmd += ["--variants", *variants]
     if ledger is not None:
         cmd += ["--ledger", str(ledger)]
+    if recorded_only:
+        cmd += ["--recorded"]
     for kv in overrides or ():
         cmd += ["--set", kv]
     return shlex.join(cmd)
@@ -65,9 +68,10 @@ def variant_name(name: str, overrides: Sequence[str], selection: Sequence[str] =
 
 def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
                     protocol: str | None, forms: Sequence[str] | None,
-                    variants: Sequence[str] | None = None) -> list[str]:
-    """``key=value`` items for the options that narrow an invocation (lists joined by ``+``)."""
-    items = []
+                    variants: Sequence[str] | None = None, recorded_only: bool = False) -> list[str]:
+    """``key=value`` items for the options that narrow an invocation (lists joined by ``+``;
+    ``recorded`` for a table of the ledger's runs only)."""
+    items = ["recorded"] if recorded_only else []
     if forms:
         items.append("forms=" + "+".join(dict.fromkeys(forms)))
     if variants:
@@ -85,7 +89,7 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
                    log: TextIO | None = None, scenes: Sequence[str] | None = None,
                    protocol: str | None = None, forms: Sequence[str] | None = None,
                    overrides: Sequence[str] | None = None, variants: Sequence[str] | None = None,
-                   ledger: str | os.PathLike | None = None) -> Path:
+                   ledger: str | os.PathLike | None = None, recorded_only: bool = False) -> Path:
     """Run experiment ``name`` into ``out`` (sub-runs reused from ``out/work/<budget>``); returns
     the path of ``out/<variant_name>/results.md``. ``seeds`` replace the budget's seeds (ensemble: members;
     eth_ucy: its ``eth_seeds``); ``scenes`` (eth_ucy only) a subset of the budget's leave-one-out
@@ -98,7 +102,10 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     ``scenes``, ``protocol``, ``forms`` or ``variants`` (e.g.
     ``out/learning_curve-forms=kinematic,seeds=1``), so that it never overwrites another's.
     ``ledger`` (eth_ucy and eth_ablation): the run ledger runs are read from and recorded in
-    (`imr.experiments.ledger`); it changes no result, so it is not part of the folder name."""
+    (`imr.experiments.ledger`); it changes no result, so it is not part of the folder name.
+    ``recorded_only`` (with ``ledger``): train nothing, and tabulate the runs the ledger holds
+    (the rest shown as not run), into ``out/<name>-recorded...``: a table of work spread over
+    sittings, safe to make while other processes train the missing runs."""
     table = _experiments()
     if name not in table:
         raise ValueError(f"unknown experiment {name!r}; choose one of {list(EXPERIMENTS)}")
@@ -130,20 +137,23 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
             raise ValueError(f"--ledger is for eth_ucy and eth_ablation only; got it for {name}")
         if Path(ledger).exists() and not Path(ledger).is_dir():
             raise ValueError(f"--ledger {ledger}: not a folder")
+    if recorded_only and ledger is None:
+        raise ValueError("--recorded reads the runs of a run ledger: give --ledger (e.g. results/ledger)")
     out = Path(out)
     if seeds is not None and name == "ensemble" and len(seeds) < 2:
         raise ValueError("ensemble: give at least 2 --seeds (ensemble members)")
     default_seeds = {"ensemble": b.ensemble_seeds, "eth_ucy": b.eth_seeds, "eth_ablation": b.eth_seeds}.get(name, b.seeds)
     use_seeds = tuple(seeds) if seeds else default_seeds
     ws = Workspace(out / "work" / b.name, b, sys.stderr if log is None else log,
-                   None if ledger is None else Path(ledger))
-    exp_dir = out / variant_name(name, overrides or (), selection_items(seeds, scenes, protocol, forms, variants))
+                   None if ledger is None else Path(ledger), recorded_only=recorded_only)
+    exp_dir = out / variant_name(name, overrides or (),
+                                 selection_items(seeds, scenes, protocol, forms, variants, recorded_only))
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = table[name](ws, exp_dir, use_seeds)
     seconds = time.perf_counter() - t0
     machine = machine_info()
-    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides, variants, ledger)
+    cmd = command_line(name, out, b.name, seeds, scenes, protocol, forms, overrides, variants, ledger, recorded_only)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [f"# {name} (budget {b.name})", "",
             f"Regenerate: `{cmd}` (finished sub-runs in `{ws.root}` are reused).", "",

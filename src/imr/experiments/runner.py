@@ -92,6 +92,8 @@ class Workspace:
     log: TextIO = field(default_factory=lambda: sys.stderr)
     ledger: Path | None = None
     """the run ledger ETH/UCY runs are read from and recorded in (`imr.experiments.ledger`), or None"""
+    recorded_only: bool = False
+    """ETH/UCY: train nothing; report the runs ``ledger`` holds and leave the others out"""
     _synth: dict | None = None
     _truth: list | None = None
 
