@@ -136,8 +136,8 @@ def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict]
     res.sections.append("Per scene and protocol (seed mean ± std; interval: 95 % bootstrap over test pedestrians, "
                         "mean over seeds; AV2 ADE = ADE of the lowest-FDE mode; joint = per-window best of 20):\n\n"
                         + detail_table(per_scene))
-    res.sections.append("Where each run comes from (a ledger record is a run finished in an earlier sitting; "
-                        "`imr.experiments.ledger`):\n\n" + provenance_table(per_scene))
+    res.sections.append("Where each run comes from (a ledger record is a run another invocation finished, in this "
+                        "sitting or an earlier one; `imr.experiments.ledger`):\n\n" + provenance_table(per_scene))
     res.sections.append("Learning curves (validation on the held-out scene's val/ split during training; "
                         "best.ckpt is the lowest val minFDE20):\n\n" + curve_table(per_scene))
     res.data = {"per_scene": per_scene, "published": published, "ours": ours, "headline": headline}
