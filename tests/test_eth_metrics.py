@@ -23,6 +23,7 @@ def _fake_eth(offset: float):
         pos = np.stack([np.stack([t, np.full_like(t, y)], -1) for y in ys])  # [A, 20, 2]
         ids = np.array([f"{sid}p{i}" for i in range(len(ys))], object)
         agents = SimpleNamespace(position=pos, valid=np.ones((len(ys), T_h + T), bool), track_id=ids,
+                                 velocity=np.broadcast_to([2.5, 0.0], pos.shape),  # 1 m per 0.4 s step
                                  category=np.full(len(ys), int(TrackCategory.SCORED_TRACK)))
         scenes.append(SimpleNamespace(scenario_id=sid, num_history=T_h, agents=agents))
         fut = pos[:, T_h:]  # [A, 12, 2]
@@ -82,6 +83,63 @@ def test_bootstrap_interval_covers_the_mean_and_shrinks_with_n():
     assert bhi - blo < (hi - lo) / 4  # ~ 1 / sqrt(n)
     assert bootstrap_interval(small, 200, seed=3) == bootstrap_interval(small, 200, seed=3)
     assert all(math.isnan(x) for x in bootstrap_interval(np.array([]), 10))
+
+
+def _fake_speeds(peds):
+    """One window per entry of ``peds``: ``(window, speed, travel, shifts)`` groups pedestrians by
+    window id; each stands at the origin with velocity ``(speed, 0)`` at the last observed step,
+    then walks in a straight line to ``(travel, 0)``; world k is the truth shifted by
+    ``shifts[k]`` metres in y (so its FDE and ADE are ``|shifts[k]|``)."""
+    from imr.constants import TrackCategory
+
+    T_h, T = 8, 12
+    by_window: dict[str, list] = {}
+    for w, speed, travel, shifts in peds:
+        by_window.setdefault(w, []).append((speed, travel, shifts))
+    scenes, preds = [], {}
+    for w, group in by_window.items():
+        A = len(group)
+        pos = np.zeros((A, T_h + T, 2))
+        pos[:, T_h:, 0] = np.array([g[1] for g in group])[:, None] * np.linspace(1 / T, 1, T)
+        vel = np.zeros((A, T_h + T, 2))
+        vel[:, T_h - 1, 0] = [g[0] for g in group]
+        ids = np.array([f"{w}p{i}" for i in range(A)], object)
+        agents = SimpleNamespace(position=pos, velocity=vel, valid=np.ones((A, T_h + T), bool), track_id=ids,
+                                 category=np.full(A, int(TrackCategory.SCORED_TRACK)))
+        scenes.append(SimpleNamespace(scenario_id=w, num_history=T_h, agents=agents))
+        dy = np.array([g[2] for g in group], float)  # [A, K]
+        traj = pos[:, None, T_h:] + np.stack([np.zeros_like(dy), dy], -1)[:, :, None]  # [A, K, 12, 2]
+        lookup = {i: n for n, i in enumerate(ids)}
+        preds[w] = SimpleNamespace(trajectory=traj, mode_probability=np.full(dy.shape, 1 / dy.shape[1]),
+                                   agent_index=lambda q, lookup=lookup: np.array([lookup[i] for i in q]))
+    return SimpleNamespace(num_future=T, scene=lambda sid: preds[sid]), scenes
+
+
+def test_speed_breakdown_bins_by_hand():
+    from imr.experiments.eth_metrics import speed_breakdown
+
+    # w0: a standing pedestrian who stays, one who then walks 3 m, a 1 m/s walker; w1: a fast
+    # walker alone (the peers score it, Social-GAN does not). Best-of-2 FDE: 0.1, 0.6, 0.2, 1.0.
+    pset, scenes = _fake_speeds([("w0", 0.0, 0.1, (0.1, 0.5)), ("w0", 0.1, 3.0, (2.0, -0.6)),
+                                 ("w0", 1.0, 4.0, (0.2, 0.3)), ("w1", 2.0, 8.0, (1.0, 1.5))])
+    rows = speed_breakdown(pset, scenes, edges=(0.2, 0.8, 1.5))
+    assert [r["label"] for r in rows] == ["< 0.2 m/s", "0.2-0.8 m/s", "0.8-1.5 m/s", ">= 1.5 m/s",
+                                          "< 0.2 m/s, then moves > 1 m"]
+    assert [r["num"] for r in rows] == [2, 0, 1, 1, 1]
+    total = 0.1 + 0.6 + 0.2 + 1.0
+    np.testing.assert_allclose([rows[i]["minFDE2"] for i in (0, 2, 3, 4)], [0.35, 0.2, 1.0, 0.6])
+    np.testing.assert_allclose([rows[i]["minADE2"] for i in (0, 2, 3, 4)], [0.35, 0.2, 1.0, 0.6])
+    np.testing.assert_allclose([rows[i]["fde_share"] for i in (0, 2, 3, 4)], np.array([0.7, 0.2, 1.0, 0.6]) / total)
+    assert sum(r["fde_share"] for r in rows[:4]) == pytest.approx(1.0)  # the speed bins partition the scene
+    assert rows[0]["share"] == pytest.approx(0.5) and rows[4]["travel"] == pytest.approx(3.0)
+    assert rows[1]["num"] == 0 and math.isnan(rows[1]["minFDE2"]) and rows[1]["fde_share"] == 0.0
+    sgan = speed_breakdown(pset, scenes, edges=(0.2, 0.8, 1.5), protocol="sgan")
+    assert [r["num"] for r in sgan] == [2, 0, 1, 0, 1]  # the lone fast walker's window is dropped
+    with pytest.raises(ValueError, match="increasing"):
+        speed_breakdown(pset, scenes, edges=(0.8, 0.2))
+    lone, lone_scenes = _fake_speeds([("w1", 2.0, 8.0, (1.0, 1.5))])
+    with pytest.raises(ValueError, match="protocol 'sgan'"):
+        speed_breakdown(lone, lone_scenes, protocol="sgan")
 
 
 def test_published_rows_parse_the_shared_readme(shared_data):

@@ -31,6 +31,11 @@ from imr.evaluation.metrics import displacement_errors, single_agent_errors
 BOOTSTRAP_LEVEL = 0.95
 BOOTSTRAP_CHUNK = 64  # resamples drawn at once (memory: chunk x pedestrians indices)
 BOOTSTRAPPED = ("minADE", "minFDE")  # metric stems that get an interval
+# Edges of the last observed speed's bins for `speed_breakdown`, m/s: standing; slow below the
+# kinematic anchors' still-step floor (0.2 m per 0.4 s step, configs/eth_ucy.yaml's
+# `anchor_min_step`); slow; walking (most of zara1 and zara2); fast.
+SPEED_EDGES_MPS = (0.2, 0.5, 0.8, 1.5)
+MOVES_AWAY_M = 1.0  # "standing, then moves": the final true position this far from the last observed
 
 
 def bootstrap_interval(values: np.ndarray, num: int, seed: int = 0, level: float = BOOTSTRAP_LEVEL
@@ -52,9 +57,11 @@ def bootstrap_interval(values: np.ndarray, num: int, seed: int = 0, level: float
 def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
     """Every scored pedestrian with a full future: ``traj [N, K, T, 2]``, ``gt [N, T, 2]``,
     ``prob [N, K]``, ``window [N]`` (index of its window in ``scenes``), ``size [N]`` (pedestrians
-    of its window)."""
+    of its window), ``speed [N]`` (m/s, the reader's causal velocity at the last observed step,
+    what the model and constant velocity see) and ``travel [N]`` (m, last observed position to
+    the final true one)."""
     T = pset.num_future
-    traj, gt, prob, window, size = [], [], [], [], []
+    traj, gt, prob, window, size, speed, travel = [], [], [], [], [], [], []
     for w, scene in enumerate(scenes):
         H = scene.num_history
         fut, valid = scene.agents.position[:, H : H + T], scene.agents.valid[:, H : H + T]
@@ -69,10 +76,13 @@ def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
         prob.append(pred.mode_probability[idx])
         window.append(np.full(int(sel.sum()), w))
         size.append(np.full(int(sel.sum()), len(scene.agents.track_id)))
+        speed.append(np.linalg.norm(scene.agents.velocity[sel, H - 1], axis=-1))
+        travel.append(np.linalg.norm(fut[sel, -1] - scene.agents.position[sel, H - 1], axis=-1))
     if not traj:
         raise ValueError("no scored pedestrian with a full future in these scenes")
     return {"traj": np.concatenate(traj), "gt": np.concatenate(gt), "prob": np.concatenate(prob),
-            "window": np.concatenate(window), "size": np.concatenate(size)}
+            "window": np.concatenate(window), "size": np.concatenate(size), "speed": np.concatenate(speed),
+            "travel": np.concatenate(travel)}
 
 
 def errors(traj: np.ndarray, gt: np.ndarray, prob: np.ndarray, window: np.ndarray) -> dict[str, np.ndarray]:
@@ -110,4 +120,39 @@ def protocol_metrics(pset: Any, scenes: Sequence, num_bootstrap: int = 0,
         row |= {"num_pedestrians": int(keep.sum()), "num_windows": int(np.unique(g["window"][keep]).size),
                 "num_worlds": int(g["traj"].shape[1])}
         out[protocol] = row
+    return out
+
+
+def speed_breakdown(pset: Any, scenes: Sequence, edges: Sequence[float] = SPEED_EDGES_MPS,
+                    protocol: str = "peers") -> list[dict[str, Any]]:
+    """Where the error sits: the pedestrians of ``protocol`` binned by last observed speed
+    (``[edges[i-1], edges[i])`` m/s, open at both ends), plus the standing ones (below
+    ``edges[0]``) whose final true position is more than `MOVES_AWAY_M` away. One row per bin:
+    ``label``, ``num`` pedestrians, ``share`` of them, ``minADE{K}`` / ``minFDE{K}`` (the peers'
+    definitions, `errors`), ``fde_share`` (the bin's part of the summed minFDE{K}: what the bin
+    contributes to the scene's number), ``travel`` (mean metres to the final true position).
+    Empty bins get NaN metrics."""
+    if list(edges) != sorted(edges) or len(edges) < 1:
+        raise ValueError(f"speed edges must be increasing, got {list(edges)}")
+    g = gather(pset, scenes)
+    keep = np.array([keep_window(int(n), protocol) for n in g["size"]], bool)  # [N]
+    if not keep.any():
+        raise ValueError(f"no pedestrian of these scenes is scored under protocol {protocol!r}")
+    g = {k: v[keep] for k, v in g.items()}
+    errs = errors(g["traj"], g["gt"], g["prob"], g["window"])
+    K = int(g["traj"].shape[1])
+    ade, fde = errs[f"minADE{K}"], errs[f"minFDE{K}"]
+    bounds = [-np.inf, *edges, np.inf]
+    rows = [(f"{lo:g}-{hi:g} m/s" if np.isfinite(lo) and np.isfinite(hi) else
+             f"< {hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s",
+             (g["speed"] >= lo) & (g["speed"] < hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+    rows.append((f"< {edges[0]:g} m/s, then moves > {MOVES_AWAY_M:g} m",
+                 (g["speed"] < edges[0]) & (g["travel"] > MOVES_AWAY_M)))
+    total = float(fde.sum())
+    out = []
+    for label, sel in rows:
+        n = int(sel.sum())
+        ade_b, fde_b, travel_b = (float(v[sel].mean()) if n else float("nan") for v in (ade, fde, g["travel"]))
+        out.append({"label": label, "num": n, "share": n / len(fde), f"minADE{K}": ade_b, f"minFDE{K}": fde_b,
+                    "fde_share": float(fde[sel].sum()) / total if total > 0 else float("nan"), "travel": travel_b})
     return out
