@@ -164,8 +164,9 @@ def test_heads_compute_in_float32_under_bf16_autocast():
     ref, ref_s = accumulate(*map(lambda t: [t], head(h)), cfg.min_scale)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         loc, scale = accumulate(*map(lambda t: [t], head(h)), cfg.min_scale)
-        assert float(ref[..., -1, 0].detach().abs().min()) > 80.0
         assert loc.dtype == torch.float32
+    ref, ref_s, loc, scale = (t.detach() for t in (ref, ref_s, loc, scale))
+    assert float(ref[..., -1, 0].abs().min()) > 80.0
     assert float((loc - ref).abs().max()) < 1e-3
     assert float((scale - ref_s).abs().max()) < 1e-3
 
