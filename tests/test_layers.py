@@ -1,5 +1,5 @@
-"""Properties of the model's building blocks: masked softmax, attention, neighbour sets,
-relative features, Fourier / pair embeddings."""
+"""Properties of the model's building blocks: masked softmax, attention, relative features,
+Fourier / pair embeddings (neighbour sets: `test_neighbors`)."""
 
 from __future__ import annotations
 
@@ -13,13 +13,9 @@ from imr.model.attention import RelationAttention, self_attention
 from imr.model.layers import FourierEmbedding, embed_pairs, gather_senders, relative_features
 from imr.model.ops import masked_softmax
 from imr.model.senders import scene_rows
-from imr.model.neighbors import (
-    count_in_radius, neighbor_set_stats, radius_neighbors, temporal_neighbors,
-)
-
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 def test_masked_softmax_matches_softmax_on_valid_and_zero_rows_are_finite():
     g = torch.Generator().manual_seed(0)
@@ -94,63 +90,6 @@ def test_attention_is_permutation_invariant_over_senders():
     perm = torch.randperm(6, generator=g)
     torch.testing.assert_close(layer(x, k, v, valid),
                                layer(x, k[:, perm], v[:, perm], valid[:, perm]))
-
-
-def _brute_neighbors(rp, rv, sp, sv, radius, e, exclude_self):
-    out = []
-    for q in range(rp.shape[0]):
-        d = np.linalg.norm(sp - rp[q], axis=-1)
-        ok = sv & rv[q] & (d <= radius)
-        if exclude_self:
-            ok[q] = False
-        cand = np.nonzero(ok)[0]
-        out.append(list(cand[np.argsort(d[cand], kind="stable")][:e]))
-    return out
-
-
-@pytest.mark.parametrize("exclude_self", [False, True])
-@pytest.mark.parametrize("e", [3, 12])
-def test_radius_neighbors_matches_brute_force(exclude_self, e):
-    g = torch.Generator().manual_seed(4)
-    pos = torch.rand(2, 9, 2, generator=g, dtype=torch.float64) * 20
-    valid = torch.rand(2, 9, generator=g) > 0.2
-    idx, ok = radius_neighbors(pos, valid, pos, valid, 8.0, e, exclude_self=exclude_self)
-    assert idx.shape == (2, 9, e) and ok.shape == (2, 9, e)
-    counts = count_in_radius(pos, valid, pos, valid, 8.0, exclude_self=exclude_self)
-    for b in range(2):
-        ref = _brute_neighbors(pos[b].numpy(), valid[b].numpy(), pos[b].numpy(),
-                               valid[b].numpy(), 8.0, e, exclude_self)
-        for q in range(9):
-            got = idx[b, q][ok[b, q]].tolist()
-            assert got == ref[q]
-            assert ok[b, q].sum() == min(int(counts[b, q]), e)
-            assert not ok[b, q, len(got):].any()  # valid slots come first
-
-
-def test_radius_neighbors_with_no_senders_and_fewer_than_e():
-    recv = torch.zeros(1, 3, 2)
-    rv = torch.ones(1, 3, dtype=torch.bool)
-    idx, ok = radius_neighbors(recv, rv, torch.zeros(1, 0, 2), torch.zeros(1, 0, dtype=torch.bool),
-                               10.0, 4)
-    assert idx.shape == (1, 3, 4) and not ok.any()
-    send = torch.tensor([[[1.0, 0.0], [50.0, 0.0]]])
-    idx, ok = radius_neighbors(recv, rv, send, torch.ones(1, 2, dtype=torch.bool), 10.0, 4)
-    assert ok.sum(-1).tolist() == [[1, 1, 1]] and idx[..., 0].tolist() == [[0, 0, 0]]
-
-
-def test_temporal_neighbors_are_own_previous_steps():
-    valid = torch.tensor([[True, True, False, True, True]])
-    idx, ok = temporal_neighbors(valid, 2)
-    assert idx.tolist() == [[0, 0], [0, 0], [1, 0], [2, 1], [3, 2]]
-    assert ok.tolist() == [[[False, False], [True, False], [False, False], [False, True],
-                            [True, False]]]
-
-
-def test_neighbor_set_stats_counts_kept_dropped_padding():
-    counts = torch.tensor([0, 2, 6])
-    s = neighbor_set_stats(counts, torch.tensor([True, True, True]), 4)
-    assert s["kept"] == pytest.approx(6 / 8) and s["dropped"] == pytest.approx(2 / 8)
-    assert s["padding"] == pytest.approx((4 + 2 + 0) / 12) and s["max"] == 6
 
 
 def test_relative_features_by_hand_and_invariance():
@@ -290,18 +229,6 @@ def test_dense_self_attention_paths_agree_in_values_and_gradients():
         torch.testing.assert_close(self_attention(fused.eval(), x), outs[0])
 
 
-def test_trimmed_neighbor_sets_keep_every_valid_pair():
-    g = torch.Generator().manual_seed(10)
-    pos = torch.rand(2, 30, 2, generator=g) * 100
-    valid = torch.rand(2, 30, generator=g) > 0.2
-    idx, ok = radius_neighbors(pos, valid, pos, valid, 20.0, 25, exclude_self=True)
-    tidx, tok = radius_neighbors(pos, valid, pos, valid, 20.0, 25, exclude_self=True, trim=True)
-    e = tok.shape[-1]
-    assert e == int(ok.sum(-1).max()) < 25
-    assert not ok[..., e:].any()
-    assert torch.equal(tidx[tok], idx[..., :e][ok[..., :e]])
-
-
 def test_relation_space_attention_equals_attention_on_projected_relations():
     layer = _attn()
     g = torch.Generator().manual_seed(11)
@@ -381,7 +308,7 @@ def test_lstm_init_orthogonal_recurrence_and_forget_bias_one():
     torch.testing.assert_close(lstm.bias_ih_l0.detach(), expected)
     torch.testing.assert_close(lstm.bias_hh_l0.detach(), torch.zeros(4 * h))
     bound = math.sqrt(6.0 / (8 + h))  # Xavier-uniform per gate block
-    assert float(lstm.weight_ih_l0.abs().max()) <= bound
+    assert float(lstm.weight_ih_l0.detach().abs().max()) <= bound
 
 
 def test_segment_softmax_equals_masked_softmax_on_the_padded_layout():
