@@ -19,10 +19,12 @@ predictions: the peers' (every pedestrian) and Social-GAN's (windows of >= 2 ped
 
 Seeds (``Budget.eth_seeds`` or ``--seeds``): one run each; tables give the mean over seeds
 (± the std with two or more) and the 95 % bootstrap interval over pedestrians (mean over
-seeds of its endpoints). Learning curves: the val/minADE20 and val/minFDE20 the runs logged
-(``csv/metrics.csv``) against epochs. Every sub-run (cache, training, predictions, metrics) is
-reused by the next invocation with the same budget and ``--out``; with a run ledger
-(``--ledger``, `imr.experiments.ledger`) a finished run is also reused where its folder is gone.
+seeds of its endpoints); with two or more seeds, also their ensemble (each pedestrian's modes of
+every seed merged into 20, `imr.experiments.eth_ensemble`) as its own row. Learning curves: the
+val/minADE20 and val/minFDE20 the runs logged (``csv/metrics.csv``) against epochs. Every
+sub-run (cache, training, predictions, metrics) is reused by the next invocation with the same
+budget and ``--out``; with a run ledger (``--ledger``, `imr.experiments.ledger`) a finished run
+is also reused where its folder is gone.
 
 The published rows are read from the shared data README (not copied into the code).
 """
@@ -42,13 +44,14 @@ from imr.data.cache import SceneCache, prep
 from imr.experiments.eth_metrics import protocol_metrics
 from imr.experiments.eth_report import add_sections
 from imr.experiments.ledger import ledger_key, provenance, read_record, write_record
-from imr.experiments.runner import CPU_TRAINER, Workspace
+from imr.experiments.eth_ensemble import seed_ensemble
+from imr.experiments.runner import CPU_TRAINER, TrainedRun, Workspace
 from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
 from imr.inference.checkpoint import load_model
 from imr.paths import REPO_ROOT, shared_data_dir
 from imr.pipeline.markers import done, stage_key, write_marker
-from imr.pipeline.stages import train_clocks
+from imr.pipeline.stages import train_clocks, train_key
 from imr.training.run_config import RunConfig
 
 ETH_CONFIG = REPO_ROOT / "configs" / "eth_ucy.yaml"
@@ -154,6 +157,23 @@ def learning_curve(run_dir: Path, steps_per_epoch: int) -> list[dict[str, float]
     return rows
 
 
+def run_predictions(ws: Workspace, run: TrainedRun, markers: dict, test: SceneCache):
+    """(PredictionSet, path) of ``run``'s best.ckpt on the test split (reused by key)."""
+    ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
+    return ws.predict(load_model(ckpt), test, stage_key("predict", run.marker, markers["test"], ckpt.name),
+                      f"imr:{ckpt}")
+
+
+def finished_run_predictions(ws: Workspace, cfg, markers: dict, test: SceneCache) -> Path | None:
+    """The test predictions of the run of ``cfg`` if its finished folder is in this workspace
+    (reused, or predicted from its best.ckpt), else None: a ledger run's files for the ensemble."""
+    key = train_key(cfg, markers["train"], markers["val"])
+    run_dir = Path(cfg.run_root) / key  # where `Workspace.train` puts it
+    if (marker := done(run_dir, key)) is None:
+        return None
+    return run_predictions(ws, TrainedRun(run_dir, marker, cfg, ""), markers, test)[1]
+
+
 def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
     """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``.
     With ``ws.recorded_only`` only the seeds the ledger holds (``runs`` may be empty)."""
@@ -164,36 +184,40 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
     ws.say(f"eth_ucy {scene}: windows " + ", ".join(f"{s}={markers[s]['num_scenes']}" for s in caches))
     test = SceneCache(caches["test"])
     per_epoch = batches_per_epoch(ws, caches["train"])
-    runs = []
+    runs, keys, paths = [], [], []
     for seed in seeds:
         cfg = eth_config(ws, scene, caches, seed)
         key = None if ws.ledger is None else ledger_key(cfg, markers, "best.ckpt")
         if key is not None and (rec := read_record(ws.ledger, key)) is not None:
             ws.say(f"eth_ucy {scene} seed {seed}: from the ledger ({ws.ledger / key}.json, {rec['about']['recorded']})")
             runs.append({**rec["run"], "ledger": provenance(rec)})
+            keys.append(key)
+            ensemble_member = len(seeds) > 1 and not ws.recorded_only
+            paths.append(finished_run_predictions(ws, cfg, markers, test) if ensemble_member else None)
             continue
         if ws.recorded_only:
             ws.say(f"eth_ucy {scene} seed {seed}: not in the ledger, left out (recorded runs only)")
             continue
         run = ws.train(cfg, markers["train"], markers["val"], f"eth_ucy {scene} seed {seed}")
-        ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
         t0 = time.perf_counter()
-        pset, path = ws.predict(load_model(ckpt), test, stage_key("predict", run.marker, markers["test"], ckpt.name),
-                                f"imr:{ckpt}")
+        pset, path = run_predictions(ws, run, markers, test)
         metrics = ws.metrics(path, lambda: protocol_metrics(pset, test, b.eth_bootstrap)
                              | {"predict_seconds": time.perf_counter() - t0})
-        runs.append({"seed": seed, "metrics": metrics, "checkpoint": ckpt.name, "run_dir": str(run.run_dir),
-                     **train_clocks(run.marker), "steps": run.marker["global_step"],
+        runs.append({"seed": seed, "metrics": metrics, "checkpoint": run.checkpoint("best").name,
+                     "run_dir": str(run.run_dir), **train_clocks(run.marker), "steps": run.marker["global_step"],
                      "curve": learning_curve(run.run_dir, per_epoch)})
+        keys.append(key)
+        paths.append(path)
         if key is not None:
             about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides),
                      "trained_by": (run.marker.get("code") or {}).get("commit")}
             rec = write_record(ws.ledger, key, runs[-1], about)
             runs[-1]["ledger"] = provenance(rec)
+    ens = seed_ensemble(ws, scene, [r["seed"] for r in runs], keys, paths, test)
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
     cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))
-    return {"runs": runs, "constant_velocity": cv, "steps_per_epoch": per_epoch,
+    return {"runs": runs, "ensemble": ens, "constant_velocity": cv, "steps_per_epoch": per_epoch,
             "windows": {s: markers[s]["num_scenes"] for s in caches}}
 
 

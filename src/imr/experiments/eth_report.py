@@ -1,8 +1,9 @@
 """Tables and figures of the ``eth_ucy`` experiment (`imr.experiments.eth`) from its per-scene runs.
 
 ``per_scene[scene]`` is `imr.experiments.eth.scene_runs`: ``runs`` (one per seed, each with
-``metrics[protocol]``, ``curve``, ``train_seconds``, ``steps``), ``constant_velocity``
-(``[protocol]``), ``steps_per_epoch`` and ``windows``. Seeds are averaged per scene first; the
+``metrics[protocol]``, ``curve``, ``train_seconds``, ``steps``), ``ensemble`` (the seed ensemble,
+`imr.experiments.eth_ensemble`, or None), ``constant_velocity`` (``[protocol]``),
+``steps_per_epoch`` and ``windows``. Seeds are averaged per scene first; the
 average column is the mean over the five scenes (as the published rows), given only where every
 scene has a run. A scene without runs (``--recorded`` before its runs are finished) is shown as
 not run ("—"); its constant-velocity row is still scored.
@@ -20,6 +21,7 @@ from imr.experiments.plots import eth_bar_plot, eth_curve_plot
 from imr.experiments.specs import ExperimentResult
 
 K = 20  # the benchmark's samples per pedestrian
+ENSEMBLE_ROW = f"IMR, ensemble of the seeds (this project, K={K})"
 
 
 def seed_mean(runs: list[dict], protocol: str, metric: str) -> tuple[float, float]:
@@ -36,15 +38,21 @@ def _pm(mean: float, std: float) -> str:
 
 
 def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[str, tuple[float, float]]]:
-    """``{row name: {scene or "avg": (minADE, minFDE)}}`` of IMR (K = 20, seed mean) and constant velocity."""
+    """``{row name: {scene or "avg": (minADE, minFDE)}}`` of IMR (K = 20, seed mean), the seed
+    ensemble (where a scene has one) and constant velocity."""
     scenes = list(per_scene)
     rows = {
         f"IMR (this project, K={K})": {s: (seed_mean(per_scene[s]["runs"], protocol, f"minADE{K}")[0],
                                            seed_mean(per_scene[s]["runs"], protocol, f"minFDE{K}")[0])
                                        for s in scenes if per_scene[s]["runs"]},
+        ENSEMBLE_ROW: {s: (per_scene[s]["ensemble"]["metrics"][protocol][f"minADE{K}"],
+                           per_scene[s]["ensemble"]["metrics"][protocol][f"minFDE{K}"])
+                       for s in scenes if per_scene[s].get("ensemble")},
         "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"][protocol]["minADE1"],
                                                      per_scene[s]["constant_velocity"][protocol]["minFDE1"]) for s in scenes},
     }
+    if not rows[ENSEMBLE_ROW]:  # no scene with two or more seeds' runs: no row at all
+        del rows[ENSEMBLE_ROW]
     if tuple(sorted(scenes)) == tuple(sorted(ETH_UCY_SCENES)):
         for row in rows.values():
             if all(s in row for s in scenes):  # no average over a subset of the scenes
@@ -94,6 +102,28 @@ def detail_table(per_scene: Mapping[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def ensemble_table(per_scene: Mapping[str, dict]) -> str:
+    """Per scene and protocol: the seed ensemble (`imr.experiments.eth_ensemble`) against its
+    members' mean."""
+    lines = ["| scene | protocol | seeds | ensemble minADE20 / minFDE20 | 95 % interval ADE / FDE | AV2 ADE20 | "
+             "minADE1 / minFDE1 | members minADE20 / minFDE20 | k-means s |", "|---" * 9 + "|"]
+    for s, p in per_scene.items():
+        ens = p.get("ensemble")
+        if not ens:
+            continue
+        members = [r for r in p["runs"] if r["seed"] in ens["seeds"]]
+        for proto in PROTOCOLS:
+            m = ens["metrics"][proto]
+            (alo, ahi), (flo, fhi) = (m.get(f"{k}{K}_ci", (np.nan, np.nan)) for k in ("minADE", "minFDE"))
+            secs = "—" if ens.get("seconds") is None else f"{ens['seconds']:.0f}"
+            lines.append(f"| {s} | {proto} | {'+'.join(map(str, ens['seeds']))} | {m[f'minADE{K}']:.3f} / "
+                         f"{m[f'minFDE{K}']:.3f} | [{alo:.3f}, {ahi:.3f}] / [{flo:.3f}, {fhi:.3f}] | "
+                         f"{m[f'minADE{K}_av2']:.3f} | {m['minADE1']:.3f} / {m['minFDE1']:.3f} | "
+                         f"{_pm(*seed_mean(members, proto, f'minADE{K}'))} / {_pm(*seed_mean(members, proto, f'minFDE{K}'))} "
+                         f"| {secs} |")
+    return "\n".join(lines)
+
+
 def provenance_table(per_scene: Mapping[str, dict]) -> str:
     """Per run: trained by this invocation's workspace (its folder) or read from the run ledger
     (the commit it ran and when it was recorded, `imr.experiments.ledger`)."""
@@ -136,6 +166,10 @@ def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict]
     res.sections.append("Per scene and protocol (seed mean ± std; interval: 95 % bootstrap over test pedestrians, "
                         "mean over seeds; AV2 ADE = ADE of the lowest-FDE mode; joint = per-window best of 20):\n\n"
                         + detail_table(per_scene))
+    if any(p.get("ensemble") for p in per_scene.values()):
+        res.sections.append("Seed ensembles (each pedestrian's 20 x seeds modes merged into 20 by weighted k-means, "
+                            "`imr.experiments.eth_ensemble`; per pedestrian only, so no joint scores):\n\n"
+                            + ensemble_table(per_scene))
     res.sections.append("Where each run comes from (a ledger record is a run another invocation finished, in this "
                         "sitting or an earlier one; `imr.experiments.ledger`):\n\n" + provenance_table(per_scene))
     res.sections.append("Learning curves (validation on the held-out scene's val/ split during training; "

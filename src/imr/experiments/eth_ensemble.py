@@ -1,0 +1,76 @@
+"""The seed ensemble of one ETH/UCY scene: the test predictions of its seeds' runs merged into
+K = 20 modes per pedestrian (`imr.inference.ensemble`, ``mode="single"``: weighted k-means over
+each pedestrian's ``20 x seeds`` modes), scored like a run (`imr.experiments.eth_metrics`).
+
+Per pedestrian, not per window: the benchmark scores each pedestrian's best of 20 on its own, and
+re-pairing merged modes into joint worlds has no meaning here, so the joint (per-window) scores of
+the ensemble are not reported. Members need their prediction files in this workspace (a run
+trained here, or a ledger run whose finished folder is here); with a run ledger the result is
+recorded under a key of the members' ledger keys (`ensemble_key`), so ``--recorded`` and later
+sittings show it without the members' files.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from imr.evaluation.evaluate import METRICS_VERSION
+from imr.experiments.eth_metrics import protocol_metrics
+from imr.experiments.ledger import provenance, read_record, write_record
+from imr.experiments.runner import Workspace
+from imr.inference.ensemble import ensemble
+from imr.inference.predictions import read_predictions, write_predictions
+from imr.pipeline.markers import done, read_marker, stage_key, write_marker
+
+ENSEMBLE_PARAMS = {"mode": "single", "num_clusters": 20, "seed": 0, "n_init": 10}
+"""`imr.inference.ensemble.ensemble` arguments of every seed ensemble (K = 20 modes out)."""
+PER_PEDESTRIAN = ("minADE20", "minADE20_av2", "minFDE20", "minADE1", "minFDE1",
+                  "minADE20_ci", "minFDE20_ci", "num_pedestrians", "num_windows", "num_worlds")
+"""The scores an ensemble reports (no joint ones: module docstring)."""
+
+
+def ensemble_key(member_keys: Sequence[str]) -> str:
+    """Ledger key of the ensemble of the runs with ledger keys ``member_keys`` (order-free)."""
+    return stage_key("eth_seed_ensemble", sorted(member_keys), ENSEMBLE_PARAMS, METRICS_VERSION)
+
+
+def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: Sequence[str | None],
+                  pred_paths: Sequence[Path | None], test: Sequence) -> dict[str, Any] | None:
+    """``{"seeds", "metrics" {protocol: PER_PEDESTRIAN scores}, "seconds" (of the k-means, one
+    thread of the budget), "params", "ledger"?}`` of the
+    ensemble of the ``seeds``' runs of ``scene`` (``pred_paths``: their test predictions, None
+    where this workspace has none; ``ledger_keys``: their ledger keys, None without a ledger),
+    or None with fewer than two runs or when it can be neither read nor computed."""
+    if len(seeds) < 2:
+        return None
+    ekey = ensemble_key(ledger_keys) if ws.ledger is not None and None not in ledger_keys else None
+    if ekey is not None and (rec := read_record(ws.ledger, ekey)) is not None:
+        ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} from the ledger ({ws.ledger / ekey}.json)")
+        return {**rec["run"], "ledger": provenance(rec)}
+    if ws.recorded_only or None in pred_paths:
+        ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out "
+               f"({'recorded runs only' if ws.recorded_only else 'a member has no predictions in this workspace'})")
+        return None
+    keys = [read_marker(p)["key"] for p in pred_paths]
+    pkey = stage_key("eth_seed_ensemble_predict", keys, ENSEMBLE_PARAMS)
+    path = ws.root / "predictions" / f"{pkey}.parquet"
+    if (marker := done(path, pkey)) is not None and path.is_file():
+        pset = read_predictions(path)
+    else:
+        ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} (k-means per pedestrian)")
+        t0 = time.perf_counter()
+        pset = ensemble([read_predictions(p) for p in pred_paths], **ENSEMBLE_PARAMS)
+        write_predictions(pset, path)
+        marker = write_marker(path, {"key": pkey, "done": True, "num_scenes": len(pset),
+                                     "seconds": time.perf_counter() - t0})
+    full = ws.metrics(path, lambda: protocol_metrics(pset, test, ws.budget.eth_bootstrap))
+    result = {"seeds": list(seeds), "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN}
+                                                for proto, m in full.items()},
+              "seconds": marker.get("seconds"), "params": ENSEMBLE_PARAMS}
+    if ekey is not None:
+        about = {"scene": scene, "seeds": list(seeds), "budget": ws.budget.name,
+                 "overrides": list(ws.budget.eth_overrides), "members": sorted(ledger_keys), "trained_by": None}
+        result["ledger"] = provenance(write_record(ws.ledger, ekey, result, about))
+    return result

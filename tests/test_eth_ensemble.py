@@ -1,0 +1,80 @@
+"""The seed ensemble of the ``eth_ucy`` experiment (`imr.experiments.eth_ensemble`) at budget
+``tiny``: scored beside its members, recorded in the run ledger, reused without its k-means,
+shown by ``--recorded``, left out (not guessed) where neither its record nor its members' files
+are at hand."""
+
+from __future__ import annotations
+
+import json
+
+from imr.experiments.eth_report import ENSEMBLE_ROW
+
+
+def _results(out, prefix: str) -> dict:
+    (path,) = (out).glob(f"{prefix}*/results.json")
+    return json.loads(path.read_text())
+
+
+def _forbid(monkeypatch, module, name: str, what: str) -> None:
+    def forbidden(*a, **k):
+        raise AssertionError(what)
+
+    monkeypatch.setattr(module, name, forbidden)
+
+
+def test_seed_ensemble_is_scored_recorded_and_reused(tmp_path, shared_data, monkeypatch):
+    import imr.experiments.eth_ensemble
+    import imr.pipeline.stages
+    from imr.experiments import run_experiment
+    from imr.experiments.eth_ensemble import ensemble_key
+
+    out, ledger = tmp_path / "out", tmp_path / "ledger"
+    log = open(tmp_path / "log", "w")
+    md = run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], ledger=ledger, log=log).read_text()
+    scene = _results(out, "eth_ucy-seeds=0+1")["per_scene"]["zara1"]
+    ens, runs = scene["ensemble"], scene["runs"]
+    assert ens["seeds"] == [0, 1] and ens["params"]["num_clusters"] == 20 and ens["seconds"] > 0
+    for proto in ("peers", "sgan"):
+        m = ens["metrics"][proto]
+        assert m["num_pedestrians"] == runs[0]["metrics"][proto]["num_pedestrians"] and m["num_worlds"] == 20
+        assert not any(k.startswith("joint") for k in m)  # per pedestrian only
+        assert m["minADE20"] <= m["minADE20_av2"] and m["minFDE20"] <= m["minFDE1"]
+    assert f"| {ENSEMBLE_ROW} |" in md and "Seed ensembles" in md
+    records = {p.stem: json.loads(p.read_text()) for p in ledger.glob("*.json")}
+    run_keys = sorted(k for k, r in records.items() if "seed" in r["about"])
+    assert len(run_keys) == 2 and ensemble_key(run_keys) in records
+    assert records[ensemble_key(run_keys)]["about"]["members"] == run_keys
+
+    # again: runs and ensemble reused, neither training nor k-means
+    _forbid(monkeypatch, imr.pipeline.stages, "train", "a finished run was trained again")
+    real_ensemble = imr.experiments.eth_ensemble.ensemble
+    _forbid(monkeypatch, imr.experiments.eth_ensemble, "ensemble", "the ensemble was merged again")
+    run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], log=log)  # no ledger: its own predictions file
+    assert _results(out, "eth_ucy-seeds=0+1")["per_scene"]["zara1"]["ensemble"]["metrics"] == ens["metrics"]
+    fresh = tmp_path / "fresh"
+    run_experiment("eth_ucy", fresh, "tiny", seeds=[0, 1], ledger=ledger, recorded_only=True, log=log)
+    recorded = _results(fresh, "eth_ucy-")["per_scene"]["zara1"]["ensemble"]
+    assert recorded["metrics"] == ens["metrics"] and recorded["ledger"]["recorded"]
+
+    # without its record: left out where the members' files are not here, recomputed where they are
+    (ledger / f"{ensemble_key(run_keys)}.json").unlink()
+    md = run_experiment("eth_ucy", fresh / "b", "tiny", seeds=[0, 1], ledger=ledger, log=log).read_text()
+    assert _results(fresh / "b", "eth_ucy-seeds=0+1")["per_scene"]["zara1"]["ensemble"] is None
+    assert ENSEMBLE_ROW not in md
+    monkeypatch.setattr(imr.experiments.eth_ensemble, "ensemble", real_ensemble)
+    (out / "work" / "tiny" / "predictions").rename(tmp_path / "moved")  # the folders stay, the files go
+    run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], ledger=ledger, log=log)
+    again = _results(out, "eth_ucy-seeds=0+1")["per_scene"]["zara1"]["ensemble"]
+    assert again["metrics"] == ens["metrics"]  # the members re-predicted from best.ckpt, same k-means
+    assert (ledger / f"{ensemble_key(run_keys)}.json").is_file()
+
+    # one seed: no ensemble
+    run_experiment("eth_ucy", out, "tiny", seeds=[1], log=log)
+    assert _results(out, "eth_ucy-seeds=1")["per_scene"]["zara1"]["ensemble"] is None
+
+
+def test_ensemble_key_ignores_member_order_only():
+    from imr.experiments.eth_ensemble import ensemble_key
+
+    assert ensemble_key(["a", "b"]) == ensemble_key(["b", "a"])
+    assert ensemble_key(["a", "b"]) != ensemble_key(["a", "c"]) != ensemble_key(["a"])
