@@ -22,6 +22,8 @@ held from the last moving step, so the floor is causal and rotates with the scen
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 
 from imr.batch import Batch
@@ -72,18 +74,20 @@ def anchor_step_local(batch: Batch, min_step: float = 0.0) -> torch.Tensor:
     return torch.where(still[..., None], floor, step)
 
 
-def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int, min_step: float = 0.0) -> torch.Tensor:
-    """``[B, A, K, T_f, 2]`` agent-frame anchors of ``kind`` ``kinematic`` (the first K
-    hypotheses) or ``lane`` (`imr.model.lanes.lane_hypotheses` over the kinematic ones: a road
+def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int, min_step: float = 0.0,
+                        hypotheses: Sequence[tuple[float, float]] | None = None) -> torch.Tensor:
+    """``[B, A, K, T_f, 2]`` agent-frame anchors of ``kind`` ``kinematic`` (the first K of
+    ``hypotheses``, `HYPOTHESES` if None or empty) or ``lane`` (`imr.model.lanes.lane_hypotheses` over the kinematic ones: a road
     vehicle's first worlds follow its lane-graph paths), in the dtype of
     ``batch.agent_position``; ``min_step`` as `anchor_step_local`. Translation- and
     rotation-invariant."""
     step = anchor_step_local(batch, min_step)  # [B, A, 2]
     if kind not in ("kinematic", "lane"):
         raise ValueError(f"unknown anchor {kind!r}: use kinematic or lane (or model.anchor none)")
-    if num_modes > len(HYPOTHESES):
-        raise ValueError(f"anchor 'kinematic' has {len(HYPOTHESES)} hypotheses; num_modes={num_modes}")
-    hyp = torch.tensor(HYPOTHESES[:num_modes], dtype=torch.float64)  # [K, 2]
+    hypotheses = hypotheses or HYPOTHESES
+    if num_modes > len(hypotheses):
+        raise ValueError(f"anchor 'kinematic' has {len(hypotheses)} hypotheses; num_modes={num_modes}")
+    hyp = torch.tensor(tuple(hypotheses)[:num_modes], dtype=torch.float64)  # [K, 2]
     # turn_rollout takes a yaw rate per step of length dt = 1 (the step is in metres per step)
     loc = turn_rollout(step, hyp[:, 0], hyp[:, 1] / num_future, num_future, 1.0)  # [B, A, K, T_f, 2]
     if kind == "lane":  # road vehicles' first worlds follow the lane graph (AV2-format maps, 10 Hz)

@@ -14,6 +14,8 @@ on valid pairs).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Literal
 
@@ -123,6 +125,12 @@ class ModelConfig:
     anchors of a pedestrian standing still at ``T_h - 1`` do not all collapse onto its current
     position. 0 = off (the last step as it is; AV2 and the synthetic world keep it).
     configs/eth_ucy.yaml: 0.2 m per 0.4 s step (0.5 m/s)."""
+    anchor_hypotheses: tuple[tuple[float, float], ...] = ()
+    """The (speed scale, turn over the horizon in radians) of each world's kinematic anchor, in
+    world order (a negative speed scale runs the arc backwards); empty = the hand-set
+    `imr.model.anchors.HYPOTHESES` (made for AV2's vehicles: turns up to 1.5 rad). `imr.training.anchor_fit.fit_hypotheses` fits a set to a training
+    split (``imr experiment eth_ablation`` variant ``anchor=fitted`` does so per held-out scene,
+    on its training windows only). Only with ``anchor`` kinematic or lane."""
     world_frames: Literal["agent", "fan"] = "agent"
     """The frame each world's positions are decoded in, with ``anchor: none``. ``agent`` (the
     paper): every world in the agent frame. ``fan``: world ``k`` in the agent frame turned by
@@ -204,7 +212,18 @@ class ModelConfig:
                 f"ModelConfig: traj_patch={self.traj_patch} must be >= 1 and divide "
                 f"num_future={self.num_future}"
             )
-        if self.anchor != "none" and self.num_modes > NUM_KINEMATIC_ANCHORS:
+        if self.anchor_hypotheses:
+            if self.anchor == "none":
+                raise ValueError("ModelConfig: anchor_hypotheses are the kinematic anchors' (speed, turn) pairs; "
+                                 "with anchor 'none' there are none: use anchor kinematic or leave them empty")
+            if len(self.anchor_hypotheses) < self.num_modes:
+                raise ValueError(f"ModelConfig: {len(self.anchor_hypotheses)} anchor_hypotheses for "
+                                 f"num_modes={self.num_modes}: give one (speed scale, turn) pair per world")
+            for i, h in enumerate(self.anchor_hypotheses):
+                if len(h) != 2 or not (math.isfinite(h[0]) and math.isfinite(h[1])):
+                    raise ValueError(f"ModelConfig: anchor_hypotheses[{i}] = {list(h)} must be a finite "
+                                     "[speed scale, turn in radians] pair")
+        elif self.anchor != "none" and self.num_modes > NUM_KINEMATIC_ANCHORS:
             raise ValueError(f"ModelConfig: anchor {self.anchor!r} has {NUM_KINEMATIC_ANCHORS} hypotheses (imr.model.anchors); "
                              f"num_modes={self.num_modes}: use anchor none")
         if self.world_frames == "fan" and self.anchor != "none":

@@ -142,7 +142,7 @@ class IMR(nn.Module):
         base = None
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
             anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future,
-                                          cfg.anchor_min_step)
+                                          cfg.anchor_min_step, cfg.anchor_hypotheses)
             base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2]
         turn = None
         if cfg.world_frames == "fan":  # each world decodes in its own turned frame

@@ -33,6 +33,7 @@ KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {
     ("loss", "world_warmup_steps"): 0, ("model", "step_unit"): "metre",
     ("model", "step_unit_floor"): 0.2, ("loss", "world_from_iteration"): 0,
     ("model", "anchor_query"): False, ("model", "displacement_basis"): 0,
+    ("model", "anchor_hypotheses"): [],  # as `imr.config.to_dict` writes the empty tuple
 }
 """Config fields added after runs were keyed, each at the value that reproduces the code
 before it: left out of a training key at that value (`train_key`), so finished and half-done
