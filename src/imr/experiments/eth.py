@@ -32,6 +32,7 @@ The published rows are read from the shared data README (not copied into the cod
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 import shutil
@@ -50,14 +51,20 @@ from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
 from imr.inference.checkpoint import load_model
 from imr.paths import REPO_ROOT, shared_data_dir
-from imr.pipeline.markers import done, stage_key, write_marker
+from imr.io import write_text
+from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 from imr.pipeline.stages import train_clocks, train_key
+from imr.training.anchor_fit import fit_hypotheses_to_scenes
 from imr.training.run_config import RunConfig
 
 ETH_CONFIG = REPO_ROOT / "configs" / "eth_ucy.yaml"
 # The protocol (8 -> 12 steps, K = 20, no map, selection on val/minFDE20) is configs/eth_ucy.yaml;
 # these only pin what the runner relies on, whatever that file is edited to.
 ETH_FIXED = ("data.source=eth_ucy", "model.num_modes=20", "model.use_map=false")
+FIT_ANCHORS = "model.anchor_hypotheses=fit"
+"""An override `eth_config` resolves: the kinematic anchors fitted to the scene's training
+windows (`imr.training.anchor_fit`; the ``anchor=fitted`` ablation variant)."""
+UNFITTED = "model.anchor_hypotheses=[]"
 
 
 def eth_raw(ws: Workspace, scene: str, split: str) -> Path:
@@ -120,13 +127,33 @@ def eth_config(ws: Workspace, scene: str, caches: dict[str, Path], seed: int = 0
         *b.eth_model, *b.eth_overrides, f"seed={seed}",
     ]
     base = load_yaml(ETH_CONFIG)
+    if FIT_ANCHORS in fixed:  # the scene's own anchors, fitted to its training windows
+        plain = from_dict(RunConfig, apply_overrides(base, [UNFITTED if f == FIT_ANCHORS else f for f in fixed]))
+        fitted = fitted_anchors(ws, caches["train"], plain.model.num_modes, plain.model.anchor_min_step)
+        fixed = [f"model.anchor_hypotheses={json.dumps(fitted)}" if f == FIT_ANCHORS else f for f in fixed]
     return from_dict(RunConfig, apply_overrides(base, fixed))
+
+
+def fitted_anchors(ws: Workspace, train_cache: Path, num: int, min_step: float) -> list[list[float]]:
+    """`imr.training.anchor_fit.fit_hypotheses_to_scenes` of ``train_cache``, kept in
+    ``eth_ucy/anchors/<key>.json`` of the workspace (reused by the cache's marker key)."""
+    key = stage_key("eth_anchor_fit", (read_marker(train_cache) or {}).get("key"), num, min_step)
+    path = ws.root / "eth_ucy" / "anchors" / f"{key}.json"
+    if done(path, key) is not None and path.is_file():
+        return json.loads(path.read_text())["hypotheses"]
+    fitted = [list(h) for h in fit_hypotheses_to_scenes(SceneCache(train_cache), num, min_step)]
+    write_text(path, json.dumps({"hypotheses": fitted, "train_cache": str(train_cache)}, indent=1))
+    write_marker(path, {"key": key, "done": True})
+    ws.say(f"eth_ucy: {num} anchor hypotheses fitted to {train_cache} -> {path}")
+    return fitted
 
 
 def check_overrides(overrides: tuple[str, ...]) -> None:
     """Raise `imr.config.ConfigError` (a ValueError) naming the first override of an ablation
-    variant that is not ``KEY=VALUE`` of a field of the ETH/UCY run config, before any work."""
-    from_dict(RunConfig, apply_overrides(load_yaml(ETH_CONFIG), list(overrides)))
+    variant that is not ``KEY=VALUE`` of a field of the ETH/UCY run config, before any work
+    (`FIT_ANCHORS` checked as an empty set)."""
+    plain = [UNFITTED if f == FIT_ANCHORS else f for f in overrides]
+    from_dict(RunConfig, apply_overrides(load_yaml(ETH_CONFIG), plain))
 
 
 def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:

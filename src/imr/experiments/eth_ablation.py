@@ -37,6 +37,8 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "anchor=kinematic": ("model.anchor=kinematic",),
     "anchor=kinematic_nofloor": ("model.anchor=kinematic", "model.anchor_min_step=0.0"),
     "anchor=none": ("model.anchor=none",),
+    # the kinematic anchors fitted to each scene's training windows instead of the hand-set AV2 ones
+    "anchor=fitted": ("model.anchor=kinematic", "model.anchor_hypotheses=fit"),
     # the width, four heads throughout (head width = width / 4)
     "width=32": ("model.hidden_dim=32", "model.head_dim=8"),
     "width=64": ("model.hidden_dim=64", "model.head_dim=16"),
