@@ -61,6 +61,17 @@ def test_a_fit_recovers_the_hypotheses_that_made_its_data_and_ignores_the_scene_
         fit_hypotheses(batches[:1], 500, 0.2)
 
 
+def test_anchor_end_errors_are_small_for_the_set_that_made_the_data_only():
+    from imr.model.anchors import HYPOTHESES
+    from imr.training.anchor_fit import anchor_end_errors
+
+    truth = ((1.0, 0.0), (0.6, 0.8), (1.3, -0.5))
+    batch = _made_by(truth)
+    own = anchor_end_errors(batch, truth, 3, 0.2)
+    assert own.shape == (int(batch.agent_mask.sum()),) and own.max() < 0.01  # the 1 mm noise
+    assert anchor_end_errors(batch, HYPOTHESES, 3, 0.2).mean() > 10 * own.mean()
+
+
 def test_the_model_anchors_its_worlds_on_the_given_set_and_refuses_bad_sets():
     from imr.model.anchors import HYPOTHESES, anchor_trajectories
 

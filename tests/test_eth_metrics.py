@@ -142,6 +142,22 @@ def test_speed_breakdown_bins_by_hand():
         speed_breakdown(lone, lone_scenes, protocol="sgan")
 
 
+def test_best_worlds_by_hand():
+    from imr.experiments.eth_metrics import best_worlds
+
+    pset, scenes = _fake_speeds([("w0", 0.0, 0.1, (0.1, 0.5)), ("w0", 1.0, 4.0, (0.2, 0.3)),
+                                 ("w0", 1.2, 4.0, (0.9, -0.4)), ("w1", 2.0, 8.0, (1.0, 1.5))])
+    b = best_worlds(pset, scenes, (0.8, float("inf")))  # the three walkers, along +x, shifted in y
+    assert b["num"] == 3
+    np.testing.assert_allclose(b["wins"], [2 / 3, 1 / 3])
+    assert b["along"] == pytest.approx(0.0) and b["across"] == pytest.approx((0.2 + 0.4 + 1.0) / 3)
+    assert b["spread_along"] == pytest.approx(0.0)
+    assert b["spread_across"] == pytest.approx((0.05 + 0.65 + 0.25) / 3)
+    assert best_worlds(pset, scenes, (0.8, 1.5), protocol="sgan")["num"] == 2  # the lone fast one dropped
+    with pytest.raises(ValueError, match="last observed speed"):
+        best_worlds(pset, scenes, (5.0, 6.0))
+
+
 def test_published_rows_parse_the_shared_readme(shared_data):
     from imr.experiments.eth import published_rows
 

@@ -57,11 +57,11 @@ def bootstrap_interval(values: np.ndarray, num: int, seed: int = 0, level: float
 def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
     """Every scored pedestrian with a full future: ``traj [N, K, T, 2]``, ``gt [N, T, 2]``,
     ``prob [N, K]``, ``window [N]`` (index of its window in ``scenes``), ``size [N]`` (pedestrians
-    of its window), ``speed [N]`` (m/s, the reader's causal velocity at the last observed step,
-    what the model and constant velocity see) and ``travel [N]`` (m, last observed position to
-    the final true one)."""
+    of its window), ``velocity [N, 2]`` (m/s, global frame: the reader's causal velocity at the
+    last observed step, what the model and constant velocity see), ``speed [N]`` (its norm) and
+    ``travel [N]`` (m, last observed position to the final true one)."""
     T = pset.num_future
-    traj, gt, prob, window, size, speed, travel = [], [], [], [], [], [], []
+    traj, gt, prob, window, size, velocity, travel = [], [], [], [], [], [], []
     for w, scene in enumerate(scenes):
         H = scene.num_history
         fut, valid = scene.agents.position[:, H : H + T], scene.agents.valid[:, H : H + T]
@@ -76,13 +76,13 @@ def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
         prob.append(pred.mode_probability[idx])
         window.append(np.full(int(sel.sum()), w))
         size.append(np.full(int(sel.sum()), len(scene.agents.track_id)))
-        speed.append(np.linalg.norm(scene.agents.velocity[sel, H - 1], axis=-1))
+        velocity.append(scene.agents.velocity[sel, H - 1])
         travel.append(np.linalg.norm(fut[sel, -1] - scene.agents.position[sel, H - 1], axis=-1))
     if not traj:
         raise ValueError("no scored pedestrian with a full future in these scenes")
     return {"traj": np.concatenate(traj), "gt": np.concatenate(gt), "prob": np.concatenate(prob),
-            "window": np.concatenate(window), "size": np.concatenate(size), "speed": np.concatenate(speed),
-            "travel": np.concatenate(travel)}
+            "window": np.concatenate(window), "size": np.concatenate(size), "velocity": np.concatenate(velocity),
+            "speed": np.linalg.norm(np.concatenate(velocity), axis=-1), "travel": np.concatenate(travel)}
 
 
 def errors(traj: np.ndarray, gt: np.ndarray, prob: np.ndarray, window: np.ndarray) -> dict[str, np.ndarray]:
@@ -156,3 +156,32 @@ def speed_breakdown(pset: Any, scenes: Sequence, edges: Sequence[float] = SPEED_
         out.append({"label": label, "num": n, "share": n / len(fde), f"minADE{K}": ade_b, f"minFDE{K}": fde_b,
                     "fde_share": float(fde[sel].sum()) / total if total > 0 else float("nan"), "travel": travel_b})
     return out
+
+
+def best_worlds(pset: Any, scenes: Sequence, speed_range: tuple[float, float] = (0.0, np.inf),
+                protocol: str = "peers") -> dict[str, Any]:
+    """How the K worlds cover the pedestrians of ``protocol`` whose last observed speed is in
+    ``[lo, hi)``: ``wins [K]`` (share of them whose lowest-FDE world is world k), ``along`` /
+    ``across`` (mean absolute end-point error of that world along and across the last observed
+    velocity, m), ``spread_along`` / ``spread_across`` (mean over pedestrians of the standard
+    deviation of the K end points in those directions, m) and ``num``."""
+    g = gather(pset, scenes)
+    keep = np.array([keep_window(int(n), protocol) for n in g["size"]], bool)
+    keep &= (g["speed"] >= speed_range[0]) & (g["speed"] < speed_range[1])
+    if not keep.any():
+        raise ValueError(f"no pedestrian of protocol {protocol!r} with a last observed speed in {list(speed_range)} m/s")
+    traj, gt, v = g["traj"][keep], g["gt"][keep], g["velocity"][keep]  # [N, K, T, 2], [N, T, 2], [N, 2]
+    K = traj.shape[1]
+    fde = np.linalg.norm(traj[:, :, -1] - gt[:, None, -1], axis=-1)  # [N, K]
+    best = fde.argmin(1)  # [N]
+    u = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)  # [N, 2] unit, along the velocity
+
+    def split(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # [..., 2] -> along, across
+        uu = u.reshape(u.shape[:1] + (1,) * (d.ndim - 2) + (2,))
+        return (d * uu).sum(-1), d[..., 1] * uu[..., 0] - d[..., 0] * uu[..., 1]
+
+    err_along, err_across = split(traj[np.arange(len(best)), best, -1] - gt[:, -1])  # [N]
+    end_along, end_across = split(traj[:, :, -1])  # [N, K]
+    return {"num": int(keep.sum()), "wins": np.bincount(best, minlength=K) / len(best),
+            "along": float(np.abs(err_along).mean()), "across": float(np.abs(err_across).mean()),
+            "spread_along": float(end_along.std(1).mean()), "spread_across": float(end_across.std(1).mean())}

@@ -25,7 +25,7 @@ split only, so a leave-one-out run's anchors never see its held-out scene.
 from __future__ import annotations
 
 import math
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -81,11 +81,27 @@ def fit_hypotheses(batches: Iterable[Batch], num: int, min_step: float, seed: in
     return hypotheses_of_centres(fit_centres(ends, num, seed))
 
 
-def fit_hypotheses_to_scenes(scenes: Sequence, num: int, min_step: float, seed: int = 0,
-                             batch_size: int = 64) -> tuple[tuple[float, float], ...]:
-    """`fit_hypotheses` over ``scenes`` (e.g. an `imr.data.cache.SceneCache`), collated in chunks."""
+def anchor_end_errors(batch: Batch, hypotheses: Sequence[tuple[float, float]], num: int,
+                      min_step: float) -> np.ndarray:
+    """``[N]``: for every scored agent with a full future, the end-point error of the nearest of
+    the first ``num`` anchors of ``hypotheses`` alone (no model): the best of ``num`` an anchor
+    set gives before any learning."""
+    from imr.model.anchors import anchor_trajectories
+
+    anchors = anchor_trajectories(batch, "kinematic", num, batch.num_future, min_step, hypotheses)  # [B, A, K, T_f, 2]
+    err = (anchors[:, :, :, -1] - batch.target[:, :, None, -1].double()).norm(dim=-1).min(-1).values  # [B, A]
+    return err[batch.score_mask & batch.target_valid.all(-1)].numpy()
+
+
+def scene_batches(scenes: Sequence, batch_size: int = 64) -> Iterator[Batch]:
+    """``scenes`` (e.g. an `imr.data.cache.SceneCache`) collated in chunks of ``batch_size``."""
     from imr.data.dataset import collate
 
-    chunks = (collate([scenes[i] for i in range(j, min(j + batch_size, len(scenes)))])
-              for j in range(0, len(scenes), batch_size))
-    return fit_hypotheses(chunks, num, min_step, seed)
+    for j in range(0, len(scenes), batch_size):
+        yield collate([scenes[i] for i in range(j, min(j + batch_size, len(scenes)))])
+
+
+def fit_hypotheses_to_scenes(scenes: Sequence, num: int, min_step: float, seed: int = 0,
+                             batch_size: int = 64) -> tuple[tuple[float, float], ...]:
+    """`fit_hypotheses` over ``scenes`` (`scene_batches`)."""
+    return fit_hypotheses(scene_batches(scenes, batch_size), num, min_step, seed)
