@@ -219,8 +219,7 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
             ws.say(f"eth_ucy {scene} seed {seed}: from the ledger ({ws.ledger / key}.json, {rec['about']['recorded']})")
             runs.append({**rec["run"], "ledger": provenance(rec)})
             keys.append(key)
-            ensemble_member = len(seeds) > 1 and not ws.recorded_only
-            paths.append(finished_run_predictions(ws, cfg, markers, test) if ensemble_member else None)
+            paths.append(lambda cfg=cfg: finished_run_predictions(ws, cfg, markers, test))  # only if needed
             continue
         if ws.recorded_only:
             ws.say(f"eth_ucy {scene} seed {seed}: not in the ledger, left out (recorded runs only)")
@@ -234,7 +233,7 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
                      "run_dir": str(run.run_dir), **train_clocks(run.marker), "steps": run.marker["global_step"],
                      "curve": learning_curve(run.run_dir, per_epoch)})
         keys.append(key)
-        paths.append(path)
+        paths.append(lambda path=path: path)
         if key is not None:
             about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides),
                      "trained_by": (run.marker.get("code") or {}).get("commit")}

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from imr.evaluation.evaluate import METRICS_VERSION
 from imr.experiments.eth_metrics import protocol_metrics
@@ -37,23 +37,26 @@ def ensemble_key(member_keys: Sequence[str]) -> str:
 
 
 def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: Sequence[str | None],
-                  pred_paths: Sequence[Path | None], test: Sequence) -> dict[str, Any] | None:
+                  pred_paths: Sequence[Callable[[], Path | None]], test: Sequence) -> dict[str, Any] | None:
     """``{"seeds", "metrics" {protocol: PER_PEDESTRIAN scores}, "seconds" (of the k-means, one
     thread of the budget), "params", "ledger"?}`` of the
     ensemble of the ``seeds``' runs of ``scene`` (``pred_paths``: their test predictions, None
     where this workspace has none; ``ledger_keys``: their ledger keys, None without a ledger),
-    or None with fewer than two runs or when it can be neither read nor computed."""
+    or None with fewer than two runs or when it can be neither read nor computed. ``pred_paths``
+    are called only when the ensemble is to be computed (finding a ledger run's files may mean
+    predicting with its checkpoint)."""
     if len(seeds) < 2:
         return None
     ekey = ensemble_key(ledger_keys) if ws.ledger is not None and None not in ledger_keys else None
     if ekey is not None and (rec := read_record(ws.ledger, ekey)) is not None:
         ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} from the ledger ({ws.ledger / ekey}.json)")
         return {**rec["run"], "ledger": provenance(rec)}
-    if ws.recorded_only or None in pred_paths:
+    paths = [] if ws.recorded_only else [find() for find in pred_paths]
+    if ws.recorded_only or None in paths:
         ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out "
                f"({'recorded runs only' if ws.recorded_only else 'a member has no predictions in this workspace'})")
         return None
-    keys = [read_marker(p)["key"] for p in pred_paths]
+    keys = [read_marker(p)["key"] for p in paths]
     pkey = stage_key("eth_seed_ensemble_predict", keys, ENSEMBLE_PARAMS)
     path = ws.root / "predictions" / f"{pkey}.parquet"
     if (marker := done(path, pkey)) is not None and path.is_file():
@@ -61,7 +64,7 @@ def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: 
     else:
         ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} (k-means per pedestrian)")
         t0 = time.perf_counter()
-        pset = ensemble([read_predictions(p) for p in pred_paths], **ENSEMBLE_PARAMS)
+        pset = ensemble([read_predictions(p) for p in paths], **ENSEMBLE_PARAMS)
         write_predictions(pset, path)
         marker = write_marker(path, {"key": pkey, "done": True, "num_scenes": len(pset),
                                      "seconds": time.perf_counter() - t0})
