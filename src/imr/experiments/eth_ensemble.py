@@ -39,12 +39,12 @@ def ensemble_key(member_keys: Sequence[str]) -> str:
 def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: Sequence[str | None],
                   pred_paths: Sequence[Callable[[], Path | None]], test: Sequence) -> dict[str, Any] | None:
     """``{"seeds", "metrics" {protocol: PER_PEDESTRIAN scores}, "seconds" (of the k-means, one
-    thread of the budget), "params", "ledger"?}`` of the
-    ensemble of the ``seeds``' runs of ``scene`` (``pred_paths``: their test predictions, None
-    where this workspace has none; ``ledger_keys``: their ledger keys, None without a ledger),
-    or None with fewer than two runs or when it can be neither read nor computed. ``pred_paths``
-    are called only when the ensemble is to be computed (finding a ledger run's files may mean
-    predicting with its checkpoint)."""
+    thread of the budget), "params", "ledger"?}`` of the ensemble of the ``seeds``' runs of
+    ``scene``, or None with fewer than two runs or when it can be neither read nor computed.
+    ``ledger_keys``: the runs' ledger keys (None without a ledger). ``pred_paths``: one callable
+    per run giving its test predictions file, or None where this workspace has none; called only
+    when the ensemble is to be computed (finding a ledger run's files may mean predicting with
+    its checkpoint)."""
     if len(seeds) < 2:
         return None
     ekey = ensemble_key(ledger_keys) if ws.ledger is not None and None not in ledger_keys else None
