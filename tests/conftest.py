@@ -32,3 +32,14 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def tiny_runs(tmp_path_factory, shared_data):
+    """Every `imr experiment` at budget ``tiny`` in one folder, run once for the session (the
+    tests of test_experiments.py and test_eth_experiment.py add runs to it): ``(out, reports)``."""
+    from imr.experiments import EXPERIMENTS, run_experiment
+
+    out = tmp_path_factory.mktemp("experiments")
+    reports = {name: run_experiment(name, out, "tiny", log=open(out / f"{name}.log", "w")) for name in EXPERIMENTS}
+    return out, reports
