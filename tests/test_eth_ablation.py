@@ -99,3 +99,16 @@ def test_the_converged_budgets_train_the_shipped_config(budget, tmp_path, monkey
     assert cfg.trainer.max_steps == 7 * b.eth_epochs and cfg.seed == 3
     if budget == "plateau":
         assert b.eth_epochs == shipped.trainer.max_epochs
+
+
+def test_the_mixed_anchor_variant_keeps_ten_hand_set_anchors_and_frees_ten_worlds():
+    from imr.config import apply_overrides, from_dict, load_yaml
+    from imr.experiments.eth import ETH_CONFIG
+    from imr.experiments.eth_ablation import VARIANTS
+    from imr.model.anchors import HYPOTHESES
+    from imr.training.run_config import RunConfig
+
+    cfg = from_dict(RunConfig, apply_overrides(load_yaml(ETH_CONFIG), list(VARIANTS["anchor=mixed"])))
+    hyp = cfg.model.anchor_hypotheses
+    assert cfg.model.anchor == "kinematic" and len(hyp) == cfg.model.num_modes == 20
+    assert hyp[:10] == HYPOTHESES[:10] and set(hyp[10:]) == {(0.0, 0.0)}

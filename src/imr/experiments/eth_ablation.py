@@ -16,6 +16,7 @@ The test scene's numbers are reported beside it and never choose anything.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Mapping
 
@@ -25,7 +26,11 @@ from imr.experiments.budgets import ETH_VARIANTS
 from imr.experiments.eth import check_overrides, scene_runs
 from imr.experiments.eth_report import K, provenance_table, seed_mean
 from imr.experiments.runner import Workspace
+from imr.model.anchors import HYPOTHESES
 from imr.experiments.specs import ExperimentResult
+
+MIXED_ANCHORS = json.dumps([list(h) for h in HYPOTHESES[:10]] + [[0.0, 0.0]] * 10)
+"""``anchor=mixed``'s set (K = 20): `imr.model.anchors.HYPOTHESES` 0-9, then ten free worlds."""
 
 VARIANTS: dict[str, tuple[str, ...]] = {
     # the loss: the per-agent winner-take-all term, the per-window world term, or both (the paper's)
@@ -39,6 +44,9 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "anchor=none": ("model.anchor=none",),
     # the kinematic anchors fitted to each scene's training windows instead of the hand-set AV2 ones
     "anchor=fitted": ("model.anchor=kinematic", "model.anchor_hypotheses=fit"),
+    # half and half: the first ten hand-set anchors, the other ten worlds free (an anchor of speed
+    # 0 is the current position, so those heads emit whole positions, as with anchor none)
+    "anchor=mixed": ("model.anchor=kinematic", "model.anchor_hypotheses=" + MIXED_ANCHORS),
     # the width, four heads throughout (head width = width / 4)
     "width=32": ("model.hidden_dim=32", "model.head_dim=8"),
     "width=64": ("model.hidden_dim=64", "model.head_dim=16"),
