@@ -26,8 +26,8 @@ from imr.experiments.budgets import ETH_VARIANTS
 from imr.experiments.eth import check_overrides, scene_runs
 from imr.experiments.eth_report import K, provenance_table, seed_mean
 from imr.experiments.runner import Workspace
-from imr.model.anchors import HYPOTHESES
 from imr.experiments.specs import ExperimentResult
+from imr.model.anchors import HYPOTHESES
 
 MIXED_ANCHORS = json.dumps([list(h) for h in HYPOTHESES[:10]] + [[0.0, 0.0]] * 10)
 """``anchor=mixed``'s set (K = 20): `imr.model.anchors.HYPOTHESES` 0-9, then ten free worlds."""

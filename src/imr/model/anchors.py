@@ -77,8 +77,9 @@ def anchor_step_local(batch: Batch, min_step: float = 0.0) -> torch.Tensor:
 def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int, min_step: float = 0.0,
                         hypotheses: Sequence[tuple[float, float]] | None = None) -> torch.Tensor:
     """``[B, A, K, T_f, 2]`` agent-frame anchors of ``kind`` ``kinematic`` (the first K of
-    ``hypotheses``, `HYPOTHESES` if None or empty) or ``lane`` (`imr.model.lanes.lane_hypotheses` over the kinematic ones: a road
-    vehicle's first worlds follow its lane-graph paths), in the dtype of
+    ``hypotheses``, `HYPOTHESES` if None or empty) or ``lane``
+    (`imr.model.lanes.lane_hypotheses` over the kinematic ones: a road vehicle's first worlds
+    follow its lane-graph paths), in the dtype of
     ``batch.agent_position``; ``min_step`` as `anchor_step_local`. Translation- and
     rotation-invariant."""
     step = anchor_step_local(batch, min_step)  # [B, A, 2]

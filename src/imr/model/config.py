@@ -127,10 +127,12 @@ class ModelConfig:
     configs/eth_ucy.yaml: 0.2 m per 0.4 s step (0.5 m/s)."""
     anchor_hypotheses: tuple[tuple[float, float], ...] = ()
     """The (speed scale, turn over the horizon in radians) of each world's kinematic anchor, in
-    world order (a negative speed scale runs the arc backwards); empty = the hand-set
-    `imr.model.anchors.HYPOTHESES` (made for AV2's vehicles: turns up to 1.5 rad). `imr.training.anchor_fit.fit_hypotheses` fits a set to a training
-    split (``imr experiment eth_ablation`` variant ``anchor=fitted`` does so per held-out scene,
-    on its training windows only). Only with ``anchor`` kinematic or lane."""
+    world order (a negative speed scale runs the arc backwards; ``(0, 0)`` leaves the world
+    free, its heads emitting whole positions); empty = the hand-set
+    `imr.model.anchors.HYPOTHESES` (made for AV2's vehicles: turns up to 1.5 rad).
+    `imr.training.anchor_fit.fit_hypotheses` fits a set to a training split (``imr experiment
+    eth_ablation`` variants ``anchor=fitted``, per held-out scene on its training windows, and
+    ``anchor=mixed``). Only with ``anchor`` kinematic or lane."""
     world_frames: Literal["agent", "fan"] = "agent"
     """The frame each world's positions are decoded in, with ``anchor: none``. ``agent`` (the
     paper): every world in the agent frame. ``fan``: world ``k`` in the agent frame turned by

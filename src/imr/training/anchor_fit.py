@@ -19,7 +19,10 @@ the K anchors where the training agents go instead (MultiPath's anchors, in this
    arc run backwards, so that ``|phi| <= pi`` and no anchor loops round a circle.
 
 Worlds are ordered by cluster size (the most common motion first). Fitting reads the training
-split only, so a leave-one-out run's anchors never see its held-out scene.
+split only, so a leave-one-out run's anchors never see its held-out scene. Measured on ETH/UCY
+(docs/results.md, section 5, `scripts/anchor_coverage.py`): the fitted sets alone cover each
+fold's val split better than the hand-set ones and its held-out test scene worse on four of
+five folds, so they fit the training scenes' motion more than pedestrians' in general.
 """
 
 from __future__ import annotations
