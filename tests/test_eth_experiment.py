@@ -210,3 +210,26 @@ def test_eth_scene_subset_is_checked(tmp_path):
     with pytest.raises(ValueError, match="curve_forms"):
         run_experiment("learning_curve", tmp_path, "tiny", forms=["sideways"])
     assert not any(tmp_path.iterdir())  # checked before anything is made
+
+
+def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
+    """scripts/eth_queue.sh: each job one `imr experiment` at one thread, recorded in the ledger,
+    its output in OUT/queue-<job>.log; a bad job kind is an error before anything runs."""
+    import os
+    import subprocess
+    import sys
+
+    from imr.paths import REPO_ROOT
+
+    script = REPO_ROOT / "scripts" / "eth_queue.sh"
+    env = {**os.environ, "ETH_QUEUE_BUDGET": "tiny", "PYTHON": sys.executable}
+    bad = subprocess.run(["bash", str(script), str(tmp_path / "o"), str(tmp_path / "l"), "train:zara1:0"],
+                         env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "kind must be eth_ucy or abl" in bad.stderr
+    done = subprocess.run(["bash", str(script), str(tmp_path / "out"), str(tmp_path / "ledger"), "eth_ucy:zara1:0"],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0 and "failed" not in done.stderr, done.stderr
+    (record,) = (tmp_path / "ledger").glob("*.json")
+    about = json.loads(record.read_text())["about"]
+    assert (about["scene"], about["seed"], about["budget"], about["machine"]["torch_threads"]) == ("zara1", 0, "tiny", 1)
+    assert "wrote" in (tmp_path / "out" / "queue-eth_ucy_zara1_0.log").read_text()

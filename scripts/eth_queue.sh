@@ -1,0 +1,33 @@
+#!/bin/bash
+# Run ETH/UCY jobs one after another, one torch thread each, from this checkout, recording every
+# finished run in a run ledger (so a queue cut off at the end of a sitting resumes in the next:
+# the ledger's runs are reused, a half-done run resumes from its last.ckpt if OUT survived).
+# Start two queues side by side on a 2-core machine. From the repository root:
+#
+#   scripts/eth_queue.sh runs/eth results/ledger eth_ucy:hotel:1 abl:zara1:anchor=mixed ...
+#
+# A job is eth_ucy:<scene>:<seed> (one headline run) or abl:<scene>:<variant> (one eth_ablation
+# variant, seed 0, around the shipped mode loss). Each job's output goes to OUT/queue-<job>.log.
+# The budget is plateau (docs/results.md, section 5); ETH_QUEUE_BUDGET overrides it (tests: tiny).
+set -u
+if [ $# -lt 3 ]; then
+  echo "usage: scripts/eth_queue.sh OUT LEDGER JOB..." >&2
+  exit 2
+fi
+out="$(realpath -m "$1")"; ledger="$(realpath -m "$2")"; shift 2
+budget="${ETH_QUEUE_BUDGET:-plateau}"
+cd "$(dirname "$0")/.."
+py="${PYTHON:-.venv/bin/python}"  # the interpreter with imr installed
+[ -x "$py" ] || command -v "$py" > /dev/null || py=python3
+mkdir -p "$out"
+for job in "$@"; do
+  IFS=: read -r kind scene arg <<< "$job"
+  case "$kind" in
+    eth_ucy) args=(experiment eth_ucy --seeds "$arg" --scenes "$scene") ;;
+    abl) args=(experiment eth_ablation --seeds 0 --scenes "$scene" --set loss.regression=mode --variants "$arg") ;;
+    *) echo "eth_queue: job $job: kind must be eth_ucy or abl" >&2; exit 2 ;;
+  esac
+  echo "[eth_queue $(date -u +%H:%M:%S)] $job" >&2
+  OMP_NUM_THREADS=1 nice -n 5 "$py" -m imr.cli "${args[@]}" --out "$out" --budget "$budget" \
+    --ledger "$ledger" > "$out/queue-${job//[:=]/_}.log" 2>&1 || echo "eth_queue: $job failed, see its log" >&2
+done
