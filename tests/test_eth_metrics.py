@@ -124,8 +124,9 @@ def test_speed_breakdown_bins_by_hand():
                                  ("w0", 1.0, 4.0, (0.2, 0.3)), ("w1", 2.0, 8.0, (1.0, 1.5))])
     rows = speed_breakdown(pset, scenes, edges=(0.2, 0.8, 1.5))
     assert [r["label"] for r in rows] == ["< 0.2 m/s", "0.2-0.8 m/s", "0.8-1.5 m/s", ">= 1.5 m/s",
-                                          "< 0.2 m/s, then moves > 1 m"]
-    assert [r["num"] for r in rows] == [2, 0, 1, 1, 1]
+                                          "< 0.2 m/s, then moves > 1 m", "all"]
+    assert [r["num"] for r in rows] == [2, 0, 1, 1, 1, 4]
+    assert rows[5]["minFDE2"] == pytest.approx((0.1 + 0.6 + 0.2 + 1.0) / 4) and rows[5]["fde_share"] == pytest.approx(1.0)
     total = 0.1 + 0.6 + 0.2 + 1.0
     np.testing.assert_allclose([rows[i]["minFDE2"] for i in (0, 2, 3, 4)], [0.35, 0.2, 1.0, 0.6])
     np.testing.assert_allclose([rows[i]["minADE2"] for i in (0, 2, 3, 4)], [0.35, 0.2, 1.0, 0.6])
@@ -134,7 +135,7 @@ def test_speed_breakdown_bins_by_hand():
     assert rows[0]["share"] == pytest.approx(0.5) and rows[4]["travel"] == pytest.approx(3.0)
     assert rows[1]["num"] == 0 and math.isnan(rows[1]["minFDE2"]) and rows[1]["fde_share"] == 0.0
     sgan = speed_breakdown(pset, scenes, edges=(0.2, 0.8, 1.5), protocol="sgan")
-    assert [r["num"] for r in sgan] == [2, 0, 1, 0, 1]  # the lone fast walker's window is dropped
+    assert [r["num"] for r in sgan] == [2, 0, 1, 0, 1, 3]  # the lone fast walker's window is dropped
     with pytest.raises(ValueError, match="increasing"):
         speed_breakdown(pset, scenes, edges=(0.8, 0.2))
     lone, lone_scenes = _fake_speeds([("w1", 2.0, 8.0, (1.0, 1.5))])

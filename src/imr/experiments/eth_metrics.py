@@ -127,7 +127,8 @@ def speed_breakdown(pset: Any, scenes: Sequence, edges: Sequence[float] = SPEED_
                     protocol: str = "peers") -> list[dict[str, Any]]:
     """Where the error sits: the pedestrians of ``protocol`` binned by last observed speed
     (``[edges[i-1], edges[i])`` m/s, open at both ends), plus the standing ones (below
-    ``edges[0]``) whose final true position is more than `MOVES_AWAY_M` away. One row per bin:
+    ``edges[0]``) whose final true position is more than `MOVES_AWAY_M` away, and ``all``. One
+    row per bin:
     ``label``, ``num`` pedestrians, ``share`` of them, ``minADE{K}`` / ``minFDE{K}`` (the peers'
     definitions, `errors`), ``fde_share`` (the bin's part of the summed minFDE{K}: what the bin
     contributes to the scene's number), ``travel`` (mean metres to the final true position).
@@ -148,6 +149,7 @@ def speed_breakdown(pset: Any, scenes: Sequence, edges: Sequence[float] = SPEED_
              (g["speed"] >= lo) & (g["speed"] < hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
     rows.append((f"< {edges[0]:g} m/s, then moves > {MOVES_AWAY_M:g} m",
                  (g["speed"] < edges[0]) & (g["travel"] > MOVES_AWAY_M)))
+    rows.append(("all", np.ones_like(fde, bool)))  # the scene's own minADE / minFDE
     total = float(fde.sum())
     out = []
     for label, sel in rows:
