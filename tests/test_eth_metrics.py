@@ -24,6 +24,7 @@ def _fake_eth(offset: float):
         ids = np.array([f"{sid}p{i}" for i in range(len(ys))], object)
         agents = SimpleNamespace(position=pos, valid=np.ones((len(ys), T_h + T), bool), track_id=ids,
                                  velocity=np.broadcast_to([2.5, 0.0], pos.shape),  # 1 m per 0.4 s step
+                                 heading=np.zeros(pos.shape[:2]),
                                  category=np.full(len(ys), int(TrackCategory.SCORED_TRACK)))
         scenes.append(SimpleNamespace(scenario_id=sid, num_history=T_h, agents=agents))
         fut = pos[:, T_h:]  # [A, 12, 2]
@@ -87,8 +88,8 @@ def test_bootstrap_interval_covers_the_mean_and_shrinks_with_n():
 
 def _fake_speeds(peds):
     """One window per entry of ``peds``: ``(window, speed, travel, shifts)`` groups pedestrians by
-    window id; each stands at the origin with velocity ``(speed, 0)`` at the last observed step,
-    then walks in a straight line to ``(travel, 0)``; world k is the truth shifted by
+    window id; each stands at the origin with velocity ``(speed, 0)`` and heading 0 at the last
+    observed step, then walks in a straight line to ``(travel, 0)``; world k is the truth shifted by
     ``shifts[k]`` metres in y (so its FDE and ADE are ``|shifts[k]|``)."""
     from imr.constants import TrackCategory
 
@@ -104,7 +105,8 @@ def _fake_speeds(peds):
         vel = np.zeros((A, T_h + T, 2))
         vel[:, T_h - 1, 0] = [g[0] for g in group]
         ids = np.array([f"{w}p{i}" for i in range(A)], object)
-        agents = SimpleNamespace(position=pos, velocity=vel, valid=np.ones((A, T_h + T), bool), track_id=ids,
+        agents = SimpleNamespace(position=pos, velocity=vel, heading=np.zeros((A, T_h + T)),
+                                 valid=np.ones((A, T_h + T), bool), track_id=ids,
                                  category=np.full(A, int(TrackCategory.SCORED_TRACK)))
         scenes.append(SimpleNamespace(scenario_id=w, num_history=T_h, agents=agents))
         dy = np.array([g[2] for g in group], float)  # [A, K]

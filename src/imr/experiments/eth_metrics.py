@@ -57,11 +57,13 @@ def bootstrap_interval(values: np.ndarray, num: int, seed: int = 0, level: float
 def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
     """Every scored pedestrian with a full future: ``traj [N, K, T, 2]``, ``gt [N, T, 2]``,
     ``prob [N, K]``, ``window [N]`` (index of its window in ``scenes``), ``size [N]`` (pedestrians
-    of its window), ``velocity [N, 2]`` (m/s, global frame: the reader's causal velocity at the
-    last observed step, what the model and constant velocity see), ``speed [N]`` (its norm) and
-    ``travel [N]`` (m, last observed position to the final true one)."""
+    of its window), ``speed [N]`` (m/s: the norm of the reader's causal velocity at the last
+    observed step, what the model and constant velocity see), ``heading [N]`` (rad, global
+    frame: the reader's heading there, the x axis of the pedestrian's agent frame; held from the
+    last moving step at rest) and ``travel [N]`` (m, last observed position to the final true
+    one)."""
     T = pset.num_future
-    traj, gt, prob, window, size, velocity, travel = [], [], [], [], [], [], []
+    traj, gt, prob, window, size, speed, heading, travel = [], [], [], [], [], [], [], []
     for w, scene in enumerate(scenes):
         H = scene.num_history
         fut, valid = scene.agents.position[:, H : H + T], scene.agents.valid[:, H : H + T]
@@ -76,13 +78,20 @@ def gather(pset: Any, scenes: Iterable) -> dict[str, np.ndarray]:
         prob.append(pred.mode_probability[idx])
         window.append(np.full(int(sel.sum()), w))
         size.append(np.full(int(sel.sum()), len(scene.agents.track_id)))
-        velocity.append(scene.agents.velocity[sel, H - 1])
+        speed.append(np.linalg.norm(scene.agents.velocity[sel, H - 1], axis=-1))
+        heading.append(scene.agents.heading[sel, H - 1])
         travel.append(np.linalg.norm(fut[sel, -1] - scene.agents.position[sel, H - 1], axis=-1))
     if not traj:
         raise ValueError("no scored pedestrian with a full future in these scenes")
     return {"traj": np.concatenate(traj), "gt": np.concatenate(gt), "prob": np.concatenate(prob),
-            "window": np.concatenate(window), "size": np.concatenate(size), "velocity": np.concatenate(velocity),
-            "speed": np.linalg.norm(np.concatenate(velocity), axis=-1), "travel": np.concatenate(travel)}
+            "window": np.concatenate(window), "size": np.concatenate(size), "speed": np.concatenate(speed),
+            "heading": np.concatenate(heading), "travel": np.concatenate(travel)}
+
+
+def protocol_mask(size: np.ndarray, protocol: str) -> np.ndarray:
+    """``[N]`` bool: the pedestrians (of windows with ``size [N]`` pedestrians) ``protocol``
+    scores (`imr.data.eth_ucy.keep_window`)."""
+    return np.array([keep_window(int(n), protocol) for n in size], bool)
 
 
 def errors(traj: np.ndarray, gt: np.ndarray, prob: np.ndarray, window: np.ndarray) -> dict[str, np.ndarray]:
@@ -112,7 +121,7 @@ def protocol_metrics(pset: Any, scenes: Sequence, num_bootstrap: int = 0,
     errs = errors(g["traj"], g["gt"], g["prob"], g["window"])
     out = {}
     for protocol in protocols:
-        keep = np.array([keep_window(int(n), protocol) for n in g["size"]], bool)  # [N]
+        keep = protocol_mask(g["size"], protocol)  # [N]
         row: dict[str, Any] = {k: float(v[keep].mean()) for k, v in errs.items()}
         for k, v in errs.items():
             if num_bootstrap and any(k.startswith(s) for s in BOOTSTRAPPED) and not k.endswith("_av2"):
@@ -136,7 +145,7 @@ def speed_breakdown(pset: Any, scenes: Sequence, edges: Sequence[float] = SPEED_
     if list(edges) != sorted(edges) or len(edges) < 1:
         raise ValueError(f"speed edges must be increasing, got {list(edges)}")
     g = gather(pset, scenes)
-    keep = np.array([keep_window(int(n), protocol) for n in g["size"]], bool)  # [N]
+    keep = protocol_mask(g["size"], protocol)  # [N]
     if not keep.any():
         raise ValueError(f"no pedestrian of these scenes is scored under protocol {protocol!r}")
     g = {k: v[keep] for k, v in g.items()}
@@ -164,26 +173,26 @@ def best_worlds(pset: Any, scenes: Sequence, speed_range: tuple[float, float] = 
                 protocol: str = "peers") -> dict[str, Any]:
     """How the K worlds cover the pedestrians of ``protocol`` whose last observed speed is in
     ``[lo, hi)``: ``wins [K]`` (share of them whose lowest-FDE world is world k), ``along`` /
-    ``across`` (mean absolute end-point error of that world along and across the last observed
-    velocity, m), ``spread_along`` / ``spread_across`` (mean over pedestrians of the standard
-    deviation of the K end points in those directions, m) and ``num``."""
+    ``across`` (mean absolute end-point error of that world along and across the pedestrian's
+    heading at the last observed step, its agent frame's axes, m), ``spread_along`` /
+    ``spread_across`` (mean over pedestrians of the standard deviation of the K end points in
+    those directions, m) and ``num``."""
     g = gather(pset, scenes)
-    keep = np.array([keep_window(int(n), protocol) for n in g["size"]], bool)
-    keep &= (g["speed"] >= speed_range[0]) & (g["speed"] < speed_range[1])
+    keep = protocol_mask(g["size"], protocol) & (g["speed"] >= speed_range[0]) & (g["speed"] < speed_range[1])
     if not keep.any():
         raise ValueError(f"no pedestrian of protocol {protocol!r} with a last observed speed in {list(speed_range)} m/s")
-    traj, gt, v = g["traj"][keep], g["gt"][keep], g["velocity"][keep]  # [N, K, T, 2], [N, T, 2], [N, 2]
+    traj, gt, h = g["traj"][keep], g["gt"][keep], g["heading"][keep]  # [N, K, T, 2], [N, T, 2], [N]
     K = traj.shape[1]
-    fde = np.linalg.norm(traj[:, :, -1] - gt[:, None, -1], axis=-1)  # [N, K]
+    _, fde = displacement_errors(traj, gt)  # [N, K]
     best = fde.argmin(1)  # [N]
-    u = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)  # [N, 2] unit, along the velocity
+    cos, sin = np.cos(h), np.sin(h)
 
-    def split(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # [..., 2] -> along, across
-        uu = u.reshape(u.shape[:1] + (1,) * (d.ndim - 2) + (2,))
-        return (d * uu).sum(-1), d[..., 1] * uu[..., 0] - d[..., 0] * uu[..., 1]
+    def to_agent(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # [N, ..., 2] -> along, across
+        c, s_ = cos.reshape((-1,) + (1,) * (d.ndim - 2)), sin.reshape((-1,) + (1,) * (d.ndim - 2))
+        return c * d[..., 0] + s_ * d[..., 1], c * d[..., 1] - s_ * d[..., 0]
 
-    err_along, err_across = split(traj[np.arange(len(best)), best, -1] - gt[:, -1])  # [N]
-    end_along, end_across = split(traj[:, :, -1])  # [N, K]
+    err_along, err_across = to_agent(traj[np.arange(len(best)), best, -1] - gt[:, -1])  # [N]
+    end_along, end_across = to_agent(traj[:, :, -1])  # [N, K]
     return {"num": int(keep.sum()), "wins": np.bincount(best, minlength=K) / len(best),
             "along": float(np.abs(err_along).mean()), "across": float(np.abs(err_across).mean()),
             "spread_along": float(end_along.std(1).mean()), "spread_across": float(end_across.std(1).mean())}
