@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from imr.data.cache import SceneCache
+from imr.data.dataset import scene_batches
 from imr.model.anchors import HYPOTHESES
-from imr.training.anchor_fit import anchor_end_errors, fit_hypotheses_to_scenes, scene_batches
+from imr.training.anchor_fit import anchor_end_errors, fit_hypotheses_to_scenes
 
 
 def main() -> None:
@@ -35,7 +36,7 @@ def main() -> None:
     print("|---|---|---|---|")
     for cache in args.cache:
         scenes = SceneCache(cache)
-        err = {name: np.concatenate([anchor_end_errors(b, h, args.num, args.min_step) for b in scene_batches(scenes)])
+        err = {name: np.concatenate([anchor_end_errors(b, h, args.num, args.min_step) for b in scene_batches(scenes, 64)])
                for name, h in (("hand", HYPOTHESES), ("fitted", fitted))}
         print(f"| {cache} | {len(err['hand'])} | {err['hand'].mean():.3f} | {err['fitted'].mean():.3f} |")
 

@@ -11,7 +11,7 @@ import torch
 
 from imr.batch import Batch
 from imr.constants import AV2_NUM_HISTORY, PolygonRelation, TrackCategory
-from imr.data.dataset import SceneDataset, collate, scene_origin, to_agent_frame, to_global
+from imr.data.dataset import SceneDataset, collate, scene_batches, scene_origin, to_agent_frame, to_global
 from imr.data.scene import Agents, MapFeatures, Scene
 
 CAT = TrackCategory
@@ -308,3 +308,13 @@ def test_av2_padding_changes_nothing(av2_scenes: list[Scene]):
     big = collate(av2_scenes + [make_scene(np.random.default_rng(8), 70, num_polygons=200)])
     for i, s in enumerate(av2_scenes):
         assert_region_equal(collate([s]), big, i)
+
+
+def test_scene_batches_collate_the_first_scenes_in_order():
+    rng = np.random.default_rng(7)
+    scenes = [make_scene(rng, 3 + i, sid=f"s{i}") for i in range(5)]
+    ids = [b.scenario_id for b in scene_batches(scenes, 2)]
+    assert ids == [["s0", "s1"], ["s2", "s3"], ["s4"]]
+    assert [b.scenario_id for b in scene_batches(scenes, 2, limit=3)] == [["s0", "s1"], ["s2"]]
+    whole = next(scene_batches(scenes, 8))
+    torch.testing.assert_close(whole.agent_position, collate(scenes).agent_position, atol=0, rtol=0)

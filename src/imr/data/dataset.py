@@ -34,7 +34,7 @@ numpy arrays with vectorised slices, then wrapped by ``torch.from_numpy`` (no co
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -233,3 +233,11 @@ def to_agent_frame(xy_global: torch.Tensor, batch: Batch) -> torch.Tensor:
     origin = batch.agent_origin.to(xy_global.device)[:, :, None, None]  # [B, A, 1, 1, 2]
     theta = batch.agent_theta.to(xy_global.device)[:, :, None, None]  # [B, A, 1, 1]
     return geometry.to_local(xy_global.double(), origin, theta)
+
+
+def scene_batches(scenes: Sequence[Scene], batch_size: int, limit: int | None = None) -> Iterator[Batch]:
+    """The first ``limit`` (default all) of ``scenes`` (e.g. a `imr.data.cache.SceneCache`),
+    `collate`-d in order, ``batch_size`` at a time; each scene is read when its batch is made."""
+    n = len(scenes) if limit is None else min(limit, len(scenes))
+    for i in range(0, n, batch_size):
+        yield collate([scenes[j] for j in range(i, min(i + batch_size, n))])

@@ -24,7 +24,7 @@ from typing import Callable
 import torch
 from threadpoolctl import threadpool_limits
 
-from imr.data.dataset import collate
+from imr.data.dataset import scene_batches
 from imr.evaluation.evaluate import evaluate
 from imr.experiments.plots import iterations_plot, loss_figure
 from imr.experiments.runner import Workspace
@@ -128,8 +128,8 @@ def _loss_overrides(loss: str) -> tuple[str, ...]:
 def forward_latency(model, scenes, batch_size: int, num_batches: int, iterations: int, repeats: int) -> float:
     """Median over ``repeats`` of the model's forward time, ms per scene, on the first
     ``num_batches`` batches of ``scenes`` (collated once; one untimed warm-up pass)."""
-    n = min(len(scenes), batch_size * num_batches)
-    batches = [collate([scenes[j] for j in range(i, min(i + batch_size, n))]) for i in range(0, n, batch_size)]
+    batches = list(scene_batches(scenes, batch_size, batch_size * num_batches))
+    n = sum(len(b.scenario_id) for b in batches)  # scenes timed
     model.eval()
     times = []
     with torch.inference_mode():

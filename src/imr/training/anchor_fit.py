@@ -28,12 +28,13 @@ five folds, so they fit the training scenes' motion more than pedestrians' in ge
 from __future__ import annotations
 
 import math
-from typing import Iterable, Iterator, Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 import torch
 
 from imr.batch import Batch
+from imr.data.dataset import scene_batches
 from imr.model.anchors import anchor_step_local
 
 MIN_STEP_NORM = 1e-6  # metres; an agent without any step (min_step 0, standing) cannot be normalised
@@ -96,15 +97,7 @@ def anchor_end_errors(batch: Batch, hypotheses: Sequence[tuple[float, float]], n
     return err[batch.score_mask & batch.target_valid.all(-1)].numpy()
 
 
-def scene_batches(scenes: Sequence, batch_size: int = 64) -> Iterator[Batch]:
-    """``scenes`` (e.g. an `imr.data.cache.SceneCache`) collated in chunks of ``batch_size``."""
-    from imr.data.dataset import collate
-
-    for j in range(0, len(scenes), batch_size):
-        yield collate([scenes[i] for i in range(j, min(j + batch_size, len(scenes)))])
-
-
 def fit_hypotheses_to_scenes(scenes: Sequence, num: int, min_step: float, seed: int = 0,
                              batch_size: int = 64) -> tuple[tuple[float, float], ...]:
-    """`fit_hypotheses` over ``scenes`` (`scene_batches`)."""
+    """`fit_hypotheses` over ``scenes`` (`imr.data.dataset.scene_batches`)."""
     return fit_hypotheses(scene_batches(scenes, batch_size), num, min_step, seed)
