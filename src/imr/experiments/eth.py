@@ -128,10 +128,15 @@ def eth_config(ws: Workspace, scene: str, caches: dict[str, Path], seed: int = 0
     ]
     base = load_yaml(ETH_CONFIG)
     if FIT_ANCHORS in fixed:  # the scene's own anchors, fitted to its training windows
-        plain = from_dict(RunConfig, apply_overrides(base, [UNFITTED if f == FIT_ANCHORS else f for f in fixed]))
+        plain = from_dict(RunConfig, apply_overrides(base, unfitted(fixed)))
         fitted = fitted_anchors(ws, caches["train"], plain.model.num_modes, plain.model.anchor_min_step)
         fixed = [f"model.anchor_hypotheses={json.dumps(fitted)}" if f == FIT_ANCHORS else f for f in fixed]
     return from_dict(RunConfig, apply_overrides(base, fixed))
+
+
+def unfitted(overrides) -> list[str]:
+    """``overrides`` with `FIT_ANCHORS` read as the empty set (for what the fit itself needs)."""
+    return [UNFITTED if f == FIT_ANCHORS else f for f in overrides]
 
 
 def fitted_anchors(ws: Workspace, train_cache: Path, num: int, min_step: float) -> list[list[float]]:
@@ -152,8 +157,7 @@ def check_overrides(overrides: tuple[str, ...]) -> None:
     """Raise `imr.config.ConfigError` (a ValueError) naming the first override of an ablation
     variant that is not ``KEY=VALUE`` of a field of the ETH/UCY run config, before any work
     (`FIT_ANCHORS` checked as an empty set)."""
-    plain = [UNFITTED if f == FIT_ANCHORS else f for f in overrides]
-    from_dict(RunConfig, apply_overrides(load_yaml(ETH_CONFIG), plain))
+    from_dict(RunConfig, apply_overrides(load_yaml(ETH_CONFIG), unfitted(overrides)))
 
 
 def published_rows(readme: Path) -> dict[str, dict[str, tuple[float, float]]]:
