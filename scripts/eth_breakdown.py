@@ -12,7 +12,7 @@ experiment's own under ``OUT/work/<budget>/predictions/``, named by key with a
 Prints one markdown table; ``--json`` also writes the rows. ``--worlds LO HI`` adds, for the
 pedestrians whose last observed speed is in ``[LO, HI)`` m/s, how each prediction set's K worlds
 cover them (`imr.experiments.eth_metrics.best_worlds`): the share of them each world holds the
-best of K for, the best world's end-point error along and across their velocity, and the spread
+best of K for, the best world's end-point error along and across their heading, and the spread
 of the K end points.
 """
 
