@@ -72,6 +72,22 @@ def test_seed_ensemble_is_scored_recorded_and_reused(tmp_path, shared_data, monk
     run_experiment("eth_ucy", out, "tiny", seeds=[1], log=log)
     assert _results(out, "eth_ucy-seeds=1")["per_scene"]["zara1"]["ensemble"] is None
 
+    # another sitting, another workspace (seeds 0 and 1 have records but no folders here):
+    # the recorded ensemble of 0 and 1 stands in for the three seeds' ...
+    monkeypatch.undo()  # training allowed again
+    other = tmp_path / "other"
+    run_experiment("eth_ucy", other, "tiny", seeds=[0, 1, 2], ledger=ledger, log=log)
+    part = _results(other, "eth_ucy-seeds=0+1+2")["per_scene"]["zara1"]["ensemble"]
+    assert part["seeds"] == [0, 1] and part["metrics"] == ens["metrics"]
+    # ... and without it, the seeds trained here are merged (2 and 3), recorded, and shown by --recorded
+    (ledger / f"{ensemble_key(run_keys)}.json").unlink()
+    run_experiment("eth_ucy", other, "tiny", seeds=[0, 1, 2, 3], ledger=ledger, log=log)
+    part = _results(other, "eth_ucy-seeds=0+1+2+3")["per_scene"]["zara1"]["ensemble"]
+    assert part["seeds"] == [2, 3] and part["metrics"] != ens["metrics"]
+    run_experiment("eth_ucy", fresh / "c", "tiny", seeds=[0, 1, 2, 3], ledger=ledger, recorded_only=True, log=log)
+    recorded = _results(fresh / "c", "eth_ucy-")["per_scene"]["zara1"]["ensemble"]
+    assert recorded["seeds"] == [2, 3] and recorded["metrics"] == part["metrics"]
+
 
 def test_ensemble_key_ignores_member_order_only():
     from imr.experiments.eth_ensemble import ensemble_key

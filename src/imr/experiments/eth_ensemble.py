@@ -7,11 +7,14 @@ re-pairing merged modes into joint worlds has no meaning here, so the joint (per
 the ensemble are not reported. Members need their prediction files in this workspace (a run
 trained here, or a ledger run whose finished folder is here); with a run ledger the result is
 recorded under a key of the members' ledger keys (`ensemble_key`), so ``--recorded`` and later
-sittings show it without the members' files.
+sittings show it without the members' files. Where not every seed's files are here (a run folder
+lost between sittings), the largest subset of two or more seeds that is recorded or whose files
+are here is merged instead; the result's ``seeds`` say which (`seed_ensemble`).
 """
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -40,40 +43,75 @@ def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: 
                   pred_paths: Sequence[Callable[[], Path | None]], test: Sequence) -> dict[str, Any] | None:
     """``{"seeds", "metrics" {protocol: PER_PEDESTRIAN scores}, "seconds" (of the k-means, one
     thread of the budget), "params", "ledger"?}`` of the ensemble of the ``seeds``' runs of
-    ``scene``, or None with fewer than two runs or when it can be neither read nor computed.
-    ``ledger_keys``: the runs' ledger keys (None without a ledger). ``pred_paths``: one callable
-    per run giving its test predictions file, or None where this workspace has none; called only
-    when the ensemble is to be computed (finding a ledger run's files may mean predicting with
-    its checkpoint)."""
+    ``scene``, or None with fewer than two runs or when no ensemble of two or more of them can be
+    read or computed. ``ledger_keys``: the runs' ledger keys (None without a ledger).
+    ``pred_paths``: one callable per run giving its test predictions file, or None where this
+    workspace has none; called only when an ensemble is to be computed (finding a ledger run's
+    files may mean predicting with its checkpoint), at most once per run.
+
+    All the seeds when possible; otherwise the largest subset of them that the ledger records or
+    whose members' files are here (a recorded one first among subsets of one size, then the
+    first in seed order), so that runs trained in different sittings, whose folders did not all
+    survive, still give the ensemble of those trained together. ``seeds`` of the result says
+    which.
+    """
     if len(seeds) < 2:
         return None
-    ekey = ensemble_key(ledger_keys) if ws.ledger is not None and None not in ledger_keys else None
-    if ekey is not None and (rec := read_record(ws.ledger, ekey)) is not None:
-        ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} from the ledger ({ws.ledger / ekey}.json)")
-        return {**rec["run"], "ledger": provenance(rec)}
-    paths = [] if ws.recorded_only else [find() for find in pred_paths]
-    if ws.recorded_only or None in paths:
-        ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out "
-               f"({'recorded runs only' if ws.recorded_only else 'a member has no predictions in this workspace'})")
+    found: dict[int, Path | None] = {}
+
+    def path_of(i: int) -> Path | None:
+        if i not in found:
+            found[i] = pred_paths[i]()
+        return found[i]
+
+    for size in range(len(seeds), 1, -1):
+        subsets = list(itertools.combinations(range(len(seeds)), size))
+        for sub in subsets:
+            if (rec := _recorded(ws, scene, [seeds[i] for i in sub], [ledger_keys[i] for i in sub])) is not None:
+                return rec
+        if ws.recorded_only:
+            continue
+        for sub in subsets:
+            if all(path_of(i) is not None for i in sub):
+                return _compute(ws, scene, [seeds[i] for i in sub], [ledger_keys[i] for i in sub],
+                                [path_of(i) for i in sub], test)
+    ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out "
+           f"({'recorded runs only, and no ensemble of them recorded' if ws.recorded_only else 'fewer than two members have predictions in this workspace, and no ensemble of them is recorded'})")
+    return None
+
+
+def _recorded(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None]) -> dict[str, Any] | None:
+    """The ledger's record of the ensemble of these runs, or None."""
+    if ws.ledger is None or None in ledger_keys:
         return None
+    ekey = ensemble_key(ledger_keys)
+    if (rec := read_record(ws.ledger, ekey)) is None:
+        return None
+    ws.say(f"eth_ucy {scene}: ensemble of seeds {seeds} from the ledger ({ws.ledger / ekey}.json)")
+    return {**rec["run"], "ledger": provenance(rec)}
+
+
+def _compute(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None],
+             paths: list[Path], test: Sequence) -> dict[str, Any]:
+    """Merge, score and (with a ledger) record the ensemble of the runs with test predictions ``paths``."""
     keys = [read_marker(p)["key"] for p in paths]
     pkey = stage_key("eth_seed_ensemble_predict", keys, ENSEMBLE_PARAMS)
     path = ws.root / "predictions" / f"{pkey}.parquet"
     if (marker := done(path, pkey)) is not None and path.is_file():
         pset = read_predictions(path)
     else:
-        ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} (k-means per pedestrian)")
+        ws.say(f"eth_ucy {scene}: ensemble of seeds {seeds} (k-means per pedestrian)")
         t0 = time.perf_counter()
         pset = ensemble([read_predictions(p) for p in paths], **ENSEMBLE_PARAMS)
         write_predictions(pset, path)
         marker = write_marker(path, {"key": pkey, "done": True, "num_scenes": len(pset),
                                      "seconds": time.perf_counter() - t0})
     full = ws.metrics(path, lambda: protocol_metrics(pset, test, ws.budget.eth_bootstrap))
-    result = {"seeds": list(seeds), "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN}
-                                                for proto, m in full.items()},
+    result = {"seeds": seeds, "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN}
+                                          for proto, m in full.items()},
               "seconds": marker.get("seconds"), "params": ENSEMBLE_PARAMS}
-    if ekey is not None:
-        about = {"scene": scene, "seeds": list(seeds), "budget": ws.budget.name,
+    if ws.ledger is not None and None not in ledger_keys:
+        about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name,
                  "overrides": list(ws.budget.eth_overrides), "members": sorted(ledger_keys), "trained_by": None}
-        result["ledger"] = provenance(write_record(ws.ledger, ekey, result, about))
+        result["ledger"] = provenance(write_record(ws.ledger, ensemble_key(ledger_keys), result, about))
     return result
