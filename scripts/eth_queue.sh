@@ -6,8 +6,9 @@
 #
 #   scripts/eth_queue.sh runs/eth results/ledger eth_ucy:hotel:1 abl:zara1:anchor=mixed ...
 #
-# A job is eth_ucy:<scene>:<seed> (one headline run) or abl:<scene>:<variant> (one eth_ablation
-# variant, seed 0, around the shipped mode loss). Each job's output goes to OUT/queue-<job>.log.
+# A job is eth_ucy:<scene>:<seed> (one headline run) or abl:<scene>:<variant>[:<seed>] (one
+# eth_ablation variant, around the shipped mode loss; seed 0 unless given, e.g.
+# abl:univ:anchor=none:1). Each job's output goes to OUT/queue-<job>.log.
 # The budget is plateau (docs/results.md, section 5); ETH_QUEUE_BUDGET overrides it (tests: tiny).
 set -u
 if [ $# -lt 3 ]; then
@@ -21,10 +22,10 @@ py="${PYTHON:-.venv/bin/python}"  # the interpreter with imr installed
 [ -x "$py" ] || command -v "$py" > /dev/null || py=python3
 mkdir -p "$out"
 for job in "$@"; do
-  IFS=: read -r kind scene arg <<< "$job"
+  IFS=: read -r kind scene arg seed <<< "$job"
   case "$kind" in
     eth_ucy) args=(experiment eth_ucy --seeds "$arg" --scenes "$scene") ;;
-    abl) args=(experiment eth_ablation --seeds 0 --scenes "$scene" --set loss.regression=mode --variants "$arg") ;;
+    abl) args=(experiment eth_ablation --seeds "${seed:-0}" --scenes "$scene" --set loss.regression=mode --variants "$arg") ;;
     *) echo "eth_queue: job $job: kind must be eth_ucy or abl" >&2; exit 2 ;;
   esac
   echo "[eth_queue $(date -u +%H:%M:%S)] $job" >&2
