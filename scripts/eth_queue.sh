@@ -6,9 +6,11 @@
 #
 #   scripts/eth_queue.sh runs/eth results/ledger eth_ucy:hotel:1 abl:zara1:anchor=mixed ...
 #
-# A job is eth_ucy:<scene>:<seed> (one headline run) or abl:<scene>:<variant>[:<seed>] (one
-# eth_ablation variant, around the shipped mode loss; seed 0 unless given, e.g.
-# abl:univ:anchor=none:1). Each job's output goes to OUT/queue-<job>.log.
+# A job is eth_ucy:<scene>:<seed> (one headline run; seeds joined by commas, eth_ucy:zara1:0,1,2,
+# run the missing ones and then the seed ensemble of those whose folders are in OUT or whose
+# ensemble the ledger holds) or abl:<scene>:<variant>[:<seed>] (one eth_ablation variant, around
+# the shipped mode loss; seed 0 unless given, e.g. abl:univ:anchor=none:1). Each job's output
+# goes to OUT/queue-<job>.log.
 # The budget is plateau (docs/results.md, section 5); ETH_QUEUE_BUDGET overrides it (tests: tiny).
 set -u
 if [ $# -lt 3 ]; then
@@ -24,11 +26,11 @@ mkdir -p "$out"
 for job in "$@"; do
   IFS=: read -r kind scene arg seed <<< "$job"
   case "$kind" in
-    eth_ucy) args=(experiment eth_ucy --seeds "$arg" --scenes "$scene") ;;
+    eth_ucy) IFS=, read -r -a seeds <<< "$arg"; args=(experiment eth_ucy --seeds "${seeds[@]}" --scenes "$scene") ;;
     abl) args=(experiment eth_ablation --seeds "${seed:-0}" --scenes "$scene" --set loss.regression=mode --variants "$arg") ;;
     *) echo "eth_queue: job $job: kind must be eth_ucy or abl" >&2; exit 2 ;;
   esac
   echo "[eth_queue $(date -u +%H:%M:%S)] $job" >&2
   OMP_NUM_THREADS=1 nice -n 5 "$py" -m imr.cli "${args[@]}" --out "$out" --budget "$budget" \
-    --ledger "$ledger" > "$out/queue-${job//[:=]/_}.log" 2>&1 || echo "eth_queue: $job failed, see its log" >&2
+    --ledger "$ledger" > "$out/queue-${job//[:=,]/_}.log" 2>&1 || echo "eth_queue: $job failed, see its log" >&2
 done

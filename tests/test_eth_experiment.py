@@ -226,13 +226,15 @@ def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     bad = subprocess.run(["bash", str(script), str(tmp_path / "o"), str(tmp_path / "l"), "train:zara1:0"],
                          env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "kind must be eth_ucy or abl" in bad.stderr
-    done = subprocess.run(["bash", str(script), str(tmp_path / "out"), str(tmp_path / "ledger"), "eth_ucy:zara1:0",
+    done = subprocess.run(["bash", str(script), str(tmp_path / "out"), str(tmp_path / "ledger"), "eth_ucy:zara1:0,1",
                            "abl:zara1:loss=world:1"], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0 and "failed" not in done.stderr, done.stderr
-    abouts = sorted((json.loads(p.read_text())["about"] for p in (tmp_path / "ledger").glob("*.json")),
-                    key=lambda a: a["seed"])
-    assert [(a["scene"], a["seed"], a["budget"], a["machine"]["torch_threads"]) for a in abouts] == [
-        ("zara1", 0, "tiny", 1), ("zara1", 1, "tiny", 1)]
-    assert "loss.regression=world" in abouts[1]["overrides"] and "loss.regression=world" not in abouts[0]["overrides"]
-    for job in ("eth_ucy_zara1_0", "abl_zara1_loss_world_1"):
+    abouts = [json.loads(p.read_text())["about"] for p in (tmp_path / "ledger").glob("*.json")]
+    (ens,) = [a for a in abouts if "seeds" in a]  # the seed ensemble of 0 and 1
+    runs = sorted((a for a in abouts if "seed" in a), key=lambda a: (a["seed"], len(a["overrides"])))
+    assert ens["seeds"] == [0, 1] and len(ens["members"]) == 2
+    assert [(a["scene"], a["seed"], a["budget"], a["machine"]["torch_threads"]) for a in runs] == [
+        ("zara1", 0, "tiny", 1), ("zara1", 1, "tiny", 1), ("zara1", 1, "tiny", 1)]
+    assert ["loss.regression=world" in a["overrides"] for a in runs] == [False, False, True]
+    for job in ("eth_ucy_zara1_0_1", "abl_zara1_loss_world_1"):
         assert "wrote" in (tmp_path / "out" / f"queue-{job}.log").read_text()
