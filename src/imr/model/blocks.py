@@ -171,7 +171,14 @@ class TrajectoryEncoder(nn.Module):
         tokens = y.reshape(-1, t // self.patch, 2 * self.patch) / TRAJ_UNIT  # [N, T_f/p, 2p], O(1)
         x = self.step_mlp(tokens) + self.step_emb  # [N, T_f/p, D]
         x = self_attention(self.attn, x)
-        _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # oneDNN has no reduced-precision LSTM on CPUs without AVX-512 (it raises "could not
+            # create a primitive descriptor"): under CPU autocast the LSTM runs in float32, on
+            # every CPU alike. Other devices keep autocast's choice.
+            with torch.autocast(device_type="cpu", enabled=False):
+                _, (h_n, _) = self.lstm(x.float())  # h_n [1, N, D]
+        else:
+            _, (h_n, _) = self.lstm(x)  # h_n [1, N, D]
         return h_n[0].view(*lead, h_n.shape[-1])
 
 
