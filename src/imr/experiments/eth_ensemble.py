@@ -75,8 +75,9 @@ def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: 
             if all(path_of(i) is not None for i in sub):
                 return _compute(ws, scene, [seeds[i] for i in sub], [ledger_keys[i] for i in sub],
                                 [path_of(i) for i in sub], test)
-    ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out "
-           f"({'recorded runs only, and no ensemble of them recorded' if ws.recorded_only else 'fewer than two members have predictions in this workspace, and no ensemble of them is recorded'})")
+    why = ("recorded runs only, and no ensemble of two or more of them is recorded" if ws.recorded_only else
+           "fewer than two of them have predictions in this workspace, and no ensemble of them is recorded")
+    ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out ({why})")
     return None
 
 
