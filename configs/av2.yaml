@@ -21,6 +21,7 @@ data:
   num_workers: 8
   shuffle: true
   pin_memory: true
+  mirror: false            # no reflection augmentation: AV2's mirror image drives on the left
 model:
   hidden_dim: 128          # D
   num_heads: 8

@@ -42,13 +42,16 @@ import torch
 from imr import geometry
 from imr.batch import Batch
 from imr.constants import SCORED_CATEGORIES
+from imr.data.mirror import mirror_scene
 from imr.data.scene import Scene
 
 class SceneDataset(torch.utils.data.Dataset):
     """Map-style dataset over any sequence of Scenes (a list, or a lazy cache).
 
     Only ``len(scenes)`` and ``scenes[i] -> Scene`` are used. Pair it with
-    ``DataLoader(..., collate_fn=collate)``.
+    ``DataLoader(..., collate_fn=collate)``. Index ``N + i`` (``N = len(scenes)``) is scene
+    ``i``'s mirror image (`imr.data.mirror.mirror_scene`): a sampler asks for it when it
+    augments (`imr.training.datamodule.EpochSampler`); ``len`` stays ``N``.
     """
 
     def __init__(self, scenes: Sequence[Scene]):
@@ -58,6 +61,9 @@ class SceneDataset(torch.utils.data.Dataset):
         return len(self.scenes)
 
     def __getitem__(self, index: int) -> Scene:
+        n = len(self.scenes)
+        if n <= index < 2 * n:
+            return mirror_scene(self.scenes[index - n])
         return self.scenes[index]
 
 

@@ -10,6 +10,8 @@
   ``state_dict`` / ``load_state_dict``; Lightning stores that state in every checkpoint and,
   on a mid-epoch resume, the loader skips exactly the batches already trained on. Its
   ``__iter__`` is lazy, so the epoch set by Lightning after ``iter()`` is the one used.
+- ``data.mirror`` reflects each training scene with probability 1/2, drawn by the sampler from
+  the same ``(seed, epoch)``, so the augmentation also survives a resume.
 - The loaders get their own ``torch.Generator``, so creating an iterator never draws from
   the global RNG (which drives dropout and must continue exactly across a resume).
 """
@@ -61,10 +63,10 @@ class EpochSampler(Sampler[int]):
     """Indices of this rank's shard for the current epoch; ``start`` skips the first ones."""
 
     def __init__(self, num_items: int, shuffle: bool, seed: int, rank: int = 0, world_size: int = 1,
-                 pad: bool = True):
+                 pad: bool = True, mirror: bool = False):
         if num_items < 1:
             raise ValueError("EpochSampler: the dataset is empty")
-        self.num_items, self.shuffle, self.seed = num_items, shuffle, seed
+        self.num_items, self.shuffle, self.seed, self.mirror = num_items, shuffle, seed, mirror
         self.rank, self.world_size, self.pad = rank, world_size, pad
         self.epoch = 0
         self.start = 0
@@ -73,12 +75,17 @@ class EpochSampler(Sampler[int]):
         self.epoch = int(epoch)
 
     def indices(self) -> list[int]:
-        """This rank's full index list for ``self.epoch``."""
+        """This rank's full index list for ``self.epoch``. With ``mirror``, each scene is drawn
+        mirrored (index ``N + i``, `imr.data.dataset.SceneDataset`) with probability 1/2, after the
+        shuffle and from the same generator, so the order is the one without ``mirror``."""
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
         if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
             order = torch.randperm(self.num_items, generator=g).tolist()
         else:
             order = list(range(self.num_items))
+        if self.mirror:
+            flip = torch.randint(0, 2, (self.num_items,), generator=g).tolist()  # [N] per position
+            order = [i + self.num_items * f for i, f in zip(order, flip)]
         if self.pad:
             total = -(-self.num_items // self.world_size) * self.world_size
             order += (order * (total // self.num_items + 1))[: total - self.num_items]
@@ -160,7 +167,7 @@ class SceneDataModule(pl.LightningDataModule):
     def _loader(self, scenes: Sequence[Scene], batch_size: int, train: bool) -> DataLoader:
         rank, world = self._rank()
         sampler = EpochSampler(len(scenes), shuffle=train and self.cfg.shuffle, seed=self.seed,
-                               rank=rank, world_size=world, pad=train)
+                               rank=rank, world_size=world, pad=train, mirror=train and self.cfg.mirror)
         cls = ResumableDataLoader if train else DataLoader
         pin = self.cfg.pin_memory and self.trainer is not None and self.trainer.strategy.root_device.type == "cuda"
         return cls(

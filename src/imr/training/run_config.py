@@ -46,6 +46,9 @@ class DataConfig:
     """reshuffle the training scenes every epoch (the order is a function of seed and epoch)"""
     pin_memory: bool = True
     """pin host memory for faster copies to a GPU (ignored on CPU)"""
+    mirror: bool = False
+    """reflect each training scene with probability 1/2 (`imr.data.mirror`; the encoder is
+    invariant to rotations, not to reflections). Off for AV2, whose mirror image drives on the left"""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "val_batch_size"):
