@@ -1,4 +1,4 @@
-"""``eth_ablation``: the ETH/UCY ablations of issue 11 (loss, anchors, width), chosen on val only.
+"""``eth_ablation``: the ETH/UCY ablations of issue 11 (loss, anchors, width, augmentation), chosen on val only.
 
 Every variant is one factor of the ``eth_ucy`` runs changed (`VARIANTS`: ``<ablation>=<value>``
 and its run-config overrides), everything else as `imr.experiments.eth` trains it under the
@@ -51,6 +51,10 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "width=32": ("model.hidden_dim=32", "model.head_dim=8"),
     "width=64": ("model.hidden_dim=64", "model.head_dim=16"),
     "width=128": ("model.hidden_dim=128", "model.head_dim=32"),
+    # training augmentation: none, or each training window reflected with probability 1/2 (the
+    # encoder is rotation invariant, so a reflection is the one rigid change it can still learn from)
+    "augment=none": ("data.mirror=false",),
+    "augment=mirror": ("data.mirror=true",),
 }
 assert tuple(VARIANTS) == ETH_VARIANTS, "imr.experiments.budgets.ETH_VARIANTS lists VARIANTS' keys"
 
