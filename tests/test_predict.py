@@ -131,3 +131,22 @@ def test_cli_predict_with_exported_weights(av2_dirs, tmp_path):
     assert rc == 0
     pset = read_predictions(out)
     assert pset.iteration == 0 and pset.num_worlds == 6 and pset.num_future == 60 and "w.safetensors" in pset.source
+
+
+def test_mirror_views_of_a_reflection_equivariant_model_agree_and_of_imr_do_not(scenes):
+    # constant velocity commutes with a reflection: its predictions on the mirror images, reflected
+    # back, are its plain predictions (frames, angles and the reflection back all agree)
+    base = Baseline("constant_velocity", T_F, 1, 0.1)
+    plain, mirrored = predict(base, scenes, progress=False), predict(base, scenes, progress=False, mirror=True)
+    assert mirrored.scenario_ids == plain.scenario_ids and mirrored.source.endswith("[mirror]")
+    for a, b in zip(plain.scenes, mirrored.scenes):
+        np.testing.assert_allclose(b.trajectory, a.trajectory, atol=1e-6, rtol=0)
+        assert list(b.track_id) == list(a.track_id)
+    # the encoder sees relative angles change sign, so IMR's second view is another prediction
+    model = tiny_model()
+    plain, mirrored = predict(model, scenes, progress=False), predict(model, scenes, progress=False, mirror=True)
+    diff = max(np.abs(a.trajectory - b.trajectory).max() for a, b in zip(plain.scenes, mirrored.scenes))
+    assert diff > 1e-3 and all(np.isfinite(s.trajectory).all() for s in mirrored.scenes)
+    # ... but near its plain one: both are predictions of the same scenes (metres off, not kilometres)
+    assert diff < 100.0
+    assert len(predict(model, scenes, progress=False, mirror=True, limit=1)) == 1

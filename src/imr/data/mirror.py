@@ -11,7 +11,11 @@ Everything chiral is mapped to its mirror image: ``y -> -y`` for positions and v
 ``angle -> -angle`` for headings and orientations, left and right swapped in the point sides, the
 lane-graph neighbours and the asymmetric lane marks (``DASH_SOLID`` means dashed on the left,
 solid on the right). On a right-hand-traffic map (AV2) the mirror image is a left-hand-traffic
-map; that is why ``data.mirror`` is off by default and on for the pedestrian benchmark.
+map; that is why ``data.mirror`` is off by default.
+
+At test time, ``imr.inference.predict.predict(..., mirror=True)`` predicts on the mirror images
+and reflects the trajectories back (`imr.inference.predictions.mirror_predictions`): a second
+view of each scene, merged with the plain one by `imr.inference.ensemble`.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ import numpy as np
 from imr.constants import PointSide, PointType, PolygonRelation
 from imr.data.scene import Scene
 
-_FLIP_Y = np.array([1.0, -1.0])
+FLIP_Y = np.array([1.0, -1.0])
+"""``xy * FLIP_Y`` is the mirror image of points ``xy [..., 2]`` (its own inverse)."""
 
 
 def _swap(values: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
@@ -52,17 +57,17 @@ def mirror_scene(scene: Scene) -> Scene:
     reads angles through cos and sin), so mirroring twice gives back ``scene`` exactly.
     """
     ag, m = scene.agents, scene.map
-    agents = dataclasses.replace(ag, position=ag.position * _FLIP_Y, heading=-ag.heading,  # [A, T, 2], [A, T]
-                                 velocity=ag.velocity * _FLIP_Y)
+    agents = dataclasses.replace(ag, position=ag.position * FLIP_Y, heading=-ag.heading,  # [A, T, 2], [A, T]
+                                 velocity=ag.velocity * FLIP_Y)
     new_map = dataclasses.replace(
         m,
-        polygon_position=m.polygon_position * _FLIP_Y,  # [P, 2]
+        polygon_position=m.polygon_position * FLIP_Y,  # [P, 2]
         polygon_orientation=-m.polygon_orientation,  # [P]
-        point_position=m.point_position * _FLIP_Y,  # [N, 2]
+        point_position=m.point_position * FLIP_Y,  # [N, 2]
         point_orientation=-m.point_orientation,  # [N]
         point_type=_swap(m.point_type, MARK_PAIRS),
         point_side=_swap(m.point_side, POINT_SIDE_PAIRS),
         edge_type=_swap(m.edge_type, RELATION_PAIRS),
-        drivable_areas=[a * _FLIP_Y for a in m.drivable_areas],
+        drivable_areas=[a * FLIP_Y for a in m.drivable_areas],
     )
     return dataclasses.replace(scene, agents=agents, map=new_map)

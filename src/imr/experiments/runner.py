@@ -158,25 +158,29 @@ class Workspace:
 
     # --- predictions and metrics ------------------------------------------------------------
 
-    def predict(self, model, scenes, key: str, source: str = "", iterations: int | None = None):
-        """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key)."""
+    def predict(self, model, scenes, key: str, source: str = "", iterations: int | None = None,
+                mirror: bool = False):
+        """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key;
+        ``mirror``: made on the scenes' mirror images and reflected back)."""
         path = self.root / "predictions" / f"{key}.parquet"
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)
         try:
             if iterations is None:
-                pset, _ = predict_stage(model, scenes, path, key, self.budget.predict_batch_size, False, source)
+                pset, _ = predict_stage(model, scenes, path, key, self.budget.predict_batch_size, False, source,
+                                        mirror)
             else:
-                pset = self._predict_iterations(model, scenes, path, key, iterations, source)
+                pset = self._predict_iterations(model, scenes, path, key, iterations, source, mirror)
         finally:
             torch.set_num_threads(before)
         return pset, path
 
-    def _predict_iterations(self, model, scenes, path: Path, key: str, iterations: int, source: str):
+    def _predict_iterations(self, model, scenes, path: Path, key: str, iterations: int, source: str,
+                            mirror: bool = False):
         if done(path, key) is not None and path.is_file():
             return read_predictions(path)
         pset = predict(model, scenes, path, batch_size=self.budget.predict_batch_size, iterations=iterations,
-                       progress=False, source=source)
+                       progress=False, source=source, mirror=mirror)
         write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
         return pset
 

@@ -31,7 +31,8 @@ from imr.data.av2 import read_scenario, scenario_folders
 from imr.data.cache import SceneCache
 from imr.data.dataset import SceneDataset, collate
 from imr.data.scene import Scene
-from imr.inference.predictions import PredictionSet, concatenate, from_model_output, write_predictions
+from imr.inference.predictions import (PredictionSet, concatenate, from_model_output, mirror_predictions,
+                                      write_predictions)
 
 Model = Callable[..., Prediction]  # model(batch, iterations=n) -> Prediction
 
@@ -123,6 +124,7 @@ def predict(
     num_workers: int = 0,
     limit: int | None = None,
     source: str = "",
+    mirror: bool = False,
 ) -> PredictionSet:
     """Predictions of ``model`` for every scene of ``data`` (global frame), written to ``out``.
 
@@ -130,15 +132,18 @@ def predict(
     ``iterations`` = decoder iterations to run (early exit; None: the model's default); the
     file holds the last one run (its index is recorded). ``all_iterations``: also write every
     iteration to ``iteration_path(out, i)``. ``limit``: only the first ``limit`` scenes.
-    Returns the final-iteration `PredictionSet`.
+    ``mirror``: predict on each scene's mirror image (`imr.data.mirror.mirror_scene`) and reflect
+    the trajectories back (`mirror_predictions`), a second view of the same scenes for test-time
+    augmentation. Returns the final-iteration `PredictionSet`.
     """
     if batch_size < 1:
         raise PredictError(f"batch_size={batch_size} must be >= 1")
     dev = resolve_device(device)
     scenes = open_scenes(data) if isinstance(data, (str, os.PathLike)) else data
     dataset = SceneDataset(scenes)
-    if limit is not None:
-        dataset = Subset(dataset, range(min(limit, len(dataset))))
+    n = len(scenes) if limit is None else min(limit, len(scenes))
+    if mirror or limit is not None:  # SceneDataset's index N + i is scene i's mirror image
+        dataset = Subset(dataset, range(len(scenes), len(scenes) + n) if mirror else range(n))
     if len(dataset) == 0:
         raise PredictError(f"{data}: no scenes to predict")
     loader = DataLoader(
@@ -149,6 +154,8 @@ def predict(
         model = model.to(dev).eval()
     if not source and not isinstance(model, torch.nn.Module):
         source = repr(model)  # baselines describe themselves
+    if mirror:
+        source += " [mirror]"
     parts: list[list[PredictionSet]] = []  # [batches][iterations]
     with torch.inference_mode():
         for batch in tqdm(loader, desc="predict", unit="batch", disable=not progress, dynamic_ncols=True):
@@ -156,6 +163,8 @@ def predict(
             its = range(pred.num_iterations) if all_iterations else [pred.num_iterations - 1]
             parts.append([from_model_output(batch, pred, iteration=i, source=source) for i in its])
     per_iteration = [concatenate([p[j] for p in parts]) for j in range(len(parts[0]))]
+    if mirror:
+        per_iteration = [mirror_predictions(p) for p in per_iteration]
     final = per_iteration[-1]
     if len(final) == 0:
         raise PredictError(

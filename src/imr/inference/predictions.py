@@ -15,6 +15,7 @@ This module needs numpy and pyarrow only (torch is imported inside `from_model_o
 from __future__ import annotations
 
 import os
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
@@ -293,6 +294,16 @@ def from_model_output(batch: "Batch", pred: "Prediction", iteration: int = -1, s
             )
         )
     return PredictionSet(scenes, num_worlds=K, num_future=T, iteration=it, source=source)
+
+
+def mirror_predictions(pset: PredictionSet) -> PredictionSet:
+    """``pset`` with every trajectory reflected across the global x-axis (`imr.data.mirror.FLIP_Y`):
+    predictions made on mirrored scenes (`imr.data.mirror.mirror_scene`) as predictions for the
+    scenes themselves. Probabilities and ids are unchanged; a new set."""
+    from imr.data.mirror import FLIP_Y
+
+    scenes = [dataclasses.replace(s, trajectory=s.trajectory * FLIP_Y) for s in pset.scenes]
+    return PredictionSet(scenes, pset.num_worlds, pset.num_future, pset.iteration, pset.source)
 
 
 def concatenate(psets: list[PredictionSet]) -> PredictionSet:

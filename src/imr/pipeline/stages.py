@@ -172,15 +172,16 @@ def oracle_stage(raw: Path, raw_marker: dict, out_dir: Path, kind: str) -> tuple
 
 
 def predict_stage(model, scenes, out_file: Path, key: str, batch_size: int, progress: bool,
-                  source: str = ""):
-    """Predictions of ``model`` on ``scenes`` in ``out_file`` (reused if its marker matches ``key``).
+                  source: str = "", mirror: bool = False):
+    """Predictions of ``model`` on ``scenes`` in ``out_file`` (reused if its marker matches ``key``;
+    ``mirror``: made on the mirror images, `imr.inference.predict.predict`).
 
     Returns ``(PredictionSet, reused)``.
     """
     if done(out_file, key) is not None and out_file.is_file():
         return read_predictions(out_file), True
     out_file.parent.mkdir(parents=True, exist_ok=True)
-    pset = predict(model, scenes, out_file, batch_size=batch_size, progress=progress, source=source)
+    pset = predict(model, scenes, out_file, batch_size=batch_size, progress=progress, source=source, mirror=mirror)
     write_marker(out_file, {"key": key, "done": True, "num_scenes": len(pset), "created": time.time()})
     return pset, False
 
