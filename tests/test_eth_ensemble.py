@@ -1,13 +1,15 @@
-"""The seed ensemble of the ``eth_ucy`` experiment (`imr.experiments.eth_ensemble`) at budget
-``tiny``: scored beside its members, recorded in the run ledger, reused without its k-means,
-shown by ``--recorded``, left out (not guessed) where neither its record nor its members' files
-are at hand."""
+"""The seed ensemble and the mirror TTA of the ``eth_ucy`` experiment (`imr.experiments.eth_ensemble`)
+at budget ``tiny``: scored beside its members, recorded in the run ledger, reused without its
+k-means, shown by ``--recorded``, left out (not guessed) where neither its record nor its members'
+files are at hand."""
 
 from __future__ import annotations
 
 import json
 
-from imr.experiments.eth_report import ENSEMBLE_ROW
+import numpy as np
+
+from imr.experiments.eth_report import ENSEMBLE_ROW, TTA_ROW
 
 
 def _results(out, prefix: str) -> dict:
@@ -41,7 +43,7 @@ def test_seed_ensemble_is_scored_recorded_and_reused(tmp_path, shared_data, monk
         assert m["minADE20"] <= m["minADE20_av2"] and m["minFDE20"] <= m["minFDE1"]
     assert f"| {ENSEMBLE_ROW} |" in md and "Seed ensembles" in md
     records = {p.stem: json.loads(p.read_text()) for p in ledger.glob("*.json")}
-    run_keys = sorted(k for k, r in records.items() if "seed" in r["about"])
+    run_keys = sorted(k for k, r in records.items() if "seed" in r["about"] and "members" not in r["about"])
     assert len(run_keys) == 2 and ensemble_key(run_keys) in records
     assert records[ensemble_key(run_keys)]["about"]["members"] == run_keys
 
@@ -94,3 +96,44 @@ def test_ensemble_key_ignores_member_order_only():
 
     assert ensemble_key(["a", "b"]) == ensemble_key(["b", "a"])
     assert ensemble_key(["a", "b"]) != ensemble_key(["a", "c"]) != ensemble_key(["a"])
+
+
+def test_mirror_tta_merges_two_views_is_recorded_and_reused(tmp_path, shared_data, monkeypatch):
+    import imr.experiments.eth_ensemble
+    from imr.experiments import run_experiment
+    from imr.experiments.eth_ensemble import mirror_tta_key
+    from imr.inference.predictions import read_predictions
+    from imr.pipeline.markers import read_marker
+
+    out, ledger = tmp_path / "out", tmp_path / "ledger"
+    log = open(tmp_path / "log", "w")
+    md = run_experiment("eth_ucy", out, "tiny", seeds=[0], ledger=ledger, log=log).read_text()
+    (run,) = _results(out, "eth_ucy-seeds=0")["per_scene"]["zara1"]["runs"]
+    tta = run["mirror_tta"]
+    assert tta["seed"] == 0 and tta["seconds"] > 0 and tta["params"]["num_clusters"] == 20
+    for proto in ("peers", "sgan"):
+        m, alone = tta["metrics"][proto], run["metrics"][proto]
+        assert m["num_pedestrians"] == alone["num_pedestrians"] and m["num_worlds"] == 20
+        assert m["minADE20"] != alone["minADE20"]  # a second view, not the first one twice
+    assert f"| {TTA_ROW} |" in md and "Mirror test-time augmentation" in md
+    # the two views: the plain file and one made on the mirror images (another key, other trajectories)
+    files = {read_marker(p)["key"]: p for p in (out / "work" / "tiny" / "predictions").glob("*.parquet")
+             if read_marker(p) and "imr:" in read_predictions(p).source}
+    views = {read_predictions(p).source.endswith("[mirror]"): read_predictions(p) for p in files.values()}
+    assert set(views) == {False, True}
+    plain, mirrored = views[False], views[True]
+    assert plain.scenario_ids == mirrored.scenario_ids
+    assert not np.allclose(plain.scenes[0].trajectory, mirrored.scenes[0].trajectory)
+    # recorded under the run's key, reused without the k-means, shown by --recorded
+    records = {p.stem: json.loads(p.read_text()) for p in ledger.glob("*.json")}
+    (run_key,) = [k for k, r in records.items() if "members" not in r["about"]]
+    assert records[mirror_tta_key(run_key)]["about"]["members"] == [run_key]
+    _forbid(monkeypatch, imr.experiments.eth_ensemble, "ensemble", "the views were merged again")
+    run_experiment("eth_ucy", tmp_path / "fresh", "tiny", seeds=[0], ledger=ledger, recorded_only=True, log=log)
+    again = _results(tmp_path / "fresh", "eth_ucy-")["per_scene"]["zara1"]["runs"][0]["mirror_tta"]
+    assert again["metrics"] == tta["metrics"] and again["ledger"]["recorded"]
+    # without the record and without the run's folder: left out, not guessed
+    (ledger / f"{mirror_tta_key(run_key)}.json").unlink()
+    md = run_experiment("eth_ucy", tmp_path / "other", "tiny", seeds=[0], ledger=ledger, log=log).read_text()
+    assert _results(tmp_path / "other", "eth_ucy-seeds=0")["per_scene"]["zara1"]["runs"][0]["mirror_tta"] is None
+    assert TTA_ROW not in md

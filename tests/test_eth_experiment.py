@@ -137,7 +137,7 @@ def test_run_ledger_carries_finished_runs_to_a_fresh_workspace(tiny_runs, monkey
     ledger = out / "ledger"
     run_experiment("eth_ucy", out, "tiny", ledger=ledger, log=open(out / "led1.log", "w"))
     first = _results(out, "eth_ucy")["per_scene"]["zara1"]["runs"][0]
-    (path,) = ledger.glob("*.json")
+    (path,) = [p for p in ledger.glob("*.json") if "members" not in json.loads(p.read_text())["about"]]  # not its TTA
     rec = json.loads(path.read_text())
     assert rec["run"]["metrics"] == first["metrics"] and rec["about"]["scene"] == "zara1"
     assert rec["about"]["seed"] == 0 and len(rec["about"]["commit"] or "x" * 40) == 40
@@ -231,7 +231,9 @@ def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     assert done.returncode == 0 and "failed" not in done.stderr, done.stderr
     abouts = [json.loads(p.read_text())["about"] for p in (tmp_path / "ledger").glob("*.json")]
     (ens,) = [a for a in abouts if "seeds" in a]  # the seed ensemble of 0 and 1
-    runs = sorted((a for a in abouts if "seed" in a), key=lambda a: (a["seed"], len(a["overrides"])))
+    tta = [a for a in abouts if "seed" in a and "members" in a]  # each run's mirror TTA
+    runs = sorted((a for a in abouts if "seed" in a and "members" not in a), key=lambda a: (a["seed"], len(a["overrides"])))
+    assert len(tta) == 2  # the eth_ucy runs; ablations have none
     assert ens["seeds"] == [0, 1] and len(ens["members"]) == 2
     assert [(a["scene"], a["seed"], a["budget"], a["machine"]["torch_threads"]) for a in runs] == [
         ("zara1", 0, "tiny", 1), ("zara1", 1, "tiny", 1), ("zara1", 1, "tiny", 1)]

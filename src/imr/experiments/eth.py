@@ -37,6 +37,7 @@ import math
 import re
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from imr.config import apply_overrides, from_dict, load_yaml
@@ -45,7 +46,7 @@ from imr.data.cache import SceneCache, prep
 from imr.experiments.eth_metrics import protocol_metrics
 from imr.experiments.eth_report import add_sections
 from imr.experiments.ledger import ledger_key, provenance, read_record, write_record
-from imr.experiments.eth_ensemble import seed_ensemble
+from imr.experiments.eth_ensemble import mirror_tta, seed_ensemble
 from imr.experiments.runner import CPU_TRAINER, TrainedRun, Workspace
 from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
@@ -188,26 +189,35 @@ def learning_curve(run_dir: Path, steps_per_epoch: int) -> list[dict[str, float]
     return rows
 
 
-def run_predictions(ws: Workspace, run: TrainedRun, markers: dict, test: SceneCache):
-    """(PredictionSet, path) of ``run``'s best.ckpt on the test split (reused by key)."""
+def run_predictions(ws: Workspace, run: TrainedRun, markers: dict, test: SceneCache, mirror: bool = False):
+    """(PredictionSet, path) of ``run``'s best.ckpt on the test split (reused by key); ``mirror``:
+    on the test windows' mirror images, reflected back (the second view of `mirror_tta`)."""
     ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
-    return ws.predict(load_model(ckpt), test, stage_key("predict", run.marker, markers["test"], ckpt.name),
-                      f"imr:{ckpt}")
+    key = stage_key("predict", run.marker, markers["test"], ckpt.name, *(["mirror"] if mirror else []))
+    return ws.predict(load_model(ckpt), test, key, f"imr:{ckpt}", mirror=mirror)
 
 
-def finished_run_predictions(ws: Workspace, cfg, markers: dict, test: SceneCache) -> Path | None:
+def finished_run_predictions(ws: Workspace, cfg, markers: dict, test: SceneCache, mirror: bool = False) -> Path | None:
     """The test predictions of the run of ``cfg`` if its finished folder is in this workspace
     (reused, or predicted from its best.ckpt), else None: a ledger run's files for the ensemble."""
     key = train_key(cfg, markers["train"], markers["val"])
     run_dir = Path(cfg.run_root) / key  # where `Workspace.train` puts it
     if (marker := done(run_dir, key)) is None:
         return None
-    return run_predictions(ws, TrainedRun(run_dir, marker, cfg, ""), markers, test)[1]
+    return run_predictions(ws, TrainedRun(run_dir, marker, cfg, ""), markers, test, mirror)[1]
 
 
-def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
+def _views(plain: Callable[[], Path | None], mirrored: Callable[[], Path | None]) -> tuple[Path, Path] | None:
+    """Both test prediction files of a run (`mirror_tta`), or None if its folder is not here."""
+    if (p := plain()) is None or (m := mirrored()) is None:
+        return None
+    return p, m
+
+
+def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...], with_views: bool = True) -> dict:
     """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``.
-    With ``ws.recorded_only`` only the seeds the ledger holds (``runs`` may be empty)."""
+    With ``ws.recorded_only`` only the seeds the ledger holds (``runs`` may be empty).
+    ``with_views``: also the seed ensemble and each run's mirror TTA (`imr.experiments.eth_ensemble`)."""
     b = ws.budget
     caches, markers = {}, {}
     for split in ("train", "val", "test"):
@@ -215,7 +225,7 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
     ws.say(f"eth_ucy {scene}: windows " + ", ".join(f"{s}={markers[s]['num_scenes']}" for s in caches))
     test = SceneCache(caches["test"])
     per_epoch = batches_per_epoch(ws, caches["train"])
-    runs, keys, paths = [], [], []
+    runs, keys, paths, views = [], [], [], []
     for seed in seeds:
         cfg = eth_config(ws, scene, caches, seed)
         key = None if ws.ledger is None else ledger_key(cfg, markers, "best.ckpt")
@@ -224,6 +234,8 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
             runs.append({**rec["run"], "ledger": provenance(rec)})
             keys.append(key)
             paths.append(lambda cfg=cfg: finished_run_predictions(ws, cfg, markers, test))  # only if needed
+            views.append(lambda cfg=cfg, plain=paths[-1]:
+                         _views(plain, lambda: finished_run_predictions(ws, cfg, markers, test, True)))
             continue
         if ws.recorded_only:
             ws.say(f"eth_ucy {scene} seed {seed}: not in the ledger, left out (recorded runs only)")
@@ -238,12 +250,15 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...]) -> dict:
                      "curve": learning_curve(run.run_dir, per_epoch)})
         keys.append(key)
         paths.append(lambda path=path: path)
+        views.append(lambda path=path, run=run: (path, run_predictions(ws, run, markers, test, True)[1]))
         if key is not None:
             about = {"scene": scene, "seed": seed, "budget": b.name, "overrides": list(b.eth_overrides),
                      "trained_by": (run.marker.get("code") or {}).get("commit")}
             rec = write_record(ws.ledger, key, runs[-1], about)
             runs[-1]["ledger"] = provenance(rec)
-    ens = seed_ensemble(ws, scene, [r["seed"] for r in runs], keys, paths, test)
+    ens = seed_ensemble(ws, scene, [r["seed"] for r in runs], keys, paths, test) if with_views else None
+    for r, key, view in zip(runs, keys, views):
+        r["mirror_tta"] = mirror_tta(ws, scene, r["seed"], key, view, test) if with_views else None
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
     cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))

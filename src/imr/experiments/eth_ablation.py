@@ -145,7 +145,7 @@ def eth_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experiment
         vws = dataclasses.replace(ws, budget=dataclasses.replace(ws.budget, eth_overrides=ws.budget.eth_overrides
                                                                    + VARIANTS[v]))
         vws.say(f"eth_ablation {v}")
-        per_variant[v] = {scene: scene_runs(vws, scene, seeds) for scene in ws.budget.eth_scenes}
+        per_variant[v] = {scene: scene_runs(vws, scene, seeds, with_views=False) for scene in ws.budget.eth_scenes}
     summaries = {v: variant_summary(p) for v, p in per_variant.items()}
     chosen = choose(summaries)
     res = ExperimentResult("eth_ablation")

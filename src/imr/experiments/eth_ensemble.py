@@ -10,6 +10,10 @@ recorded under a key of the members' ledger keys (`ensemble_key`), so ``--record
 sittings show it without the members' files. Where not every seed's files are here (a run folder
 lost between sittings), the largest subset of two or more seeds that is recorded or whose files
 are here is merged instead; the result's ``seeds`` say which (`seed_ensemble`).
+
+The mirror test-time augmentation of one run (`mirror_tta`) is the same merge of two views: the
+run's test predictions and its predictions on the mirror images of the test windows
+(`imr.data.mirror`), recorded under its own key (`mirror_tta_key`).
 """
 
 from __future__ import annotations
@@ -95,24 +99,61 @@ def _recorded(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str
 def _compute(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None],
              paths: list[Path], test: Sequence) -> dict[str, Any]:
     """Merge, score and (with a ledger) record the ensemble of the runs with test predictions ``paths``."""
+    about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name,
+             "overrides": list(ws.budget.eth_overrides), "members": sorted(k for k in ledger_keys if k is not None), "trained_by": None}
+    record = None if None in ledger_keys else ensemble_key(ledger_keys)
+    return _merge(ws, f"eth_ucy {scene}: ensemble of seeds {seeds}", "eth_seed_ensemble_predict", paths, test,
+                  {"seeds": seeds}, record, about)
+
+
+def _merge(ws: Workspace, label: str, kind: str, paths: list[Path], test: Sequence, head: dict,
+           record: str | None, about: dict) -> dict[str, Any]:
+    """``{**head, "metrics", "seconds", "params", "ledger"?}`` of the prediction files ``paths`` merged into K = 20
+    modes per pedestrian (`ENSEMBLE_PARAMS`; the merged file is kept in the workspace under a key of
+    ``kind`` and the members' keys), scored, and recorded in the ledger under ``record`` if given."""
     keys = [read_marker(p)["key"] for p in paths]
-    pkey = stage_key("eth_seed_ensemble_predict", keys, ENSEMBLE_PARAMS)
+    pkey = stage_key(kind, keys, ENSEMBLE_PARAMS)
     path = ws.root / "predictions" / f"{pkey}.parquet"
     if (marker := done(path, pkey)) is not None and path.is_file():
         pset = read_predictions(path)
     else:
-        ws.say(f"eth_ucy {scene}: ensemble of seeds {seeds} (k-means per pedestrian)")
+        ws.say(f"{label} (k-means per pedestrian)")
         t0 = time.perf_counter()
         pset = ensemble([read_predictions(p) for p in paths], **ENSEMBLE_PARAMS)
         write_predictions(pset, path)
         marker = write_marker(path, {"key": pkey, "done": True, "num_scenes": len(pset),
                                      "seconds": time.perf_counter() - t0})
     full = ws.metrics(path, lambda: protocol_metrics(pset, test, ws.budget.eth_bootstrap))
-    result = {"seeds": seeds, "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN}
-                                          for proto, m in full.items()},
+    result = {**head, "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN} for proto, m in full.items()},
               "seconds": marker.get("seconds"), "params": ENSEMBLE_PARAMS}
-    if ws.ledger is not None and None not in ledger_keys:
-        about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name,
-                 "overrides": list(ws.budget.eth_overrides), "members": sorted(ledger_keys), "trained_by": None}
-        result["ledger"] = provenance(write_record(ws.ledger, ensemble_key(ledger_keys), result, about))
+    if ws.ledger is not None and record is not None:
+        result["ledger"] = provenance(write_record(ws.ledger, record, result, about))
     return result
+
+
+# --- mirror test-time augmentation ---------------------------------------------------------
+
+
+def mirror_tta_key(ledger_key: str) -> str:
+    """Ledger key of the mirror test-time augmentation of the run with ledger key ``ledger_key``."""
+    return stage_key("eth_mirror_tta", ledger_key, ENSEMBLE_PARAMS, METRICS_VERSION)
+
+
+def mirror_tta(ws: Workspace, scene: str, seed: int, ledger_key: str | None,
+               views: Callable[[], tuple[Path, Path] | None], test: Sequence) -> dict[str, Any] | None:
+    """``{"seed", "metrics", "seconds", "params", "ledger"?}`` of one run's test predictions and its
+    predictions on the mirror images of the same windows (`imr.inference.predict.predict` with
+    ``mirror``), merged into 20 modes per pedestrian like a seed ensemble of two: two views of each
+    window from one model. The ledger's record if it holds one; else ``views()`` gives the two
+    prediction files (None where this workspace has not the run's folder: then None).
+    """
+    record = None if ws.ledger is None or ledger_key is None else mirror_tta_key(ledger_key)
+    if record is not None and (rec := read_record(ws.ledger, record)) is not None:
+        ws.say(f"eth_ucy {scene} seed {seed}: mirror TTA from the ledger ({ws.ledger / record}.json)")
+        return {**rec["run"], "ledger": provenance(rec)}
+    if ws.recorded_only or (paths := views()) is None:
+        return None
+    about = {"scene": scene, "seed": seed, "budget": ws.budget.name, "overrides": list(ws.budget.eth_overrides),
+             "members": [ledger_key], "trained_by": None}
+    return _merge(ws, f"eth_ucy {scene} seed {seed}: mirror TTA", "eth_mirror_tta_predict", list(paths), test,
+                  {"seed": seed}, record, about)

@@ -22,6 +22,7 @@ from imr.experiments.specs import ExperimentResult
 
 K = 20  # the benchmark's samples per pedestrian
 ENSEMBLE_ROW = f"IMR, ensemble of the seeds (this project, K={K})"
+TTA_ROW = f"IMR, mirror TTA (this project, K={K}, seed mean)"
 
 
 def seed_mean(runs: list[dict], protocol: str, metric: str) -> tuple[float, float]:
@@ -39,7 +40,7 @@ def _pm(mean: float, std: float) -> str:
 
 def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[str, tuple[float, float]]]:
     """``{row name: {scene or "avg": (minADE, minFDE)}}`` of IMR (K = 20, seed mean), the seed
-    ensemble (where a scene has one) and constant velocity."""
+    ensemble and the mirror TTA (where a scene has them) and constant velocity."""
     scenes = list(per_scene)
     rows = {
         f"IMR (this project, K={K})": {s: (seed_mean(per_scene[s]["runs"], protocol, f"minADE{K}")[0],
@@ -48,11 +49,15 @@ def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[st
         ENSEMBLE_ROW: {s: (per_scene[s]["ensemble"]["metrics"][protocol][f"minADE{K}"],
                            per_scene[s]["ensemble"]["metrics"][protocol][f"minFDE{K}"])
                        for s in scenes if per_scene[s].get("ensemble")},
+        TTA_ROW: {s: tuple(seed_mean([{"metrics": r["mirror_tta"]["metrics"]} for r in tta], protocol, f"{m}{K}")[0]
+                           for m in ("minADE", "minFDE"))
+                  for s in scenes if (tta := [r for r in per_scene[s]["runs"] if r.get("mirror_tta")])},
         "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"][protocol]["minADE1"],
                                                      per_scene[s]["constant_velocity"][protocol]["minFDE1"]) for s in scenes},
     }
-    if not rows[ENSEMBLE_ROW]:  # no scene with two or more seeds' runs: no row at all
-        del rows[ENSEMBLE_ROW]
+    for name in (ENSEMBLE_ROW, TTA_ROW):  # no scene with two or more seeds' runs / with a TTA: no row at all
+        if not rows[name]:
+            del rows[name]
     if tuple(sorted(scenes)) == tuple(sorted(ETH_UCY_SCENES)):
         for row in rows.values():
             if all(s in row for s in scenes):  # no average over a subset of the scenes
@@ -124,6 +129,26 @@ def ensemble_table(per_scene: Mapping[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def mirror_tta_table(per_scene: Mapping[str, dict]) -> str:
+    """Per scene and protocol: the mirror test-time augmentation of each run that has one
+    (`imr.experiments.eth_ensemble.mirror_tta`), seed mean ± std, against the same runs alone."""
+    lines = ["| scene | protocol | seeds | TTA minADE20 / minFDE20 | TTA AV2 ADE20 | the runs alone minADE20 / minFDE20 "
+             "| k-means s |", "|---" * 7 + "|"]
+    for s, p in per_scene.items():
+        runs = [r for r in p["runs"] if r.get("mirror_tta")]
+        if not runs:
+            continue
+        tta = [{"metrics": r["mirror_tta"]["metrics"]} for r in runs]
+        secs = [r["mirror_tta"].get("seconds") for r in runs]
+        for proto in PROTOCOLS:
+            lines.append(f"| {s} | {proto} | {'+'.join(str(r['seed']) for r in runs)} | "
+                         f"{_pm(*seed_mean(tta, proto, f'minADE{K}'))} / {_pm(*seed_mean(tta, proto, f'minFDE{K}'))} | "
+                         f"{_pm(*seed_mean(tta, proto, f'minADE{K}_av2'))} | "
+                         f"{_pm(*seed_mean(runs, proto, f'minADE{K}'))} / {_pm(*seed_mean(runs, proto, f'minFDE{K}'))} | "
+                         f"{'—' if None in secs else f'{sum(secs):.0f}'} |")
+    return "\n".join(lines)
+
+
 def provenance_table(per_scene: Mapping[str, dict]) -> str:
     """Per run: trained by this invocation's workspace (its folder) or read from the run ledger
     (the commit it ran and when it was recorded, `imr.experiments.ledger`)."""
@@ -170,6 +195,10 @@ def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict]
         res.sections.append("Seed ensembles (each pedestrian's 20 x seeds modes merged into 20 by weighted k-means, "
                             "`imr.experiments.eth_ensemble`; per pedestrian only, so no joint scores):\n\n"
                             + ensemble_table(per_scene))
+    if any(r.get("mirror_tta") for p in per_scene.values() for r in p["runs"]):
+        res.sections.append("Mirror test-time augmentation (each run's 20 modes and its 20 on the mirror image of "
+                            "every test window, reflected back, merged into 20 by the same k-means; "
+                            "`imr.experiments.eth_ensemble.mirror_tta`):\n\n" + mirror_tta_table(per_scene))
     res.sections.append("Where each run comes from (a ledger record is a run another invocation finished, in this "
                         "sitting or an earlier one; `imr.experiments.ledger`):\n\n" + provenance_table(per_scene))
     res.sections.append("Learning curves (validation on the held-out scene's val/ split during training; "
