@@ -1,11 +1,12 @@
-"""Tiny IMR configs and output comparisons shared by the model tests (`test_model`,
-`test_output_forms`)."""
+"""Tiny IMR configs, layers and output comparisons shared by the model tests (`test_model`,
+`test_output_forms`, `test_layers`, `test_embeddings`)."""
 
 from __future__ import annotations
 
 import torch
 
 from imr.model import IMR, ModelConfig
+from imr.model.attention import RelationAttention
 from imr.training.model_size import TINY_MODEL
 
 T_H, T_F = 8, 6  # observed and predicted steps of the tiny batches
@@ -25,6 +26,12 @@ def model(cfg: ModelConfig, dtype=torch.float32, seed: int = 0) -> IMR:
     """``IMR(cfg)`` seeded, in ``dtype``, in eval mode."""
     torch.manual_seed(seed)
     return IMR(cfg).to(dtype).eval()
+
+
+def attention_layer(dim: int = 8, has_relation: bool = True) -> RelationAttention:
+    """A seeded two-head `RelationAttention` without dropout, in eval mode."""
+    torch.manual_seed(0)
+    return RelationAttention(dim, num_heads=2, head_dim=4, dropout=0.0, has_relation=has_relation).eval()
 
 
 def close(p, q, atol, agents=None, unit: float = 10.0):
