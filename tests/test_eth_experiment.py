@@ -232,7 +232,8 @@ def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     abouts = [json.loads(p.read_text())["about"] for p in (tmp_path / "ledger").glob("*.json")]
     (ens,) = [a for a in abouts if "seeds" in a]  # the seed ensemble of 0 and 1
     tta = [a for a in abouts if "seed" in a and "members" in a]  # each run's mirror TTA
-    runs = sorted((a for a in abouts if "seed" in a and "members" not in a), key=lambda a: (a["seed"], len(a["overrides"])))
+    runs = sorted((a for a in abouts if "seed" in a and "members" not in a),
+                  key=lambda a: (a["seed"], len(a["overrides"])))
     assert len(tta) == 2  # the eth_ucy runs; ablations have none
     assert ens["seeds"] == [0, 1] and len(ens["members"]) == 2
     assert [(a["scene"], a["seed"], a["budget"], a["machine"]["torch_threads"]) for a in runs] == [

@@ -48,8 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "run with all of them then reuses them")
     parser.add_argument("--variants", nargs="+", choices=ETH_VARIANTS, default=None,
                         help="eth_ablation only: train and compare these variants (default all: the loss, the "
-                             "anchors, the width, the augmentation; imr.experiments.eth_ablation.VARIANTS); the choice per ablation "
-                             "is read on val")
+                             "anchors, the width, the augmentation; imr.experiments.eth_ablation.VARIANTS); the "
+                             "choice per ablation is read on val")
     parser.add_argument("--ledger", type=Path, default=None,
                         help="eth_ucy and eth_ablation: a run ledger folder (e.g. results/ledger in the repository): "
                              "a run recorded there is not trained again, and every run finished is recorded "

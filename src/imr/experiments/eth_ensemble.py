@@ -99,8 +99,8 @@ def _recorded(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str
 def _compute(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None],
              paths: list[Path], test: Sequence) -> dict[str, Any]:
     """Merge, score and (with a ledger) record the ensemble of the runs with test predictions ``paths``."""
-    about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name,
-             "overrides": list(ws.budget.eth_overrides), "members": sorted(k for k in ledger_keys if k is not None), "trained_by": None}
+    about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name, "overrides": list(ws.budget.eth_overrides),
+             "members": sorted(k for k in ledger_keys if k is not None), "trained_by": None}
     record = None if None in ledger_keys else ensemble_key(ledger_keys)
     return _merge(ws, f"eth_ucy {scene}: ensemble of seeds {seeds}", "eth_seed_ensemble_predict", paths, test,
                   {"seeds": seeds}, record, about)
@@ -108,9 +108,10 @@ def _compute(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str 
 
 def _merge(ws: Workspace, label: str, kind: str, paths: list[Path], test: Sequence, head: dict,
            record: str | None, about: dict) -> dict[str, Any]:
-    """``{**head, "metrics", "seconds", "params", "ledger"?}`` of the prediction files ``paths`` merged into K = 20
-    modes per pedestrian (`ENSEMBLE_PARAMS`; the merged file is kept in the workspace under a key of
-    ``kind`` and the members' keys), scored, and recorded in the ledger under ``record`` if given."""
+    """``{**head, "metrics", "seconds", "params", "ledger"?}`` of the prediction files ``paths``
+    merged into K = 20 modes per pedestrian (`ENSEMBLE_PARAMS`; the merged file is kept in the
+    workspace under a key of ``kind`` and the members' keys), scored, and recorded in the ledger
+    under ``record`` if given."""
     keys = [read_marker(p)["key"] for p in paths]
     pkey = stage_key(kind, keys, ENSEMBLE_PARAMS)
     path = ws.root / "predictions" / f"{pkey}.parquet"
@@ -124,7 +125,8 @@ def _merge(ws: Workspace, label: str, kind: str, paths: list[Path], test: Sequen
         marker = write_marker(path, {"key": pkey, "done": True, "num_scenes": len(pset),
                                      "seconds": time.perf_counter() - t0})
     full = ws.metrics(path, lambda: protocol_metrics(pset, test, ws.budget.eth_bootstrap))
-    result = {**head, "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN} for proto, m in full.items()},
+    result = {**head, "metrics": {proto: {k: v for k, v in m.items() if k in PER_PEDESTRIAN}
+                                  for proto, m in full.items()},
               "seconds": marker.get("seconds"), "params": ENSEMBLE_PARAMS}
     if ws.ledger is not None and record is not None:
         result["ledger"] = provenance(write_record(ws.ledger, record, result, about))

@@ -144,7 +144,8 @@ def mirror_tta_table(per_scene: Mapping[str, dict]) -> str:
             lines.append(f"| {s} | {proto} | {'+'.join(str(r['seed']) for r in runs)} | "
                          f"{_pm(*seed_mean(tta, proto, f'minADE{K}'))} / {_pm(*seed_mean(tta, proto, f'minFDE{K}'))} | "
                          f"{_pm(*seed_mean(tta, proto, f'minADE{K}_av2'))} | "
-                         f"{_pm(*seed_mean(runs, proto, f'minADE{K}'))} / {_pm(*seed_mean(runs, proto, f'minFDE{K}'))} | "
+                         f"{_pm(*seed_mean(runs, proto, f'minADE{K}'))} / "
+                         f"{_pm(*seed_mean(runs, proto, f'minFDE{K}'))} | "
                          f"{'—' if None in secs else f'{sum(secs):.0f}'} |")
     return "\n".join(lines)
 
