@@ -1,6 +1,6 @@
 """`mirror_scene`: a `Scene` reflected across the city frame's x-axis (training augmentation).
 
-The encoder is invariant to moving and rotating a scene (tests/test_invariance.py), so rotation
+The encoder is invariant to moving and rotating a scene (tests/test_model.py), so rotation
 augmentation adds nothing; it is not invariant to a reflection, whose relative angles change
 sign. Reflecting a training scene with probability 1/2 (``data.mirror``, drawn by
 `imr.training.datamodule.EpochSampler`) shows the model the mirror image of every motion it
