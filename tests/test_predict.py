@@ -150,3 +150,16 @@ def test_mirror_views_of_a_reflection_equivariant_model_agree_and_of_imr_do_not(
     # ... but near its plain one: both are predictions of the same scenes (metres off, not kilometres)
     assert diff < 100.0
     assert len(predict(model, scenes, progress=False, mirror=True, limit=1)) == 1
+
+
+def test_cli_predict_mirror(av2_dirs, tmp_path):
+    """``imr predict --mirror``: constant velocity's mirror view is its plain one; the oracle refuses."""
+    args = ["predict", "--baseline", "constant_velocity", "--num-modes", "1", "--data", str(av2_dirs[0]), "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "p.parquet")]) == 0
+    assert main(args + ["--out", str(tmp_path / "m.parquet"), "--mirror"]) == 0
+    plain, mirrored = read_predictions(tmp_path / "p.parquet"), read_predictions(tmp_path / "m.parquet")
+    assert mirrored.source.endswith("[mirror]") and mirrored.scenario_ids == plain.scenario_ids
+    # AV2 city coordinates are kilometres from the origin: the reflection back must be exact to float64
+    np.testing.assert_allclose(mirrored.scenes[0].trajectory, plain.scenes[0].trajectory, atol=1e-6, rtol=0)
+    oracle = ["predict", "--baseline", "oracle", "--data", str(av2_dirs[0]), "--out", str(tmp_path / "o.parquet")]
+    assert main(oracle + ["--mirror"]) == 2 and not (tmp_path / "o.parquet").exists()

@@ -33,6 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="baseline horizon; default: the data's (60 on a split without futures)")
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     parser.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    parser.add_argument("--mirror", action="store_true",
+                        help="predict on each scene's mirror image (across the x-axis) and reflect the trajectories "
+                             "back: a second view for test-time augmentation, merged with the plain predictions by "
+                             "imr ensemble (the ETH/UCY experiment's mirror TTA). Not with --baseline oracle; on AV2 "
+                             "the mirror image drives on the left")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -47,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenes = open_scenes(args.data)
         if args.baseline == "oracle":
+            if args.mirror:
+                return fail("predict", "--mirror: the oracle reads the scenes' own route sidecars; "
+                                       "it has no mirror image (drop --mirror)")
             errors = (*USER_ERRORS, MissingSidecarError)
             pset = predict_oracle(scenes, args.out, args.num_modes, args.oracle, limit=args.limit)
             print(f"imr predict: {len(pset)} scenes, {pset.source} -> {args.out}", file=sys.stderr)
@@ -61,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
             source = f"imr:{args.ckpt}"
         pset = predict(model, scenes, args.out, batch_size=args.batch_size, iterations=args.iterations,
                        device=args.device, progress=not args.no_progress, all_iterations=args.all_iterations,
-                       num_workers=args.num_workers, limit=args.limit, source=source)
+                       num_workers=args.num_workers, limit=args.limit, source=source, mirror=args.mirror)
     except Exception as e:
         if not isinstance(e, errors):
             raise
