@@ -34,6 +34,11 @@ def seed_mean(runs: list[dict], protocol: str, metric: str) -> tuple[float, floa
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan")
 
 
+def tta_runs(runs: list[dict]) -> list[dict]:
+    """The runs that have a mirror TTA, each as ``{"metrics": its TTA's metrics}`` (for `seed_mean`)."""
+    return [{"metrics": r["mirror_tta"]["metrics"]} for r in runs if r.get("mirror_tta")]
+
+
 def _pm(mean: float, std: float) -> str:
     return f"{mean:.3f}" if std != std else f"{mean:.3f} ± {std:.3f}"
 
@@ -49,9 +54,8 @@ def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[st
         ENSEMBLE_ROW: {s: (per_scene[s]["ensemble"]["metrics"][protocol][f"minADE{K}"],
                            per_scene[s]["ensemble"]["metrics"][protocol][f"minFDE{K}"])
                        for s in scenes if per_scene[s].get("ensemble")},
-        TTA_ROW: {s: tuple(seed_mean([{"metrics": r["mirror_tta"]["metrics"]} for r in tta], protocol, f"{m}{K}")[0]
-                           for m in ("minADE", "minFDE"))
-                  for s in scenes if (tta := [r for r in per_scene[s]["runs"] if r.get("mirror_tta")])},
+        TTA_ROW: {s: tuple(seed_mean(tta, protocol, f"{m}{K}")[0] for m in ("minADE", "minFDE"))
+                  for s in scenes if (tta := tta_runs(per_scene[s]["runs"]))},
         "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"][protocol]["minADE1"],
                                                      per_scene[s]["constant_velocity"][protocol]["minFDE1"]) for s in scenes},
     }
@@ -138,7 +142,7 @@ def mirror_tta_table(per_scene: Mapping[str, dict]) -> str:
         runs = [r for r in p["runs"] if r.get("mirror_tta")]
         if not runs:
             continue
-        tta = [{"metrics": r["mirror_tta"]["metrics"]} for r in runs]
+        tta = tta_runs(runs)
         secs = [r["mirror_tta"].get("seconds") for r in runs]
         for proto in PROTOCOLS:
             lines.append(f"| {s} | {proto} | {'+'.join(str(r['seed']) for r in runs)} | "
