@@ -39,9 +39,10 @@ def test_identical_members_give_back_the_input_multi():
         assert np.all(np.diff(b.world_probability) <= 0)
 
 
-def test_identical_members_give_back_the_input_single():
+@pytest.mark.parametrize("kmeans", ["batched", "sklearn"])
+def test_identical_members_give_back_the_input_single(kmeans):
     pset = _pset(np.random.default_rng(1))
-    out = ensemble([pset, pset], mode="single")
+    out = ensemble([pset, pset], mode="single", kmeans=kmeans)
     for a, b in zip(pset, out):
         for i in range(a.num_agents):
             order = np.argsort(-a.mode_probability[i], kind="stable")
@@ -63,7 +64,8 @@ def test_different_members_valid_and_deterministic(mode):
     assert a.num_worlds == 6 and a.source == "ensemble(m0; m1; m2)"
 
 
-def test_two_separated_clusters_are_recovered():
+@pytest.mark.parametrize("kmeans", ["batched", "sklearn"])
+def test_two_separated_clusters_are_recovered(kmeans):
     rng = np.random.default_rng(3)
     left = np.stack([np.linspace(0, -30, T), np.linspace(0, 5, T)], -1)  # [T, 2]
     right = np.stack([np.linspace(0, 30, T), np.linspace(0, -5, T)], -1)
@@ -74,12 +76,31 @@ def test_two_separated_clusters_are_recovered():
         members.append(PredictionSet([ScenePrediction("s", np.array(["a"], object), np.array([3]), traj, w,
                                                       w[None].copy())], 2, T))
         all_traj.append(traj[0]), all_w.append(w / 2)
-    out = ensemble(members, mode="multi", num_clusters=2).scenes[0]
+    out = ensemble(members, mode="multi", num_clusters=2, kmeans=kmeans).scenes[0]
     np.testing.assert_allclose(out.world_probability, [0.6, 0.4])  # left: (0.7 + 0.5) / 2
     wl = np.array([all_w[0][0], all_w[1][0]])
     expect_left = (wl[0] * all_traj[0][0] + wl[1] * all_traj[1][0]) / wl.sum()
     np.testing.assert_allclose(out.trajectory[0, 0], expect_left, atol=1e-9)
     assert np.linalg.norm(out.trajectory[0, 1, -1] - right[-1]) < 1.0
+
+
+def test_single_mode_separates_each_agents_modes():
+    """Per agent: 40 modes in two tight bundles per member (left, right) merge into the two bundles."""
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 1, T)[:, None]
+    ends = np.array([[[-20.0, 3.0], [20.0, -3.0]], [[0.0, 25.0], [0.0, -25.0]]])  # [A, 2 bundles, 2]
+    members = []
+    for _ in range(2):
+        side = rng.integers(0, 2, size=(2, 20))  # [A, K] which bundle each mode follows
+        traj = ends[np.arange(2)[:, None], side][:, :, None] * t + rng.normal(size=(2, 20, T, 2)) * 0.05
+        m = rng.random((2, 20))
+        members.append(PredictionSet([ScenePrediction("s", np.array(["a", "b"], object), np.array([3, 3]), traj,
+                                                      np.full(20, 0.05), m / m.sum(-1, keepdims=True))], 20, T))
+    out = ensemble(members, mode="single", num_clusters=2).scenes[0]
+    for a in range(2):
+        got = sorted(map(tuple, np.round(out.trajectory[a, :, -1], 0)))
+        assert got == sorted(map(tuple, ends[a] + 0.0)), got
+        np.testing.assert_allclose(out.mode_probability[a].sum(), 1.0)
 
 
 def test_members_must_cover_the_same_scenes():

@@ -1,4 +1,5 @@
-"""``imr ensemble --pred P1 P2 ... --out PRED [--seed S] [--mode multi|single] [--num-worlds K]``."""
+"""``imr ensemble --pred P1 P2 ... --out PRED [--seed S] [--mode multi|single] [--num-worlds K]
+[--kmeans batched|sklearn]``."""
 
 from __future__ import annotations
 
@@ -16,6 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-worlds", type=int, default=6, help="worlds in the output (default 6)")
     parser.add_argument("--seed", type=int, default=0, help="k-means seed (default 0)")
     parser.add_argument("--n-init", type=int, default=10, help="k-means restarts (default 10)")
+    parser.add_argument("--kmeans", choices=["batched", "sklearn"], default="batched",
+                        help="batched: every agent of a scene at once (default); sklearn: one "
+                             "scikit-learn KMeans per problem, the reference, 10-20x slower")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -28,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--num-worlds {args.num_worlds} must be >= 1")
         members = [read_predictions(p) for p in args.pred]
         try:
-            merged = ensemble(members, mode=args.mode, num_clusters=args.num_worlds, seed=args.seed, n_init=args.n_init)
+            merged = ensemble(members, mode=args.mode, num_clusters=args.num_worlds, seed=args.seed, n_init=args.n_init,
+                              kmeans=args.kmeans)
         except PredictionFormatError as e:  # members that do not fit together
             raise PredictionFormatError(f"{e}; members {[str(p) for p in args.pred]} must predict the same scenes "
                                         "and horizon (run imr predict on the same data)") from None

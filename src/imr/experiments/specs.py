@@ -214,12 +214,12 @@ def ensemble_experiment(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Exp
         keys.append(read_marker(path)["key"])
     rows = {}
     for mode in ("multi", "single"):
-        key = stage_key("ensemble", mode, keys)
+        key = stage_key("ensemble", mode, keys, "kmeans=batched")
         path = ws.root / "predictions" / f"ensemble_{mode}_{key}.parquet"
         if done(path, key) is None or not path.is_file():
             t0 = time.perf_counter()
             with threadpool_limits(1):  # one OpenMP thread for k-means on a busy CPU (docs/benchmarks.md)
-                write_predictions(ensemble(psets, mode=mode), path)
+                write_predictions(ensemble(psets, mode=mode, kmeans="batched"), path)
             write_marker(path, {"key": key, "done": True, "seconds": time.perf_counter() - t0})
         ens = read_predictions(path)
         m = ws.metrics(path, lambda: evaluate(ens, ws.truth(), "both"))

@@ -4,9 +4,9 @@
 
 - ``mode="multi"``: a candidate is one member's world. Its weight is the world probability / M;
   its feature is the positions of the scene's scored/focal agents (all common agents if none)
-  at ``feature_steps`` (default every second: steps 9, 19, ..., 59), flattened. scikit-learn's
-  ``KMeans(n_clusters, n_init, random_state=seed).fit(X, sample_weight=w)`` (k-means++ init,
-  Lloyd iterations) clusters them; each output world is the weighted mean of the full
+  at ``feature_steps`` (default every second: steps 9, 19, ..., 59), flattened. Weighted
+  k-means (k-means++ init, Lloyd iterations, best of ``n_init``; `imr.inference.kmeans`, batched
+  or scikit-learn's ``KMeans``) clusters them; each output world is the weighted mean of the full
   trajectories (every agent, every step) of its cluster, with probability = the cluster's
   weight. Mode probabilities follow the same clusters: an agent's mode probability of output
   world c is the sum of its members' mode probabilities in c, divided by M.
@@ -24,41 +24,19 @@ probability (stable, so ties keep candidate order: member order, then world inde
 
 from __future__ import annotations
 
-import warnings
 from typing import Literal, Sequence
 
 import numpy as np
 
 from imr.constants import SCORED_CATEGORIES
+from imr.inference.kmeans import KMEANS_ALGORITHMS, kmeans_labels
 from imr.inference.predictions import PredictionFormatError, PredictionSet, ScenePrediction
-
 
 
 def default_feature_steps(num_future: int, num_points: int = 6) -> np.ndarray:
     """``[num_points]`` step indices, evenly spaced and ending at the last step (9, 19, ..., 59 for 60)."""
     stride = max(1, num_future // num_points)
     return np.arange(stride - 1, num_future, stride)[-num_points:]
-
-
-def weighted_kmeans(
-    X: np.ndarray, w: np.ndarray, num_clusters: int, seed: int = 0, n_init: int = 10
-) -> np.ndarray:
-    """Cluster labels ``[C]`` of features ``X [C, F]`` with weights ``w [C]``.
-
-    Identical rows always share a label. With at most ``num_clusters`` distinct rows the labels
-    are the distinct rows themselves (numbered in order of first appearance), without k-means.
-    """
-    _, first, inverse = np.unique(X, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    if len(first) <= num_clusters or w.sum() <= 0:
-        rank = np.argsort(np.argsort(first, kind="stable"), kind="stable")  # distinct row -> order of first appearance
-        return rank[inverse]
-    from sklearn.cluster import KMeans  # lazy: scikit-learn is slow to import, needed only here
-
-    with warnings.catch_warnings():  # zero-weight duplicates can leave a cluster empty; handled by the caller
-        warnings.simplefilter("ignore")
-        km = KMeans(n_clusters=num_clusters, n_init=n_init, random_state=seed).fit(X, sample_weight=w)
-    return km.labels_.astype(np.int64)
 
 
 def _merge(traj: np.ndarray, w: np.ndarray, labels: np.ndarray, extra: np.ndarray, num_clusters: int):
@@ -103,10 +81,18 @@ def ensemble(
     seed: int = 0,
     n_init: int = 10,
     feature_steps: Sequence[int] | None = None,
+    kmeans: Literal["batched", "sklearn"] = "batched",
 ) -> PredictionSet:
-    """One `PredictionSet` with ``num_clusters`` worlds from the members ``psets`` (module docstring)."""
+    """One `PredictionSet` with ``num_clusters`` worlds from the members ``psets`` (module docstring).
+
+    ``kmeans``: the clustering (`imr.inference.kmeans.kmeans_labels`): ``"batched"`` clusters all
+    agents of a scene in one set of array operations, ``"sklearn"`` calls scikit-learn once per
+    agent (``mode="single"``) or scene (``"multi"``), 10-20x slower on small problems.
+    """
     if mode not in ("multi", "single"):
         raise ValueError(f"mode must be 'multi' or 'single', got {mode!r}")
+    if kmeans not in KMEANS_ALGORITHMS:
+        raise ValueError(f"kmeans must be one of {KMEANS_ALGORITHMS}, got {kmeans!r}")
     if not psets:
         raise ValueError("ensemble: no prediction sets given")
     T = psets[0].num_future
@@ -129,7 +115,7 @@ def ensemble(
             feat_agents = np.isin(category, SCORED_CATEGORIES)
             feat_agents = feat_agents if feat_agents.any() else np.ones_like(feat_agents)
             X = traj[:, feat_agents][:, :, steps].reshape(len(w), -1)  # [C, A' * S * 2]
-            labels = weighted_kmeans(X, w, num_clusters, seed, n_init)
+            labels = kmeans_labels(X[None], w[None], num_clusters, seed, n_init, kmeans)[0]
             centres, world_p, mode_sums = _merge(traj, w, labels, mode_p, num_clusters)  # [K, A, T, 2], [K], [K, A]
             trajectory = centres.swapaxes(0, 1)  # [A, K, T, 2]
             mode_prob = mode_sums.T / mode_sums.T.sum(-1, keepdims=True)
@@ -137,10 +123,10 @@ def ensemble(
             A = len(tracks)
             trajectory = np.empty((A, num_clusters, T, 2))
             mode_prob = np.empty((A, num_clusters))
+            X = traj[:, :, steps].swapaxes(0, 1).reshape(A, len(traj), -1)  # [A, C, S * 2]
+            labels = kmeans_labels(X, mode_p.T, num_clusters, seed, n_init, kmeans)  # [A, C]
             for a in range(A):
-                X = traj[:, a][:, steps].reshape(len(traj), -1)  # [C, S * 2]
-                labels = weighted_kmeans(X, mode_p[:, a], num_clusters, seed, n_init)
-                trajectory[a], mode_prob[a], _ = _merge(traj[:, a], mode_p[:, a], labels, mode_p[:, a : a + 1], num_clusters)
+                trajectory[a], mode_prob[a], _ = _merge(traj[:, a], mode_p[:, a], labels[a], mode_p[:, a : a + 1], num_clusters)
             world_p = mode_prob.mean(0)
             world_p = world_p / world_p.sum()
         out.append(ScenePrediction(sid, np.array(tracks, object), category.copy(), trajectory, world_p, mode_prob))
