@@ -96,6 +96,7 @@ def test_ensemble_key_ignores_member_order_only():
 
     assert ensemble_key(["a", "b"]) == ensemble_key(["b", "a"])
     assert ensemble_key(["a", "b"]) != ensemble_key(["a", "c"]) != ensemble_key(["a"])
+    assert ensemble_key(["a", "b"]) != ensemble_key(["a", "b"], kmeans="sklearn")  # another merge, another key
 
 
 def test_mirror_tta_merges_two_views_is_recorded_and_reused(tmp_path, shared_data, monkeypatch):
@@ -132,6 +133,16 @@ def test_mirror_tta_merges_two_views_is_recorded_and_reused(tmp_path, shared_dat
     run_experiment("eth_ucy", tmp_path / "fresh", "tiny", seeds=[0], ledger=ledger, recorded_only=True, log=log)
     again = _results(tmp_path / "fresh", "eth_ucy-")["per_scene"]["zara1"]["runs"][0]["mirror_tta"]
     assert again["metrics"] == tta["metrics"] and again["ledger"]["recorded"]
+    # a record of the scikit-learn merge (its older key) is read too
+    current, old_key = ledger / f"{mirror_tta_key(run_key)}.json", mirror_tta_key(run_key, kmeans="sklearn")
+    legacy = ledger / f"{old_key}.json"
+    legacy.write_text(json.dumps({**json.loads(current.read_text()), "key": old_key}))
+    current.rename(tmp_path / "current.json")
+    run_experiment("eth_ucy", tmp_path / "fresh2", "tiny", seeds=[0], ledger=ledger, recorded_only=True, log=log)
+    again = _results(tmp_path / "fresh2", "eth_ucy-")["per_scene"]["zara1"]["runs"][0]["mirror_tta"]
+    assert again["metrics"] == tta["metrics"]
+    legacy.unlink()
+    (tmp_path / "current.json").rename(current)
     # without the record and without the run's folder: left out, not guessed
     (ledger / f"{mirror_tta_key(run_key)}.json").unlink()
     md = run_experiment("eth_ucy", tmp_path / "other", "tiny", seeds=[0], ledger=ledger, log=log).read_text()

@@ -14,6 +14,11 @@ are here is merged instead; the result's ``seeds`` say which (`seed_ensemble`).
 The mirror test-time augmentation of one run (`mirror_tta`) is the same merge of two views: the
 run's test predictions and its predictions on the mirror images of the test windows
 (`imr.data.mirror`), recorded under its own key (`mirror_tta_key`).
+
+Both merge with the batched k-means (`imr.inference.kmeans`: univ's 24 334 pedestrians in about
+half a minute instead of ten). Records of the earlier scikit-learn merge keep their keys (those
+of `ENSEMBLE_PARAMS` without ``"kmeans"``) and are still read (`LEDGER_KMEANS`), so a run folder
+lost between sittings does not lose its recorded ensemble; their ``params`` say which merge.
 """
 
 from __future__ import annotations
@@ -31,16 +36,31 @@ from imr.inference.ensemble import ensemble
 from imr.inference.predictions import read_predictions, write_predictions
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
 
-ENSEMBLE_PARAMS = {"mode": "single", "num_clusters": 20, "seed": 0, "n_init": 10}
-"""`imr.inference.ensemble.ensemble` arguments of every seed ensemble (K = 20 modes out)."""
+ENSEMBLE_PARAMS = {"mode": "single", "num_clusters": 20, "seed": 0, "n_init": 10, "kmeans": "batched"}
+"""`imr.inference.ensemble.ensemble` arguments of every merge computed now (K = 20 modes out)."""
+LEDGER_KMEANS = ("batched", "sklearn")
+"""The k-means of the ledger records that are read, first found first (module docstring)."""
 PER_PEDESTRIAN = ("minADE20", "minADE20_av2", "minFDE20", "minADE1", "minFDE1",
                   "minADE20_ci", "minFDE20_ci", "num_pedestrians", "num_windows", "num_worlds")
 """The scores an ensemble reports (no joint ones: module docstring)."""
 
 
-def ensemble_key(member_keys: Sequence[str]) -> str:
+def _params(kmeans: str) -> dict[str, Any]:
+    """`ENSEMBLE_PARAMS` with ``kmeans``; the scikit-learn merge's keys predate the field."""
+    return {k: v for k, v in ENSEMBLE_PARAMS.items() if k != "kmeans"} | ({} if kmeans == "sklearn" else {"kmeans": kmeans})
+
+
+def ensemble_key(member_keys: Sequence[str], kmeans: str = ENSEMBLE_PARAMS["kmeans"]) -> str:
     """Ledger key of the ensemble of the runs with ledger keys ``member_keys`` (order-free)."""
-    return stage_key("eth_seed_ensemble", sorted(member_keys), ENSEMBLE_PARAMS, METRICS_VERSION)
+    return stage_key("eth_seed_ensemble", sorted(member_keys), _params(kmeans), METRICS_VERSION)
+
+
+def _read_any(ws: Workspace, keys: Sequence[str]) -> tuple[str, dict] | None:
+    """``(key, record)`` of the first of ``keys`` the ledger holds, or None."""
+    for key in keys:
+        if (rec := read_record(ws.ledger, key)) is not None:
+            return key, rec
+    return None
 
 
 def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: Sequence[str | None],
@@ -89,9 +109,9 @@ def _recorded(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str
     """The ledger's record of the ensemble of these runs, or None."""
     if ws.ledger is None or None in ledger_keys:
         return None
-    ekey = ensemble_key(ledger_keys)
-    if (rec := read_record(ws.ledger, ekey)) is None:
+    if (found := _read_any(ws, [ensemble_key(ledger_keys, k) for k in LEDGER_KMEANS])) is None:
         return None
+    ekey, rec = found
     ws.say(f"eth_ucy {scene}: ensemble of seeds {seeds} from the ledger ({ws.ledger / ekey}.json)")
     return {**rec["run"], "ledger": provenance(rec)}
 
@@ -136,9 +156,9 @@ def _merge(ws: Workspace, label: str, kind: str, paths: list[Path], test: Sequen
 # --- mirror test-time augmentation ---------------------------------------------------------
 
 
-def mirror_tta_key(ledger_key: str) -> str:
+def mirror_tta_key(ledger_key: str, kmeans: str = ENSEMBLE_PARAMS["kmeans"]) -> str:
     """Ledger key of the mirror test-time augmentation of the run with ledger key ``ledger_key``."""
-    return stage_key("eth_mirror_tta", ledger_key, ENSEMBLE_PARAMS, METRICS_VERSION)
+    return stage_key("eth_mirror_tta", ledger_key, _params(kmeans), METRICS_VERSION)
 
 
 def mirror_tta(ws: Workspace, scene: str, seed: int, ledger_key: str | None,
@@ -150,9 +170,9 @@ def mirror_tta(ws: Workspace, scene: str, seed: int, ledger_key: str | None,
     prediction files (None where this workspace has not the run's folder: then None).
     """
     record = None if ws.ledger is None or ledger_key is None else mirror_tta_key(ledger_key)
-    if record is not None and (rec := read_record(ws.ledger, record)) is not None:
-        ws.say(f"eth_ucy {scene} seed {seed}: mirror TTA from the ledger ({ws.ledger / record}.json)")
-        return {**rec["run"], "ledger": provenance(rec)}
+    if record is not None and (found := _read_any(ws, [mirror_tta_key(ledger_key, k) for k in LEDGER_KMEANS])):
+        ws.say(f"eth_ucy {scene} seed {seed}: mirror TTA from the ledger ({ws.ledger / found[0]}.json)")
+        return {**found[1]["run"], "ledger": provenance(found[1])}
     if ws.recorded_only or (paths := views()) is None:
         return None
     about = {"scene": scene, "seed": seed, "budget": ws.budget.name, "overrides": list(ws.budget.eth_overrides),
