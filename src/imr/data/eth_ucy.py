@@ -124,6 +124,12 @@ def motion(position: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.nda
     dt = np.diff(frames, axis=1) / (ETH_UCY_FRAME_STEP * ETH_UCY_FREQ_HZ)  # [M, T-1] seconds
     vel = np.diff(position, axis=1) / dt[..., None]  # [M, T-1, 2]
     vel = np.concatenate([vel[:, :1], vel], axis=1)  # [M, T, 2]
+    return vel, causal_heading(vel)
+
+
+def causal_heading(vel: np.ndarray) -> np.ndarray:
+    """Heading ``[M, T]`` of velocities ``vel [M, T, 2]``: their direction, held below
+    ``REST_SPEED_MPS``, the first moving observed direction before any movement (0 if none)."""
     moving = np.linalg.norm(vel, axis=-1) >= REST_SPEED_MPS  # [M, T]
     raw = np.arctan2(vel[..., 1], vel[..., 0])  # [M, T]
     steps = np.arange(moving.shape[1])
@@ -133,8 +139,7 @@ def motion(position: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.nda
     obs = moving[:, :ETH_UCY_NUM_HISTORY]
     first = np.argmax(obs, axis=1)  # first moving observed step
     lead = np.where(obs.any(1), raw[rows[:, 0], first], 0.0)  # [M]
-    heading = np.where(last < 0, lead[:, None], heading)
-    return vel, heading
+    return np.where(last < 0, lead[:, None], heading)
 
 
 def read_file(path: Path, city: str | None = None, protocol: str = DEFAULT_PROTOCOL) -> list[Scene]:
