@@ -22,6 +22,7 @@ data:
   shuffle: true
   pin_memory: true
   mirror: false            # no reflection augmentation: AV2's mirror image drives on the left
+  reverse: false           # no time reversal: a car driven backwards against its lane is not a scene
 model:
   hidden_dim: 128          # D
   num_heads: 8

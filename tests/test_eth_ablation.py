@@ -70,9 +70,9 @@ def test_a_variant_not_run_on_a_scene_is_shown_and_never_chosen():
 def test_every_variant_spells_its_factor_out_and_the_budget_lists_them():
     assert tuple(VARIANTS) == ETH_VARIANTS
     for name, overrides in VARIANTS.items():
-        factor = {"loss": "loss.regression", "anchor": "model.anchor", "width": "model.hidden_dim",
-                  "augment": "data.mirror"}[ablation_of(name)]
-        assert any(o.startswith(factor + "=") for o in overrides), name
+        factors = {"loss": ("loss.regression",), "anchor": ("model.anchor",), "width": ("model.hidden_dim",),
+                   "augment": ("data.mirror", "data.reverse")}[ablation_of(name)]
+        assert any(o.startswith(f + "=") for o in overrides for f in factors), name
     # the same ablation's variants differ from each other
     for a in {ablation_of(v) for v in VARIANTS}:
         group = [VARIANTS[v] for v in VARIANTS if ablation_of(v) == a]

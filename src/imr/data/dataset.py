@@ -43,15 +43,25 @@ from imr import geometry
 from imr.batch import Batch
 from imr.constants import SCORED_CATEGORIES
 from imr.data.mirror import mirror_scene
+from imr.data.reverse import reverse_scene
 from imr.data.scene import Scene
+
+MIRROR, REVERSE = 1, 2
+"""Bits of a `SceneDataset` view code: index ``code * N + i`` is scene ``i`` mirrored (bit 1)
+and / or time-reversed (bit 2)."""
+
 
 class SceneDataset(torch.utils.data.Dataset):
     """Map-style dataset over any sequence of Scenes (a list, or a lazy cache).
 
     Only ``len(scenes)`` and ``scenes[i] -> Scene`` are used. Pair it with
-    ``DataLoader(..., collate_fn=collate)``. Index ``N + i`` (``N = len(scenes)``) is scene
-    ``i``'s mirror image (`imr.data.mirror.mirror_scene`): a sampler asks for it when it
-    augments (`imr.training.datamodule.EpochSampler`); ``len`` stays ``N``.
+    ``DataLoader(..., collate_fn=collate)``. Index ``code * N + i`` (``N = len(scenes)``,
+    ``code`` in 0-3) is a view of scene ``i``: with bit `MIRROR` its mirror image
+    (`imr.data.mirror.mirror_scene`; so ``N + i`` is the mirror image), with bit `REVERSE` played
+    backwards (`imr.data.reverse.reverse_scene`; reversed, then mirrored: the same scene as the
+    other order, headings equal modulo 2 pi). A
+    sampler asks for them when it augments (`imr.training.datamodule.EpochSampler`); ``len``
+    stays ``N``.
     """
 
     def __init__(self, scenes: Sequence[Scene]):
@@ -61,10 +71,13 @@ class SceneDataset(torch.utils.data.Dataset):
         return len(self.scenes)
 
     def __getitem__(self, index: int) -> Scene:
-        n = len(self.scenes)
-        if n <= index < 2 * n:
-            return mirror_scene(self.scenes[index - n])
-        return self.scenes[index]
+        code, i = divmod(index, len(self.scenes))
+        if not 0 <= code <= MIRROR | REVERSE:
+            raise IndexError(f"SceneDataset: index {index} is past its {4 * len(self.scenes)} views")
+        scene = self.scenes[i]
+        if code & REVERSE:
+            scene = reverse_scene(scene)
+        return mirror_scene(scene) if code & MIRROR else scene
 
 
 def scene_origin(scene: Scene) -> np.ndarray:

@@ -35,7 +35,7 @@ CURVE_FORMS = ("paper", "kinematic", "fan", "refine", "lane", "smooth")
 """The forms ``learning_curve`` can train (the keys of `imr.experiments.curve.FORMS`)."""
 ETH_VARIANTS = ("loss=mode_world", "loss=mode", "loss=world", "anchor=kinematic", "anchor=kinematic_nofloor",
                 "anchor=none", "anchor=fitted", "anchor=mixed", "width=32", "width=64", "width=128",
-                "augment=none", "augment=mirror")
+                "augment=none", "augment=mirror", "augment=reverse", "augment=mirror_reverse")
 """The variants ``eth_ablation`` can train, ``<ablation>=<value>`` (the keys of
 `imr.experiments.eth_ablation.VARIANTS`)."""
 

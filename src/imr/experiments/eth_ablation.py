@@ -52,9 +52,12 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "width=64": ("model.hidden_dim=64", "model.head_dim=16"),
     "width=128": ("model.hidden_dim=128", "model.head_dim=32"),
     # training augmentation: none, or each training window reflected with probability 1/2 (the
-    # encoder is rotation invariant, so a reflection is the one rigid change it can still learn from)
+    # encoder is rotation invariant, so a reflection is the one rigid change it can still learn
+    # from), or played backwards with probability 1/2 (a path walked the other way), or both
     "augment=none": ("data.mirror=false",),
     "augment=mirror": ("data.mirror=true",),
+    "augment=reverse": ("data.reverse=true",),
+    "augment=mirror_reverse": ("data.mirror=true", "data.reverse=true"),
 }
 assert tuple(VARIANTS) == ETH_VARIANTS, "imr.experiments.budgets.ETH_VARIANTS lists VARIANTS' keys"
 

@@ -10,8 +10,9 @@
   ``state_dict`` / ``load_state_dict``; Lightning stores that state in every checkpoint and,
   on a mid-epoch resume, the loader skips exactly the batches already trained on. Its
   ``__iter__`` is lazy, so the epoch set by Lightning after ``iter()`` is the one used.
-- ``data.mirror`` reflects each training scene with probability 1/2, drawn by the sampler from
-  the same ``(seed, epoch)``, so the augmentation also survives a resume.
+- ``data.mirror`` reflects each training scene with probability 1/2, and ``data.reverse`` plays
+  it backwards with probability 1/2 (independently), drawn by the sampler from the same
+  ``(seed, epoch)``, so the augmentation also survives a resume.
 - The loaders get their own ``torch.Generator``, so creating an iterator never draws from
   the global RNG (which drives dropout and must continue exactly across a resume).
 """
@@ -26,7 +27,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from imr.data.cache import SceneCache
-from imr.data.dataset import SceneDataset, collate
+from imr.data.dataset import MIRROR, REVERSE, SceneDataset, collate
 from imr.data.scene import Scene
 from imr.training.run_config import DataConfig
 
@@ -63,10 +64,11 @@ class EpochSampler(Sampler[int]):
     """Indices of this rank's shard for the current epoch; ``start`` skips the first ones."""
 
     def __init__(self, num_items: int, shuffle: bool, seed: int, rank: int = 0, world_size: int = 1,
-                 pad: bool = True, mirror: bool = False):
+                 pad: bool = True, mirror: bool = False, reverse: bool = False):
         if num_items < 1:
             raise ValueError("EpochSampler: the dataset is empty")
-        self.num_items, self.shuffle, self.seed, self.mirror = num_items, shuffle, seed, mirror
+        self.num_items, self.shuffle, self.seed = num_items, shuffle, seed
+        self.mirror, self.reverse = mirror, reverse
         self.rank, self.world_size, self.pad = rank, world_size, pad
         self.epoch = 0
         self.start = 0
@@ -77,15 +79,22 @@ class EpochSampler(Sampler[int]):
     def indices(self) -> list[int]:
         """This rank's full index list for ``self.epoch``. With ``mirror``, each scene is drawn
         mirrored (index ``N + i``, `imr.data.dataset.SceneDataset`) with probability 1/2, after the
-        shuffle and from the same generator, so the order is the one without ``mirror``."""
+        shuffle and from the same generator, so the order is the one without ``mirror``; with
+        ``reverse``, played backwards (``2N + i``, ``3N + i`` if also mirrored) with probability
+        1/2, drawn after the mirror draws, so those are the ones without ``reverse``."""
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
         if self.shuffle:
             order = torch.randperm(self.num_items, generator=g).tolist()
         else:
             order = list(range(self.num_items))
+        code = [0] * self.num_items  # per position: which view (`SceneDataset`)
         if self.mirror:
             flip = torch.randint(0, 2, (self.num_items,), generator=g).tolist()  # [N] per position
-            order = [i + self.num_items * f for i, f in zip(order, flip)]
+            code = [c | MIRROR * f for c, f in zip(code, flip)]
+        if self.reverse:
+            back = torch.randint(0, 2, (self.num_items,), generator=g).tolist()
+            code = [c | REVERSE * b for c, b in zip(code, back)]
+        order = [i + self.num_items * c for i, c in zip(order, code)]
         if self.pad:
             total = -(-self.num_items // self.world_size) * self.world_size
             order += (order * (total // self.num_items + 1))[: total - self.num_items]
@@ -167,7 +176,8 @@ class SceneDataModule(pl.LightningDataModule):
     def _loader(self, scenes: Sequence[Scene], batch_size: int, train: bool) -> DataLoader:
         rank, world = self._rank()
         sampler = EpochSampler(len(scenes), shuffle=train and self.cfg.shuffle, seed=self.seed,
-                               rank=rank, world_size=world, pad=train, mirror=train and self.cfg.mirror)
+                               rank=rank, world_size=world, pad=train, mirror=train and self.cfg.mirror,
+                               reverse=train and self.cfg.reverse)
         cls = ResumableDataLoader if train else DataLoader
         pin = self.cfg.pin_memory and self.trainer is not None and self.trainer.strategy.root_device.type == "cuda"
         return cls(

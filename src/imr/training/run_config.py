@@ -49,6 +49,9 @@ class DataConfig:
     mirror: bool = False
     """reflect each training scene with probability 1/2 (`imr.data.mirror`; the encoder is
     invariant to rotations, not to reflections). Off for AV2, whose mirror image drives on the left"""
+    reverse: bool = False
+    """play each training scene backwards with probability 1/2 (`imr.data.reverse`), independently
+    of ``mirror``; map-free sources only (eth_ucy): a car driven backwards against its lane is not a scene"""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "val_batch_size"):
@@ -56,6 +59,9 @@ class DataConfig:
                 raise ConfigError(f"data.{name}={getattr(self, name)}: must be at least 1 scene per batch")
         if self.num_workers < 0:
             raise ConfigError(f"data.num_workers={self.num_workers}: must be >= 0 (0 = load in the training process)")
+        if self.reverse and self.source != "eth_ucy":
+            raise ConfigError(f"data.reverse=true with data.source={self.source}: time reversal is for map-free "
+                              "pedestrian windows (data.source=eth_ucy); set data.reverse=false")
 
 
 @dataclass(frozen=True)
