@@ -15,10 +15,11 @@ The mirror test-time augmentation of one run (`mirror_tta`) is the same merge of
 run's test predictions and its predictions on the mirror images of the test windows
 (`imr.data.mirror`), recorded under its own key (`mirror_tta_key`).
 
-Both merge with the batched k-means (`imr.inference.kmeans`: univ's 24 334 pedestrians in about
-half a minute instead of ten). Records of the earlier scikit-learn merge keep their keys (those
-of `ENSEMBLE_PARAMS` without ``"kmeans"``) and are still read (`LEDGER_KMEANS`), so a run folder
-lost between sittings does not lose its recorded ensemble; their ``params`` say which merge.
+Both merge with the batched k-means (`imr.inference.kmeans`: univ's 24 334 pedestrians in 45 s of
+CPU instead of ten minutes, docs/benchmarks.md). Records of the earlier scikit-learn merge keep
+their keys (those of `ENSEMBLE_PARAMS` without ``"kmeans"``) and are still read (`LEDGER_KMEANS`),
+so a run folder lost between sittings does not lose its recorded ensemble; their ``params`` say
+which merge.
 """
 
 from __future__ import annotations
