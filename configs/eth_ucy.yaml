@@ -15,6 +15,11 @@ data:
   batch_size: 16
   val_batch_size: 16
   num_workers: 0
+  # training augmentations, off for every headline run (docs/results.md section 5, "Reflections"):
+  # mirror images helped univ on val (0.307 against 0.315 m) but not zara1 (0.345 both);
+  # windows played backwards on top were level with mirroring alone on univ's val
+  mirror: false
+  reverse: false
 model:
   # the 32-wide model every table of docs/results.md section 5 trains (`imr experiment eth_ucy
   # --budget plateau` runs this file as it is); width 64 was level with it on univ's val
