@@ -48,7 +48,8 @@ PER_PEDESTRIAN = ("minADE20", "minADE20_av2", "minFDE20", "minADE1", "minFDE1",
 
 def _params(kmeans: str) -> dict[str, Any]:
     """`ENSEMBLE_PARAMS` with ``kmeans``; the scikit-learn merge's keys predate the field."""
-    return {k: v for k, v in ENSEMBLE_PARAMS.items() if k != "kmeans"} | ({} if kmeans == "sklearn" else {"kmeans": kmeans})
+    base = {k: v for k, v in ENSEMBLE_PARAMS.items() if k != "kmeans"}
+    return base if kmeans == "sklearn" else base | {"kmeans": kmeans}
 
 
 def ensemble_key(member_keys: Sequence[str], kmeans: str = ENSEMBLE_PARAMS["kmeans"]) -> str:
