@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-init", type=int, default=10, help="k-means restarts (default 10)")
     parser.add_argument("--kmeans", choices=["batched", "sklearn"], default="batched",
                         help="batched: every agent of a scene at once (default); sklearn: one "
-                             "scikit-learn KMeans per problem, the reference, 10-20x slower")
+                             "scikit-learn KMeans per problem, the reference, 12-15x slower")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -59,9 +59,8 @@ class SceneDataset(torch.utils.data.Dataset):
     ``code`` in 0-3) is a view of scene ``i``: with bit `MIRROR` its mirror image
     (`imr.data.mirror.mirror_scene`; so ``N + i`` is the mirror image), with bit `REVERSE` played
     backwards (`imr.data.reverse.reverse_scene`; reversed, then mirrored: the same scene as the
-    other order, headings equal modulo 2 pi). A
-    sampler asks for them when it augments (`imr.training.datamodule.EpochSampler`); ``len``
-    stays ``N``.
+    other order, headings equal modulo 2 pi). A sampler asks for them when it augments
+    (`imr.training.datamodule.EpochSampler`); ``len`` stays ``N``.
     """
 
     def __init__(self, scenes: Sequence[Scene]):

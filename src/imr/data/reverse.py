@@ -2,8 +2,8 @@
 
 A pedestrian's path walked the other way is as plausible as the path itself: with no map, no
 lanes and no traffic rules, the backward window is another sample of the same world. It shows the
-model each training path from its other end: the last 8 steps of the reversed window are the
-original's first 8 in reverse, its 12 future steps the original's first 12 (reversed). Drawn
+model each training path from its other end: the reversed window's 8 observed steps are the
+original's last 8 and its 12 future steps the original's first 12, each latest first. Drawn
 with probability 1/2 per training window by `imr.training.datamodule.EpochSampler`, like
 ``data.mirror``, and combinable with it.
 
@@ -39,7 +39,7 @@ def reverse_scene(scene: Scene) -> Scene:
         raise SceneError(f"scenario {scene.scenario_id}: time reversal (data.reverse) needs every track "
                          f"valid at every step; {int((~ag.valid).sum())} rows are not")
     vel = np.empty_like(ag.velocity)  # [A, T, 2]
-    vel[:, 1:] = -ag.velocity[:, :0:-1] + 0.0  # v'_t = -v_{T-t}, t = 1 .. T-1 (+ 0.0: no -0.0, as a difference gives)
+    vel[:, 1:] = -ag.velocity[:, :0:-1] + 0.0  # v'_t = -v_{T-t}, t >= 1; + 0.0 turns -0.0 into 0.0
     vel[:, 0] = vel[:, 1]
     agents = dataclasses.replace(ag, position=ag.position[:, ::-1].copy(), velocity=vel,
                                  heading=causal_heading(vel))

@@ -29,7 +29,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 from imr.constants import SCORED_CATEGORIES
-from imr.inference.kmeans import KMEANS_ALGORITHMS, kmeans_labels
+from imr.inference.kmeans import kmeans_labels
 from imr.inference.predictions import PredictionFormatError, PredictionSet, ScenePrediction
 
 
@@ -87,12 +87,10 @@ def ensemble(
 
     ``kmeans``: the clustering (`imr.inference.kmeans.kmeans_labels`): ``"batched"`` clusters all
     agents of a scene in one set of array operations, ``"sklearn"`` calls scikit-learn once per
-    agent (``mode="single"``) or scene (``"multi"``), 10-20x slower on small problems.
+    agent (``mode="single"``) or scene (``"multi"``), 12-15x slower (docs/benchmarks.md).
     """
     if mode not in ("multi", "single"):
         raise ValueError(f"mode must be 'multi' or 'single', got {mode!r}")
-    if kmeans not in KMEANS_ALGORITHMS:
-        raise ValueError(f"kmeans must be one of {KMEANS_ALGORITHMS}, got {kmeans!r}")
     if not psets:
         raise ValueError("ensemble: no prediction sets given")
     T = psets[0].num_future

@@ -97,8 +97,8 @@ def batched_weighted_kmeans(
     """Labels ``[P, N]`` in ``0 .. num_clusters - 1`` of ``P`` problems ``X [P, N, F]`` with weights ``w [P, N]``.
 
     Every problem needs more than ``num_clusters`` distinct rows (`kmeans_labels` handles the
-    others). Deterministic for a given ``seed`` and
-    input (the same problem in another batch may draw differently).
+    others). Deterministic for a given ``seed`` and input (the same problem in another batch may
+    draw differently).
     """
     X, w = np.asarray(X, np.float64), np.asarray(w, np.float64)
     if X.ndim != 3 or w.shape != X.shape[:2]:
