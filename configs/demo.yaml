@@ -31,7 +31,10 @@ model:
   ffn_ratio: 2
   dropout: 0.0
   num_agent_layers: 1
-  num_iterations: 3
+  num_iterations: 2        # two refinement iterations (the paper config: 6): 0.69x the train step's
+                           # CPU time, spent on 900 steps instead of 700 in the same training time;
+                           # better on 5 of the 6 headline metrics over two seeds, worse on the focal
+                           # agent's most likely world (docs/results.md, "The demo")
   num_layers_per_block: 1
   pl2pl_neighbors: 32
   pl2a_neighbors: 16
@@ -54,8 +57,9 @@ trainer:
   devices: 1
   precision: "32"
   max_epochs: -1
-  max_steps: 700           # 0.84 s a step of 8 scenes on 2 idle cores with the machine at its
-                           # slowest measured: 11 min 33 s of `imr demo` (900 steps: 15 min 17 s)
+  max_steps: 900           # at 2 iterations, the training CPU time of 700 steps at 3 (736-748 s
+                           # against 757-793 s, one thread, measured); at 3 iterations, 700 steps
+                           # took 11 min 33 s of `imr demo` on 2 idle cores (900: 15 min 17 s)
   limit_val_batches: 4
   num_sanity_val_steps: 0
   checkpoint_every_n_steps: 100
