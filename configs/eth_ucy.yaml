@@ -15,9 +15,10 @@ data:
   batch_size: 16
   val_batch_size: 16
   num_workers: 0
-  # training augmentations, off for every headline run (docs/results.md section 5, "Reflections"):
-  # mirror images helped univ on val (0.307 against 0.315 m) but not zara1 (0.345 both);
-  # windows played backwards on top were level with mirroring alone on univ's val
+  # training augmentations, off for every run of the current headline table (docs/results.md
+  # section 5, "Reflections"). Val (univ + zara1, seeds 0-1) chose both: 0.320 m against 0.326
+  # (mirror alone) and 0.330 (none); they switch on here when the table retrained with them
+  # (`imr experiment eth_ucy --set data.mirror=true --set data.reverse=true`) has all five scenes
   mirror: false
   reverse: false
 model:
