@@ -33,8 +33,8 @@ model:
   num_agent_layers: 1
   num_iterations: 2        # two refinement iterations (the paper config: 6): 0.69x the train step's
                            # CPU time, spent on 900 steps instead of 700 in the same training time;
-                           # better on 5 of the 6 headline metrics over two seeds, worse on the focal
-                           # agent's most likely world (docs/results.md, "The demo")
+                           # over two seeds better on 4 of the 6 headline metrics, level on the joint
+                           # most likely world, worse on the focal agent's (docs/results.md, "The demo")
   num_layers_per_block: 1
   pl2pl_neighbors: 32
   pl2a_neighbors: 16
@@ -58,8 +58,8 @@ trainer:
   precision: "32"
   max_epochs: -1
   max_steps: 900           # at 2 iterations, the training CPU time of 700 steps at 3 (736-748 s
-                           # against 757-793 s, one thread, measured); at 3 iterations, 700 steps
-                           # took 11 min 33 s of `imr demo` on 2 idle cores (900: 15 min 17 s)
+                           # against 757-793 s, one thread); `imr demo` on 2 idle cores: 9 min 10 s
+                           # (700 steps at 3 iterations: 11 min 33 s; 900 at 3: 15 min 17 s)
   limit_val_batches: 4
   num_sanity_val_steps: 0
   checkpoint_every_n_steps: 100
