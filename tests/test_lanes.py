@@ -15,7 +15,7 @@ from imr.data.dataset import collate
 from imr.data.scene import Agents, MapFeatures, Scene
 from imr.inference.baselines import Baseline
 from imr.model.anchors import anchor_trajectories
-from imr.model.lanes import PROFILES, arc_lengths, lane_hypotheses
+from imr.model.lanes import PROFILES, LaneCache, arc_lengths, lane_hypotheses
 
 T_F = 60
 DT = 0.1
@@ -176,3 +176,63 @@ def test_anchor_query_lets_each_world_see_its_anchor():
     assert torch.allclose(b.loc[0][0], anchors[0], atol=1e-5)
     # the mode logits read the queries: with the anchors encoded they change
     assert not torch.allclose(a.mode_logits, b.mode_logits, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def synth_batches():
+    """Three synthetic scenes, batched two ways: scene 0 alone, and after the other two (other
+    padding, other batch row)."""
+    from imr.bench.common import synth_scenes
+
+    scenes = synth_scenes(3, seed=0)
+    return collate(scenes[:1]), collate(scenes[1:] + scenes[:1])
+
+
+def test_lane_cache_gives_the_same_anchors_in_any_batch_and_hits_on_a_seen_scene(synth_batches):
+    alone, mixed = synth_batches
+    assert mixed.agent_position.shape[1] > alone.agent_position.shape[1]  # other padding
+    fans = [_fan(b) for b in (alone, mixed)]
+    plain = [lane_hypotheses(b, f, T_F, DT) for b, f in zip((alone, mixed), fans)]
+    assert plain[0][1].any()  # the scene has lane followers: there is something to cache
+    cache = LaneCache()
+    cached = [lane_hypotheses(b, f, T_F, DT, cache=cache) for b, f in zip((alone, mixed), fans)]
+    assert (cache.misses, cache.hits) == (3, 1)  # scene 0 searched once, then found in another batch
+    for (loc, on), (loc_c, on_c) in zip(plain, cached):
+        assert torch.equal(loc, loc_c) and torch.equal(on, on_c)
+    again = lane_hypotheses(mixed, fans[1], T_F, DT, cache=cache)
+    assert cache.hits == 4 and torch.equal(again[0], plain[1][0])
+
+
+def test_lane_cache_misses_on_a_changed_scene_and_keeps_its_byte_bound(synth_batches):
+    alone, _ = synth_batches
+    moved = transform_batch(alone, 0.3, (5.0, 0.0))  # the same scene, turned and moved
+    calls = [(alone, DT), (moved, DT), (alone, DT - 0.05)]  # the last with other search arguments
+    cache = LaneCache()
+    sizes = []
+    for b, dt in calls:
+        before = cache.bytes
+        lane_hypotheses(b, _fan(b), T_F, dt, cache=cache)
+        sizes.append(cache.bytes - before)
+    assert (cache.misses, cache.hits, len(cache)) == (3, 0, 3) and min(sizes) > 0
+    small = LaneCache(max_bytes=sizes[1] + sizes[2])  # room for the last two only
+    for b, dt in calls + [(moved, DT), (alone, DT)]:
+        lane_hypotheses(b, _fan(b), T_F, dt, cache=small)
+    # the first was dropped when the third came (so the last call missed), the second was kept
+    assert (small.misses, small.hits) == (4, 1) and small.bytes <= small.max_bytes
+
+
+def test_lane_anchor_model_gives_the_same_output_from_its_cache(synth_batches):
+    from imr.model import IMR
+    from imr.model.config import ModelConfig
+
+    _, mixed = synth_batches
+    cfg = ModelConfig(hidden_dim=16, num_heads=2, head_dim=8, num_freq_bands=4, num_iterations=2,
+                      num_layers_per_block=1, num_agent_layers=1, anchor="lane")
+    torch.manual_seed(0)
+    model = IMR(cfg).eval()
+    with torch.no_grad():
+        first = model(mixed).loc
+        second = model(mixed).loc
+        model.lane_cache = None
+        uncached = model(mixed).loc
+    assert torch.equal(first, second) and torch.equal(first, uncached)

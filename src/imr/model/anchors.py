@@ -29,7 +29,7 @@ import torch
 from imr.batch import Batch
 from imr.constants import AV2_FREQ_HZ, NUM_KINEMATIC_ANCHORS
 from imr.geometry import rotate, turn_rollout
-from imr.model.lanes import lane_hypotheses
+from imr.model.lanes import LaneCache, lane_hypotheses
 
 # (speed scale, turn over the horizon [rad]) per world
 HYPOTHESES: tuple[tuple[float, float], ...] = (
@@ -75,12 +75,14 @@ def anchor_step_local(batch: Batch, min_step: float = 0.0) -> torch.Tensor:
 
 
 def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int, min_step: float = 0.0,
-                        hypotheses: Sequence[tuple[float, float]] | None = None) -> torch.Tensor:
+                        hypotheses: Sequence[tuple[float, float]] | None = None,
+                        lane_cache: LaneCache | None = None) -> torch.Tensor:
     """``[B, A, K, T_f, 2]`` agent-frame anchors of ``kind`` ``kinematic`` (the first K of
     ``hypotheses``, `HYPOTHESES` if None or empty) or ``lane``
     (`imr.model.lanes.lane_hypotheses` over the kinematic ones: a road vehicle's first worlds
     follow its lane-graph paths), in the dtype of
-    ``batch.agent_position``; ``min_step`` as `anchor_step_local`. Translation- and
+    ``batch.agent_position``; ``min_step`` as `anchor_step_local`; ``lane_cache`` (``lane``
+    only) reuses scenes' lane searches (`imr.model.lanes.LaneCache`). Translation- and
     rotation-invariant."""
     step = anchor_step_local(batch, min_step)  # [B, A, 2]
     if kind not in ("kinematic", "lane"):
@@ -92,5 +94,5 @@ def anchor_trajectories(batch: Batch, kind: str, num_modes: int, num_future: int
     # turn_rollout takes a yaw rate per step of length dt = 1 (the step is in metres per step)
     loc = turn_rollout(step, hyp[:, 0], hyp[:, 1] / num_future, num_future, 1.0)  # [B, A, K, T_f, 2]
     if kind == "lane":  # road vehicles' first worlds follow the lane graph (AV2-format maps, 10 Hz)
-        loc, _ = lane_hypotheses(batch, loc, num_future, 1.0 / AV2_FREQ_HZ)
+        loc, _ = lane_hypotheses(batch, loc, num_future, 1.0 / AV2_FREQ_HZ, cache=lane_cache)
     return loc.to(batch.agent_position.dtype)

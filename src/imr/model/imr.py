@@ -31,6 +31,7 @@ from imr.model.config import ModelConfig
 from imr.model.context import DecoderRelations
 from imr.model.decoder import IterativeDecoder
 from imr.model.encoder import AgentEncoder, MapEncoder
+from imr.model.lanes import LaneCache
 from imr.model.layers import init_weights, masked_zero
 from imr.model.propose_refine import ProposeRefineDecoder
 
@@ -104,6 +105,8 @@ class IMR(nn.Module):
         else:
             raise ValueError(f"ModelConfig.decoder={cfg.decoder!r}: use 'iterative' or "
                              "'propose_refine'")
+        # a memo of the lane searches of scenes seen before (the same anchors, no search), not state
+        self.lane_cache = LaneCache() if cfg.anchor == "lane" else None
         self.apply(init_weights)
         if cfg.anchor != "none":  # start exactly at the anchors; training learns the offsets
             for m in self.modules():
@@ -142,7 +145,7 @@ class IMR(nn.Module):
         base = None
         if cfg.anchor != "none":  # heads emit offsets from kinematic anchors (imr.model.anchors)
             anchors = anchor_trajectories(batch, cfg.anchor, cfg.num_modes, cfg.num_future,
-                                          cfg.anchor_min_step, cfg.anchor_hypotheses)
+                                          cfg.anchor_min_step, cfg.anchor_hypotheses, self.lane_cache)
             base = anchors.flatten(0, 1)[ctx.rows]  # [M, K, T_f, 2]
         turn = None
         if cfg.world_frames == "fan":  # each world decodes in its own turned frame

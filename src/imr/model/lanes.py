@@ -16,12 +16,17 @@ The start of a path is the agent's projection on the centreline; its lateral off
 fades out linearly over ``offset_fade`` steps, so the hypotheses start at the agent.
 Everything is computed in the scene frame from ``Batch`` tensors (no map files) and returned in
 each agent's frame, so it moves and turns with the scene. It is plain NumPy (a graph search per
-agent, not a tensor program): cheap next to a training step on the CPU (tens of agents a scene,
-a handful of lanes each).
+agent, not a tensor program): tens of agents a scene, a handful of lanes each, yet about a tenth
+of the demo's train step (55-60 ms of 620-700 ms for its 8 scenes, one thread). A run that sees
+each scene many times (the demo: 9 visits a scene) passes a `LaneCache`, which keeps each scene's
+lane part under a digest of exactly the inputs the search reads, so a repeated scene costs a
+hash instead of a search and the output is the same array either way.
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,10 +175,120 @@ def arc_lengths(speed: float, num_future: int, dt: float) -> np.ndarray:
     return np.stack(out)
 
 
+LANE_CACHE_BYTES = 256 * 2**20
+"""`LaneCache`'s default bound: a synthetic scene's lane part takes about 65 KB (8 demo
+scenes: 0.52 MB), so the demo's 1000 scenes about 65 MB."""
+
+SceneLanes = list[tuple[int, np.ndarray]]
+"""One scene's lane part: ``(agent index, [n, T_f, 2] agent-frame points of its first n worlds)``."""
+
+
+class LaneCache:
+    """Least-recently-used memo of `lane_hypotheses`' per-scene lane part, bounded in bytes.
+
+    A key is a digest of everything the search reads for one scene (its map arrays and its
+    agents' last positions, headings, velocities, types and masks, with the batch's padding cut
+    off) and of the search's arguments, so a scene seen again in another batch, padded to other
+    sizes, hits; a changed scene (a mirror image, a replayed window) is another key. A memo, not
+    model state: outputs are the same with or without it (`tests/test_lanes.py`).
+    """
+
+    def __init__(self, max_bytes: int = LANE_CACHE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self.hits = 0
+        self.misses = 0
+        self._items: OrderedDict[bytes, tuple[SceneLanes, int]] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key: bytes) -> SceneLanes | None:
+        if (item := self._items.get(key)) is None:
+            self.misses += 1
+            return None
+        self._items.move_to_end(key)
+        self.hits += 1
+        return item[0]
+
+    def put(self, key: bytes, lanes: SceneLanes) -> None:
+        size = sum(pts.nbytes for _, pts in lanes) + 64
+        if key in self._items or size > self.max_bytes:
+            return
+        self._items[key] = (lanes, size)
+        self.bytes += size
+        while self.bytes > self.max_bytes:
+            _, (_, old) = self._items.popitem(last=False)
+            self.bytes -= old
+
+
+def _count(valid: np.ndarray) -> int:
+    """Length of ``valid [N]`` up to its last True (0 if none): a scene's own extent in a padded axis."""
+    nz = np.flatnonzero(valid)
+    return int(nz[-1]) + 1 if len(nz) else 0
+
+
+def _scene_key(arrays: dict[str, np.ndarray], b: int, args: tuple) -> bytes:
+    """Digest of scene ``b``'s search inputs (``arrays`` of the whole batch) and ``args``."""
+    p = _count(arrays["polygon_valid"][b])
+    v = _count(arrays["point_valid"][b, :p].any(0)) if p else 0
+    a = _count(arrays["agent_mask"][b])
+    h = hashlib.blake2b(repr((args, p, v, a)).encode(), digest_size=16)
+    for name, x in arrays.items():
+        part = x[b, :a] if name.startswith("agent") else x[b, :p, :p] if name == "polygon_relation" else \
+            x[b, :p, :v] if name.startswith("point") else x[b, :p]
+        h.update(np.ascontiguousarray(part).tobytes())
+    return h.digest()
+
+
+def _search_inputs(batch: Batch) -> dict[str, np.ndarray]:
+    """The `Batch` fields the lane search reads, as NumPy (agents at ``t = T_h - 1``)."""
+    return {
+        "agent_mask": batch.agent_mask.cpu().numpy(), "agent_valid": batch.agent_valid[:, :, -1].cpu().numpy(),
+        "agent_type": batch.agent_type.cpu().numpy(), "agent_position": batch.agent_position[:, :, -1].cpu().numpy(),
+        "agent_theta": batch.agent_theta.cpu().numpy(), "agent_velocity": batch.agent_velocity[:, :, -1].cpu().numpy(),
+        "polygon_valid": batch.polygon_valid.cpu().numpy(), "polygon_type": batch.polygon_type.cpu().numpy(),
+        "polygon_relation": batch.polygon_relation.cpu().numpy(),
+        **{f"point_{k}": getattr(batch, f"point_{k}").cpu().numpy()
+           for k in ("position", "orientation", "magnitude", "side", "valid")},
+    }
+
+
+def _scene_lanes(batch: Batch, b: int, x: dict[str, np.ndarray], follower: np.ndarray, num_worlds: int,
+                 num_future: int, dt: float, cfg: LaneSearch) -> SceneLanes:
+    """The lane part of scene ``b``: each lane follower's first (path, profile) pairs."""
+    lines = _centrelines(batch, b)
+    if not lines:
+        return []
+    rel = x["polygon_relation"][b]
+    succ = {i: [int(j) for j in np.flatnonzero(rel[i] == int(PolygonRelation.SUCCESSOR))] for i in lines}
+    seg = _Segments.of(lines)
+    fade = np.clip(1.0 - np.arange(1, num_future + 1) / max(cfg.offset_fade, 1), 0.0, None)[:, None]  # [T_f, 1]
+    out: SceneLanes = []
+    for a in np.flatnonzero(follower):
+        x_now = x["agent_position"][b, a].astype(np.float64)  # [2]
+        theta = float(x["agent_theta"][b, a])
+        speed = float(np.hypot(*x["agent_velocity"][b, a].astype(np.float64)))
+        arcs = arc_lengths(speed, num_future, dt)  # [R, T_f]
+        paths = _paths(lines, succ, seg, x_now, theta, float(arcs.max()) + 1.0, cfg)
+        if not paths:
+            continue
+        offset = x_now - paths[0][0]  # [2] lateral offset from the straightest path's foot
+        pairs = [(r, q) for r in range(len(PROFILES)) for q in range(len(paths))][:num_worlds]
+        profile, path_of = np.array(pairs).T  # [n] each: world k = (profile, path) pairs[k]
+        pts = np.empty((len(pairs), num_future, 2))  # [n, T_f, 2] scene frame
+        for q in np.unique(path_of):  # each path rolled once, under all its profiles
+            pts[path_of == q] = _roll(paths[q], arcs[profile[path_of == q]])
+        out.append((int(a), to_local(pts + fade * offset, x_now, theta)))
+    return out
+
+
 def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: float = 1.0 / AV2_FREQ_HZ,
-                    cfg: LaneSearch = LaneSearch()) -> tuple[torch.Tensor, torch.Tensor]:
+                    cfg: LaneSearch = LaneSearch(), cache: LaneCache | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """``fallback [B, A, K, T_f, 2]`` agent-frame hypotheses (the kinematic fan) with every lane
-    follower's first (path, profile) pairs put in its first worlds.
+    follower's first (path, profile) pairs put in its first worlds; ``cache`` (optional) reuses
+    the lane part of scenes searched before (`LaneCache`: the same numbers).
 
     Returns ``loc [B, A, K, T_f, 2]`` (agent frame, ``fallback``'s dtype and device) and
     ``on_lane [B, A, K]`` bool (True where a world follows a lane path).
@@ -181,34 +296,19 @@ def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: f
     B, A, K = fallback.shape[:3]
     loc = fallback.detach().double().cpu().numpy().copy()
     on_lane = np.zeros((B, A, K), dtype=bool)
-    follower = (batch.agent_mask & batch.agent_valid[:, :, -1]).cpu().numpy()
-    follower &= np.isin(batch.agent_type.cpu().numpy(), list(LANE_FOLLOWER_TYPES))
-    x_now = batch.agent_position[:, :, -1].double().cpu().numpy()  # [B, A, 2]
-    theta = batch.agent_theta.double().cpu().numpy()  # [B, A]
-    vel = batch.agent_velocity[:, :, -1].double().cpu().numpy()  # [B, A, 2]
-    rel = batch.polygon_relation.cpu().numpy()  # [B, P, P]
-    fade = np.clip(1.0 - np.arange(1, num_future + 1) / max(cfg.offset_fade, 1), 0.0, None)[:, None]  # [T_f, 1]
+    x = _search_inputs(batch)
+    follower = x["agent_mask"] & x["agent_valid"] & np.isin(x["agent_type"], list(LANE_FOLLOWER_TYPES))  # [B, A]
     for b in range(B):
         if not follower[b].any():
             continue
-        lines = _centrelines(batch, b)
-        if not lines:
-            continue
-        succ = {i: [int(j) for j in np.flatnonzero(rel[b, i] == int(PolygonRelation.SUCCESSOR))] for i in lines}
-        seg = _Segments.of(lines)
-        for a in np.flatnonzero(follower[b]):
-            speed = float(np.hypot(*vel[b, a]))
-            arcs = arc_lengths(speed, num_future, dt)  # [R, T_f]
-            paths = _paths(lines, succ, seg, x_now[b, a], float(theta[b, a]), float(arcs.max()) + 1.0, cfg)
-            if not paths:
-                continue
-            offset = x_now[b, a] - paths[0][0]  # [2] lateral offset from the straightest path's foot
-            pairs = [(r, q) for r in range(len(PROFILES)) for q in range(len(paths))][:K]
-            profile, path_of = np.array(pairs).T  # [n] each: world k = (profile, path) pairs[k]
-            pts = np.empty((len(pairs), num_future, 2))  # [n, T_f, 2] scene frame
-            for q in np.unique(path_of):  # each path rolled once, under all its profiles
-                pts[path_of == q] = _roll(paths[q], arcs[profile[path_of == q]])
-            loc[b, a, : len(pairs)] = to_local(pts + fade * offset, x_now[b, a], theta[b, a])
-            on_lane[b, a, : len(pairs)] = True
+        key = None if cache is None else _scene_key(x, b, (K, num_future, dt, cfg))
+        lanes = None if key is None else cache.get(key)
+        if lanes is None:
+            lanes = _scene_lanes(batch, b, x, follower[b], K, num_future, dt, cfg)
+            if cache is not None:
+                cache.put(key, lanes)
+        for a, pts in lanes:
+            loc[b, a, : len(pts)] = pts
+            on_lane[b, a, : len(pts)] = True
     out = torch.from_numpy(loc).to(device=fallback.device, dtype=fallback.dtype)
     return out, torch.from_numpy(on_lane).to(fallback.device)
