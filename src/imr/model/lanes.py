@@ -65,13 +65,14 @@ class LaneSearch:
     """steps over which the agent's lateral offset from the centreline fades out"""
 
 
-def _centrelines(batch: Batch, b: int) -> dict[int, np.ndarray]:
-    """{polygon index: [n, 2] float64 centreline, scene frame} of scene ``b``'s valid lanes."""
-    pos = batch.point_position[b].double().cpu().numpy()  # [P, V, 2]
-    ori = batch.point_orientation[b].double().cpu().numpy()  # [P, V]
-    mag = batch.point_magnitude[b].double().cpu().numpy()  # [P, V]
-    centre = ((batch.point_side[b] == int(PointSide.CENTER)) & batch.point_valid[b]).cpu().numpy()  # [P, V]
-    lane = (batch.polygon_valid[b] & (batch.polygon_type[b] != int(PolygonType.PEDESTRIAN))).cpu().numpy()  # [P]
+def _centrelines(x: dict[str, np.ndarray], b: int) -> dict[int, np.ndarray]:
+    """{polygon index: [n, 2] float64 centreline, scene frame} of scene ``b``'s valid lanes
+    (``x``: `_search_inputs` of the batch)."""
+    pos = x["point_position"][b].astype(np.float64)  # [P, V, 2]
+    ori = x["point_orientation"][b].astype(np.float64)  # [P, V]
+    mag = x["point_magnitude"][b].astype(np.float64)  # [P, V]
+    centre = (x["point_side"][b] == int(PointSide.CENTER)) & x["point_valid"][b]  # [P, V]
+    lane = x["polygon_valid"][b] & (x["polygon_type"][b] != int(PolygonType.PEDESTRIAN))  # [P]
     lines: dict[int, np.ndarray] = {}
     for p in np.flatnonzero(lane & centre.any(1)):
         v = np.flatnonzero(centre[p])  # vectors in polyline order
@@ -234,9 +235,13 @@ def _scene_key(arrays: dict[str, np.ndarray], b: int, args: tuple) -> bytes:
     v = _count(arrays["point_valid"][b, :p].any(0)) if p else 0
     a = _count(arrays["agent_mask"][b])
     h = hashlib.blake2b(repr((args, p, v, a)).encode(), digest_size=16)
-    for name, x in arrays.items():
-        part = x[b, :a] if name.startswith("agent") else x[b, :p, :p] if name == "polygon_relation" else \
-            x[b, :p, :v] if name.startswith("point") else x[b, :p]
+    for name, x in arrays.items():  # each field cut to the scene's own agents, polygons, points
+        if name.startswith("agent"):
+            part = x[b, :a]
+        elif name.startswith("point"):
+            part = x[b, :p, :v]
+        else:  # polygon fields; the relation is [P, P]
+            part = x[b, :p, :p] if name == "polygon_relation" else x[b, :p]
         h.update(np.ascontiguousarray(part).tobytes())
     return h.digest()
 
@@ -254,10 +259,11 @@ def _search_inputs(batch: Batch) -> dict[str, np.ndarray]:
     }
 
 
-def _scene_lanes(batch: Batch, b: int, x: dict[str, np.ndarray], follower: np.ndarray, num_worlds: int,
+def _scene_lanes(x: dict[str, np.ndarray], b: int, follower: np.ndarray, num_worlds: int,
                  num_future: int, dt: float, cfg: LaneSearch) -> SceneLanes:
-    """The lane part of scene ``b``: each lane follower's first (path, profile) pairs."""
-    lines = _centrelines(batch, b)
+    """The lane part of scene ``b`` (``x``: `_search_inputs` of the batch): each lane follower's
+    first (path, profile) pairs."""
+    lines = _centrelines(x, b)
     if not lines:
         return []
     rel = x["polygon_relation"][b]
@@ -304,7 +310,7 @@ def lane_hypotheses(batch: Batch, fallback: torch.Tensor, num_future: int, dt: f
         key = None if cache is None else _scene_key(x, b, (K, num_future, dt, cfg))
         lanes = None if key is None else cache.get(key)
         if lanes is None:
-            lanes = _scene_lanes(batch, b, x, follower[b], K, num_future, dt, cfg)
+            lanes = _scene_lanes(x, b, follower[b], K, num_future, dt, cfg)
             if cache is not None:
                 cache.put(key, lanes)
         for a, pts in lanes:
