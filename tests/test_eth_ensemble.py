@@ -9,7 +9,7 @@ import json
 
 import numpy as np
 
-from imr.experiments.eth_report import ENSEMBLE_ROW, TTA_ROW
+from imr.experiments.eth_report import ENSEMBLE_ROW, ENSEMBLE_TTA_ROW, TTA_ROW
 
 
 def _results(out, prefix: str) -> dict:
@@ -32,31 +32,51 @@ def test_seed_ensemble_is_scored_recorded_and_reused(tmp_path, shared_data, monk
 
     out, ledger = tmp_path / "out", tmp_path / "ledger"
     log = open(tmp_path / "log", "w")
+    real_ensemble = imr.experiments.eth_ensemble.ensemble
+    merged: list[list[str]] = []  # the sources of each merge's inputs
+
+    def counting(psets, **kw):
+        merged.append([p.source for p in psets])
+        return real_ensemble(psets, **kw)
+
+    monkeypatch.setattr(imr.experiments.eth_ensemble, "ensemble", counting)
     md = run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], ledger=ledger, log=log).read_text()
+    monkeypatch.setattr(imr.experiments.eth_ensemble, "ensemble", real_ensemble)
     scene = _results(out, "eth_ucy-seeds=0+1")["per_scene"]["zara1"]
-    ens, runs = scene["ensemble"], scene["runs"]
+    ens, ens_tta, runs = scene["ensemble"], scene["ensemble_tta"], scene["runs"]
     assert ens["seeds"] == [0, 1] and ens["params"]["num_clusters"] == 20 and ens["seconds"] > 0
+    assert ens["views"] == 1 and ens_tta["views"] == 2 and ens_tta["seeds"] == [0, 1]
     for proto in ("peers", "sgan"):
-        m = ens["metrics"][proto]
-        assert m["num_pedestrians"] == runs[0]["metrics"][proto]["num_pedestrians"] and m["num_worlds"] == 20
-        assert not any(k.startswith("joint") for k in m)  # per pedestrian only
-        assert m["minADE20"] <= m["minADE20_av2"] and m["minFDE20"] <= m["minFDE1"]
-    assert f"| {ENSEMBLE_ROW} |" in md and "Seed ensembles" in md
+        for e in (ens, ens_tta):
+            m = e["metrics"][proto]
+            assert m["num_pedestrians"] == runs[0]["metrics"][proto]["num_pedestrians"] and m["num_worlds"] == 20
+            assert not any(k.startswith("joint") for k in m)  # per pedestrian only
+            assert m["minADE20"] <= m["minADE20_av2"] and m["minFDE20"] <= m["minFDE1"]
+        assert ens_tta["metrics"][proto]["minADE20"] != ens["metrics"][proto]["minADE20"]
+    # merges: the two seeds (2 files), each run's TTA (2), and both views of both seeds (4: two mirrored)
+    sizes = sorted(len(m) for m in merged)
+    assert sizes == [2, 2, 2, 4]
+    (four,) = [m for m in merged if len(m) == 4]
+    assert sum(src.endswith("[mirror]") for src in four) == 2 and len(set(four)) == 4
+    assert f"| {ENSEMBLE_ROW} |" in md and f"| {ENSEMBLE_TTA_ROW} |" in md and "Seed ensembles" in md
+    assert "0+1, 2 views each" in md
     records = {p.stem: json.loads(p.read_text()) for p in ledger.glob("*.json")}
     run_keys = sorted(k for k, r in records.items() if "seed" in r["about"] and "members" not in r["about"])
     assert len(run_keys) == 2 and ensemble_key(run_keys) in records
     assert records[ensemble_key(run_keys)]["about"]["members"] == run_keys
+    assert ensemble_key(run_keys, views=True) != ensemble_key(run_keys)
+    assert records[ensemble_key(run_keys, views=True)]["about"]["members"] == run_keys
 
     # again: runs and ensemble reused, neither training nor k-means
     _forbid(monkeypatch, imr.pipeline.stages, "train", "a finished run was trained again")
-    real_ensemble = imr.experiments.eth_ensemble.ensemble
     _forbid(monkeypatch, imr.experiments.eth_ensemble, "ensemble", "the ensemble was merged again")
     run_experiment("eth_ucy", out, "tiny", seeds=[0, 1], log=log)  # no ledger: its own predictions file
     assert _results(out, "eth_ucy-seeds=0+1")["per_scene"]["zara1"]["ensemble"]["metrics"] == ens["metrics"]
     fresh = tmp_path / "fresh"
     run_experiment("eth_ucy", fresh, "tiny", seeds=[0, 1], ledger=ledger, recorded_only=True, log=log)
-    recorded = _results(fresh, "eth_ucy-")["per_scene"]["zara1"]["ensemble"]
-    assert recorded["metrics"] == ens["metrics"] and recorded["ledger"]["recorded"]
+    recorded = _results(fresh, "eth_ucy-")["per_scene"]["zara1"]
+    assert recorded["ensemble"]["metrics"] == ens["metrics"] and recorded["ensemble"]["ledger"]["recorded"]
+    assert recorded["ensemble_tta"]["metrics"] == ens_tta["metrics"] and recorded["ensemble_tta"]["views"] == 2
 
     # without its record: left out where the members' files are not here, recomputed where they are
     (ledger / f"{ensemble_key(run_keys)}.json").unlink()

@@ -20,7 +20,8 @@ predictions: the peers' (every pedestrian) and Social-GAN's (windows of >= 2 ped
 Seeds (``Budget.eth_seeds`` or ``--seeds``): one run each; tables give the mean over seeds
 (± the std with two or more) and the 95 % bootstrap interval over pedestrians (mean over
 seeds of its endpoints); with two or more seeds, also their ensemble (each pedestrian's modes of
-every seed merged into 20, `imr.experiments.eth_ensemble`) as its own row. Learning curves: the
+every seed merged into 20, `imr.experiments.eth_ensemble`) as its own row, and the ensemble of
+every seed's two views (its predictions and its mirror TTA view) as another. Learning curves: the
 val/minADE20 and val/minFDE20 the runs logged (``csv/metrics.csv``) against epochs. Every
 sub-run (cache, training, predictions, metrics) is reused by the next invocation with the same
 budget and ``--out``; with a run ledger (``--ledger``, `imr.experiments.ledger`) a finished run
@@ -217,7 +218,8 @@ def _views(plain: Callable[[], Path | None], mirrored: Callable[[], Path | None]
 def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...], with_views: bool = True) -> dict:
     """Caches, training runs (one per seed), test metrics of IMR and constant velocity for ``scene``.
     With ``ws.recorded_only`` only the seeds the ledger holds (``runs`` may be empty).
-    ``with_views``: also the seed ensemble and each run's mirror TTA (`imr.experiments.eth_ensemble`)."""
+    ``with_views``: also the seed ensembles (of the runs, of both views of each) and each run's
+    mirror TTA (`imr.experiments.eth_ensemble`)."""
     b = ws.budget
     caches, markers = {}, {}
     for split in ("train", "val", "test"):
@@ -256,13 +258,15 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...], with_views: bo
                      "trained_by": (run.marker.get("code") or {}).get("commit")}
             rec = write_record(ws.ledger, key, runs[-1], about)
             runs[-1]["ledger"] = provenance(rec)
-    ens = seed_ensemble(ws, scene, [r["seed"] for r in runs], keys, paths, test) if with_views else None
+    seeds_run = [r["seed"] for r in runs]
+    ens = seed_ensemble(ws, scene, seeds_run, keys, paths, test) if with_views else None
+    ens_tta = seed_ensemble(ws, scene, seeds_run, keys, views, test, views=True) if with_views else None
     for r, key, view in zip(runs, keys, views):
         r["mirror_tta"] = mirror_tta(ws, scene, r["seed"], key, view, test) if with_views else None
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
     cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))
-    return {"runs": runs, "ensemble": ens, "constant_velocity": cv, "steps_per_epoch": per_epoch,
+    return {"runs": runs, "ensemble": ens, "ensemble_tta": ens_tta, "constant_velocity": cv, "steps_per_epoch": per_epoch,
             "windows": {s: markers[s]["num_scenes"] for s in caches}}
 
 

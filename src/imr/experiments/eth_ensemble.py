@@ -13,7 +13,9 @@ are here is merged instead; the result's ``seeds`` say which (`seed_ensemble`).
 
 The mirror test-time augmentation of one run (`mirror_tta`) is the same merge of two views: the
 run's test predictions and its predictions on the mirror images of the test windows
-(`imr.data.mirror`), recorded under its own key (`mirror_tta_key`).
+(`imr.data.mirror`), recorded under its own key (`mirror_tta_key`). Both together
+(`seed_ensemble` with ``views=True``) merge every seed's two views, ``20 x 2 x seeds`` modes per
+pedestrian, into 20, recorded under ``ensemble_key(..., views=True)``.
 
 Both merge with the batched k-means (`imr.inference.kmeans`: univ's 24 334 pedestrians in 45 s of
 CPU instead of ten minutes, docs/benchmarks.md). Records of the earlier scikit-learn merge keep
@@ -52,9 +54,11 @@ def _params(kmeans: str) -> dict[str, Any]:
     return base if kmeans == "sklearn" else base | {"kmeans": kmeans}
 
 
-def ensemble_key(member_keys: Sequence[str], kmeans: str = ENSEMBLE_PARAMS["kmeans"]) -> str:
-    """Ledger key of the ensemble of the runs with ledger keys ``member_keys`` (order-free)."""
-    return stage_key("eth_seed_ensemble", sorted(member_keys), _params(kmeans), METRICS_VERSION)
+def ensemble_key(member_keys: Sequence[str], kmeans: str = ENSEMBLE_PARAMS["kmeans"], views: bool = False) -> str:
+    """Ledger key of the ensemble of the runs with ledger keys ``member_keys`` (order-free);
+    ``views``: of both views of each run (its test predictions and their mirror TTA view)."""
+    kind = "eth_seed_ensemble_tta" if views else "eth_seed_ensemble"
+    return stage_key(kind, sorted(member_keys), _params(kmeans), METRICS_VERSION)
 
 
 def _read_any(ws: Workspace, keys: Sequence[str]) -> tuple[str, dict] | None:
@@ -66,14 +70,17 @@ def _read_any(ws: Workspace, keys: Sequence[str]) -> tuple[str, dict] | None:
 
 
 def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: Sequence[str | None],
-                  pred_paths: Sequence[Callable[[], Path | None]], test: Sequence) -> dict[str, Any] | None:
-    """``{"seeds", "metrics" {protocol: PER_PEDESTRIAN scores}, "seconds" (of the k-means, one
-    thread of the budget), "params", "ledger"?}`` of the ensemble of the ``seeds``' runs of
+                  pred_paths: Sequence[Callable[[], Path | tuple[Path, ...] | None]], test: Sequence,
+                  views: bool = False) -> dict[str, Any] | None:
+    """``{"seeds", "views", "metrics" {protocol: PER_PEDESTRIAN scores}, "seconds" (of the k-means,
+    one thread of the budget), "params", "ledger"?}`` of the ensemble of the ``seeds``' runs of
     ``scene``, or None with fewer than two runs or when no ensemble of two or more of them can be
     read or computed. ``ledger_keys``: the runs' ledger keys (None without a ledger).
-    ``pred_paths``: one callable per run giving its test predictions file, or None where this
-    workspace has none; called only when an ensemble is to be computed (finding a ledger run's
-    files may mean predicting with its checkpoint), at most once per run.
+    ``pred_paths``: one callable per run giving its test predictions file (with ``views``: the
+    tuple of its two views' files, as `mirror_tta` takes them), or None where this workspace has
+    none; called only when an ensemble is to be computed (finding a ledger run's files may mean
+    predicting with its checkpoint), at most once per run. ``views`` (the number of views is 2,
+    else 1) chooses the ledger key (`ensemble_key`) and the merged file's.
 
     All the seeds when possible; otherwise the largest subset of them that the ledger records or
     whose members' files are here (a recorded one first among subsets of one size, then the
@@ -83,49 +90,53 @@ def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: 
     """
     if len(seeds) < 2:
         return None
-    found: dict[int, Path | None] = {}
+    found: dict[int, tuple[Path, ...] | None] = {}
 
-    def path_of(i: int) -> Path | None:
+    def files_of(i: int) -> tuple[Path, ...] | None:
         if i not in found:
-            found[i] = pred_paths[i]()
+            got = pred_paths[i]()
+            found[i] = None if got is None else tuple(got) if views else (got,)
         return found[i]
 
+    what = "ensemble of seeds" + (" with mirror TTA" if views else "")
     for size in range(len(seeds), 1, -1):
         subsets = list(itertools.combinations(range(len(seeds)), size))
         for sub in subsets:
-            if (rec := _recorded(ws, scene, [seeds[i] for i in sub], [ledger_keys[i] for i in sub])) is not None:
+            if (rec := _recorded(ws, f"{scene}: {what} {[seeds[i] for i in sub]}",
+                                 [ledger_keys[i] for i in sub], views)) is not None:
                 return rec
         if ws.recorded_only:
             continue
         for sub in subsets:
-            if all(path_of(i) is not None for i in sub):
+            if all(files_of(i) is not None for i in sub):
                 return _compute(ws, scene, [seeds[i] for i in sub], [ledger_keys[i] for i in sub],
-                                [path_of(i) for i in sub], test)
+                                [p for i in sub for p in files_of(i)], test, views)
     why = ("recorded runs only, and no ensemble of two or more of them is recorded" if ws.recorded_only else
            "fewer than two of them have predictions in this workspace, and no ensemble of them is recorded")
-    ws.say(f"eth_ucy {scene}: ensemble of seeds {list(seeds)} left out ({why})")
+    ws.say(f"eth_ucy {scene}: {what} {list(seeds)} left out ({why})")
     return None
 
 
-def _recorded(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None]) -> dict[str, Any] | None:
+def _recorded(ws: Workspace, label: str, ledger_keys: list[str | None], views: bool) -> dict[str, Any] | None:
     """The ledger's record of the ensemble of these runs, or None."""
     if ws.ledger is None or None in ledger_keys:
         return None
-    if (found := _read_any(ws, [ensemble_key(ledger_keys, k) for k in LEDGER_KMEANS])) is None:
+    if (found := _read_any(ws, [ensemble_key(ledger_keys, k, views) for k in LEDGER_KMEANS])) is None:
         return None
     ekey, rec = found
-    ws.say(f"eth_ucy {scene}: ensemble of seeds {seeds} from the ledger ({ws.ledger / ekey}.json)")
-    return {**rec["run"], "ledger": provenance(rec)}
+    ws.say(f"eth_ucy {label} from the ledger ({ws.ledger / ekey}.json)")
+    return {"views": 1, **rec["run"], "ledger": provenance(rec)}  # records before views: one view
 
 
 def _compute(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None],
-             paths: list[Path], test: Sequence) -> dict[str, Any]:
+             paths: list[Path], test: Sequence, views: bool) -> dict[str, Any]:
     """Merge, score and (with a ledger) record the ensemble of the runs with test predictions ``paths``."""
     about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name, "overrides": list(ws.budget.eth_overrides),
              "members": sorted(k for k in ledger_keys if k is not None), "trained_by": None}
-    record = None if None in ledger_keys else ensemble_key(ledger_keys)
-    return _merge(ws, f"eth_ucy {scene}: ensemble of seeds {seeds}", "eth_seed_ensemble_predict", paths, test,
-                  {"seeds": seeds}, record, about)
+    record = None if None in ledger_keys else ensemble_key(ledger_keys, views=views)
+    kind = "eth_seed_ensemble_tta_predict" if views else "eth_seed_ensemble_predict"
+    label = f"eth_ucy {scene}: ensemble of seeds {seeds}" + (" with mirror TTA" if views else "")
+    return _merge(ws, label, kind, paths, test, {"seeds": seeds, "views": 2 if views else 1}, record, about)
 
 
 def _merge(ws: Workspace, label: str, kind: str, paths: list[Path], test: Sequence, head: dict,

@@ -2,7 +2,8 @@
 
 ``per_scene[scene]`` is `imr.experiments.eth.scene_runs`: ``runs`` (one per seed, each with
 ``metrics[protocol]``, ``curve``, ``train_seconds``, ``steps``), ``ensemble`` (the seed ensemble,
-`imr.experiments.eth_ensemble`, or None), ``constant_velocity`` (``[protocol]``),
+`imr.experiments.eth_ensemble`, or None), ``ensemble_tta`` (the same of both views of every seed,
+or None), ``constant_velocity`` (``[protocol]``),
 ``steps_per_epoch`` and ``windows``. Seeds are averaged per scene first; the
 average column is the mean over the five scenes (as the published rows), given only where every
 scene has a run. A scene without runs (``--recorded`` before its runs are finished) is shown as
@@ -23,6 +24,9 @@ from imr.experiments.specs import ExperimentResult
 K = 20  # the benchmark's samples per pedestrian
 ENSEMBLE_ROW = f"IMR, ensemble of the seeds (this project, K={K})"
 TTA_ROW = f"IMR, mirror TTA (this project, K={K}, seed mean)"
+ENSEMBLE_TTA_ROW = f"IMR, ensemble of the seeds with mirror TTA (this project, K={K})"
+ENSEMBLES = (("ensemble", ENSEMBLE_ROW), ("ensemble_tta", ENSEMBLE_TTA_ROW))
+"""``scene_runs`` field and main-table row of each kind of seed ensemble."""
 
 
 def seed_mean(runs: list[dict], protocol: str, metric: str) -> tuple[float, float]:
@@ -45,21 +49,22 @@ def _pm(mean: float, std: float) -> str:
 
 def main_rows(per_scene: Mapping[str, dict], protocol: str) -> dict[str, dict[str, tuple[float, float]]]:
     """``{row name: {scene or "avg": (minADE, minFDE)}}`` of IMR (K = 20, seed mean), the seed
-    ensemble and the mirror TTA (where a scene has them) and constant velocity."""
+    ensembles (of the runs, of their two views) and the mirror TTA (where a scene has them) and
+    constant velocity."""
     scenes = list(per_scene)
     rows = {
         f"IMR (this project, K={K})": {s: (seed_mean(per_scene[s]["runs"], protocol, f"minADE{K}")[0],
                                            seed_mean(per_scene[s]["runs"], protocol, f"minFDE{K}")[0])
                                        for s in scenes if per_scene[s]["runs"]},
-        ENSEMBLE_ROW: {s: (per_scene[s]["ensemble"]["metrics"][protocol][f"minADE{K}"],
-                           per_scene[s]["ensemble"]["metrics"][protocol][f"minFDE{K}"])
-                       for s in scenes if per_scene[s].get("ensemble")},
+        **{row: {s: (per_scene[s][field]["metrics"][protocol][f"minADE{K}"],
+                     per_scene[s][field]["metrics"][protocol][f"minFDE{K}"])
+                 for s in scenes if per_scene[s].get(field)} for field, row in ENSEMBLES},
         TTA_ROW: {s: tuple(seed_mean(tta, protocol, f"{m}{K}")[0] for m in ("minADE", "minFDE"))
                   for s in scenes if (tta := tta_runs(per_scene[s]["runs"]))},
         "constant velocity (this project, K=1)": {s: (per_scene[s]["constant_velocity"][protocol]["minADE1"],
                                                      per_scene[s]["constant_velocity"][protocol]["minFDE1"]) for s in scenes},
     }
-    for name in (ENSEMBLE_ROW, TTA_ROW):  # no scene with two or more seeds' runs / with a TTA: no row at all
+    for name in (ENSEMBLE_ROW, ENSEMBLE_TTA_ROW, TTA_ROW):  # no scene with two or more seeds' runs / a TTA: no row
         if not rows[name]:
             del rows[name]
     if tuple(sorted(scenes)) == tuple(sorted(ETH_UCY_SCENES)):
@@ -112,20 +117,21 @@ def detail_table(per_scene: Mapping[str, dict]) -> str:
 
 
 def ensemble_table(per_scene: Mapping[str, dict]) -> str:
-    """Per scene and protocol: the seed ensemble (`imr.experiments.eth_ensemble`) against its
-    members' mean."""
+    """Per scene and protocol: the seed ensembles (`imr.experiments.eth_ensemble`: of the runs, of
+    their two views) against their members' mean."""
     lines = ["| scene | protocol | seeds | ensemble minADE20 / minFDE20 | 95 % interval ADE / FDE | AV2 ADE20 | "
              "minADE1 / minFDE1 | members minADE20 / minFDE20 | k-means s |", "|---" * 9 + "|"]
-    for s, p in per_scene.items():
-        ens = p.get("ensemble")
+    for (s, p), (field, _) in ((sp, e) for sp in per_scene.items() for e in ENSEMBLES):
+        ens = p.get(field)
         if not ens:
             continue
         members = [r for r in p["runs"] if r["seed"] in ens["seeds"]]
+        seeds = "+".join(map(str, ens["seeds"])) + (", 2 views each" if ens.get("views", 1) == 2 else "")
         for proto in PROTOCOLS:
             m = ens["metrics"][proto]
             (alo, ahi), (flo, fhi) = (m.get(f"{k}{K}_ci", (np.nan, np.nan)) for k in ("minADE", "minFDE"))
             secs = "—" if ens.get("seconds") is None else f"{ens['seconds']:.0f}"
-            lines.append(f"| {s} | {proto} | {'+'.join(map(str, ens['seeds']))} | {m[f'minADE{K}']:.3f} / "
+            lines.append(f"| {s} | {proto} | {seeds} | {m[f'minADE{K}']:.3f} / "
                          f"{m[f'minFDE{K}']:.3f} | [{alo:.3f}, {ahi:.3f}] / [{flo:.3f}, {fhi:.3f}] | "
                          f"{m[f'minADE{K}_av2']:.3f} | {m['minADE1']:.3f} / {m['minFDE1']:.3f} | "
                          f"{_pm(*seed_mean(members, proto, f'minADE{K}'))} / {_pm(*seed_mean(members, proto, f'minFDE{K}'))} "
@@ -196,9 +202,10 @@ def add_sections(res: ExperimentResult, out: Path, per_scene: Mapping[str, dict]
     res.sections.append("Per scene and protocol (seed mean ± std; interval: 95 % bootstrap over test pedestrians, "
                         "mean over seeds; AV2 ADE = ADE of the lowest-FDE mode; joint = per-window best of 20):\n\n"
                         + detail_table(per_scene))
-    if any(p.get("ensemble") for p in per_scene.values()):
-        res.sections.append("Seed ensembles (each pedestrian's 20 x seeds modes merged into 20 by weighted k-means, "
-                            "`imr.experiments.eth_ensemble`; per pedestrian only, so no joint scores):\n\n"
+    if any(p.get(field) for p in per_scene.values() for field, _ in ENSEMBLES):
+        res.sections.append("Seed ensembles (each pedestrian's 20 x seeds modes, or 20 x 2 x seeds with both views "
+                            "of the mirror TTA, merged into 20 by weighted k-means, `imr.experiments.eth_ensemble`; "
+                            "per pedestrian only, so no joint scores):\n\n"
                             + ensemble_table(per_scene))
     if any(r.get("mirror_tta") for p in per_scene.values() for r in p["runs"]):
         res.sections.append("Mirror test-time augmentation (each run's 20 modes and its 20 on the mirror image of "
