@@ -64,7 +64,9 @@ class RelationAttention(nn.Module):
         self.post_norm = nn.LayerNorm(dim)
         self.ff_pre = nn.LayerNorm(dim)
         self.ff = nn.Sequential(
-            nn.Linear(dim, ffn_ratio * dim), nn.ReLU(inplace=True), Dropout(dropout),
+            # not in place: selective recomputation may keep the first layer's output
+            # (ModelConfig.recompute_keep_inner), which must not be overwritten
+            nn.Linear(dim, ffn_ratio * dim), nn.ReLU(), Dropout(dropout),
             nn.Linear(ffn_ratio * dim, dim),
         )
         self.ff_post = nn.LayerNorm(dim)

@@ -23,6 +23,19 @@ from imr.constants import AV2_MAX_WORLDS, AV2_NUM_FUTURE, AV2_NUM_HISTORY, NUM_K
 
 
 @dataclass(frozen=True)
+class Recompute:
+    """What backward does with one kind of region (`imr.model.layers.maybe_checkpoint`): keep its
+    activations (``on`` False), or recompute its forward, keeping the outputs that
+    `ModelConfig.recompute_keep_inner` names. True exactly when the region is recomputed."""
+
+    on: bool
+    keep_inner: int = 0
+
+    def __bool__(self) -> bool:
+        return self.on
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """Sizes and switches of `imr.model.IMR`."""
 
@@ -202,6 +215,16 @@ class ModelConfig:
     re-encoder; ``all``: those and the decoder's interaction blocks, which hold about a third
     of a train step's saved activations but are most of what would be recomputed
     (docs/benchmarks.md, "Activation checkpointing")."""
+    recompute_keep_inner: int = 0
+    """Selective recomputation: in every recomputed region, keep from the forward the outputs of
+    the LSTM and of the matrix products whose inner dimension is at least this, so backward
+    replays only the rest of the region (0: keep nothing, plain checkpointing). A product
+    ``[M, k] @ [k, n]`` costs ``2 M k n`` FLOPs for ``4 M n`` bytes kept, so ``k / 2`` FLOPs per
+    byte: a larger value keeps fewer, better-paying outputs. The gradients are bit-identical
+    either way (a kept output is the forward's own). No effect without activation_checkpointing
+    or under autocast (`imr.model.layers.maybe_checkpoint` says why); a value above every inner
+    dimension keeps the LSTM's outputs only. Timings and memory: docs/benchmarks.md
+    ("Selective recomputation")."""
 
     def __post_init__(self) -> None:
         if self.num_future % self.num_segments:
@@ -209,6 +232,9 @@ class ModelConfig:
                 f"ModelConfig: num_future={self.num_future} is not divisible by "
                 f"num_segments={self.num_segments}; pick segments that split the horizon"
             )
+        if self.recompute_keep_inner < 0:
+            raise ValueError(f"ModelConfig: recompute_keep_inner must be >= 0 (0 = keep nothing), "
+                             f"got {self.recompute_keep_inner}")
         if self.traj_patch < 1 or self.num_future % self.traj_patch:
             raise ValueError(
                 f"ModelConfig: traj_patch={self.traj_patch} must be >= 1 and divide "
@@ -250,14 +276,14 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig: {name} must be >= 1, got {getattr(self, name)}")
 
     @property
-    def recompute(self) -> bool:
-        """Whether the encoder, the relation embeddings and the re-encoder are recomputed."""
-        return self.activation_checkpointing != "none"
+    def recompute(self) -> Recompute:
+        """Whether (and how) the encoder, the relation embeddings and the re-encoder are recomputed."""
+        return Recompute(self.activation_checkpointing != "none", self.recompute_keep_inner)
 
     @property
-    def recompute_decoder_blocks(self) -> bool:
-        """Whether the decoder's interaction blocks are recomputed too."""
-        return self.activation_checkpointing == "all"
+    def recompute_decoder_blocks(self) -> Recompute:
+        """Whether (and how) the decoder's interaction blocks are recomputed too."""
+        return Recompute(self.activation_checkpointing == "all", self.recompute_keep_inner)
 
     @property
     def segment_length(self) -> int:

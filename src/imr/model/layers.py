@@ -5,16 +5,17 @@ that consumes them is `imr.model.attention.RelationAttention`.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
 import torch.nn as nn
-from torch.utils.checkpoint import checkpoint
+from torch.utils.checkpoint import CheckpointPolicy, checkpoint, create_selective_checkpoint_contexts
 
 from imr.geometry import angle_between, wrap_angle
-from imr.model.config import ModelConfig
+from imr.model.config import ModelConfig, Recompute
 
 
 FREQ_INIT_STD = 0.02
@@ -234,15 +235,46 @@ __all__ = [
 ]
 
 
-def maybe_checkpoint(enabled: bool, fn: Callable[..., torch.Tensor], *args) -> torch.Tensor:
-    """``fn(*args)``, recomputed in backward when ``enabled`` and gradients are on."""
-    if enabled and torch.is_grad_enabled():
-        return checkpoint(fn, *args, use_reentrant=False)
-    return fn(*args)
+_MATMULS = (torch.ops.aten.mm.default, torch.ops.aten.addmm.default)
+_RNN = torch.ops.aten.mkldnn_rnn_layer.default
+
+
+def _inner_dim(op, args) -> int:
+    """Inner dimension ``k`` of ``mm(a [M, k], b)`` or ``addmm(bias, a [M, k], b)``."""
+    return args[1 if op is torch.ops.aten.addmm.default else 0].shape[-1]
+
+
+@functools.cache
+def _keep_context(keep_inner: int) -> Callable:
+    """``context_fn`` of `torch.utils.checkpoint.checkpoint` that keeps the outputs of the LSTM
+    and of matrix products with an inner dimension >= ``keep_inner`` (`Recompute`)."""
+
+    def policy(ctx, op, *args, **kwargs) -> CheckpointPolicy:
+        keep = op is _RNN or (op in _MATMULS and _inner_dim(op, args) >= keep_inner)
+        return CheckpointPolicy.MUST_SAVE if keep else CheckpointPolicy.PREFER_RECOMPUTE
+
+    return functools.partial(create_selective_checkpoint_contexts, policy)
+
+
+def maybe_checkpoint(how: Recompute | bool, fn: Callable[..., torch.Tensor], *args) -> torch.Tensor:
+    """``fn(*args)``, recomputed in backward when ``how`` is on and gradients are on; a
+    `Recompute` with ``keep_inner`` keeps the outputs it names instead of recomputing them
+    (selective checkpointing; ``ModelConfig.recompute_keep_inner``), except under autocast:
+    autocast caches its casts of the weights, so a region whose weights were already cast
+    (a decoder block's later segments, the re-encoder's later iterations) dispatches fewer
+    casts in the forward than in its recompute, which PyTorch's selective checkpointing
+    cannot match; such regions are recomputed in full."""
+    if not (how and torch.is_grad_enabled()):
+        return fn(*args)
+    keep_inner = how.keep_inner if isinstance(how, Recompute) else 0
+    device = next((a.device.type for a in args if isinstance(a, torch.Tensor)), "cpu")
+    if keep_inner and not torch.is_autocast_enabled(device):
+        return checkpoint(fn, *args, use_reentrant=False, context_fn=_keep_context(keep_inner))
+    return checkpoint(fn, *args, use_reentrant=False)
 
 
 def embed_pairs(emb: FourierEmbedding, feats: torch.Tensor, valid: torch.Tensor,
-                cats: torch.Tensor | None = None, recompute: bool = False) -> Pairs:
+                cats: torch.Tensor | None = None, recompute: Recompute | bool = False) -> Pairs:
     """Relation embeddings of pair features ``feats [..., C]`` on the neighbour set ``valid [...]``.
 
     ``cats [..., D]`` optional categorical embeddings. Only the valid pairs are embedded (and
