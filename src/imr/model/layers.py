@@ -244,7 +244,6 @@ def _inner_dim(op, args) -> int:
     return args[1 if op is torch.ops.aten.addmm.default else 0].shape[-1]
 
 
-@functools.cache
 def _keep_context(keep_inner: int) -> Callable:
     """``context_fn`` of `torch.utils.checkpoint.checkpoint` that keeps the outputs of the LSTM
     and of matrix products with an inner dimension >= ``keep_inner`` (`Recompute`)."""
