@@ -229,8 +229,11 @@ def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     done = subprocess.run(["bash", str(script), str(tmp_path / "out"), str(tmp_path / "ledger"), "eth_ucy:zara1:0,1",
                            "abl:zara1:loss=world:1"], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0 and "failed" not in done.stderr, done.stderr
-    abouts = [json.loads(p.read_text())["about"] for p in (tmp_path / "ledger").glob("*.json")]
-    (ens,) = [a for a in abouts if "seeds" in a]  # the seed ensemble of 0 and 1
+    records = [json.loads(p.read_text()) for p in (tmp_path / "ledger").glob("*.json")]
+    abouts = [r["about"] for r in records]
+    # the seed ensembles of 0 and 1: of the runs, and of both views of each (mirror TTA)
+    assert sorted(r["run"]["views"] for r in records if "seeds" in r["about"]) == [1, 2]
+    ens = next(a for a in abouts if "seeds" in a)
     tta = [a for a in abouts if "seed" in a and "members" in a]  # each run's mirror TTA
     runs = sorted((a for a in abouts if "seed" in a and "members" not in a),
                   key=lambda a: (a["seed"], len(a["overrides"])))
