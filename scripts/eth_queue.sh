@@ -12,6 +12,8 @@
 # the shipped mode loss; seed 0 unless given, e.g. abl:univ:anchor=none:1). Each job's output
 # goes to OUT/queue-<job>.log.
 # The budget is plateau (docs/results.md, section 5); ETH_QUEUE_BUDGET overrides it (tests: tiny).
+# ETH_QUEUE_SET="key=value ..." adds those run-config overrides to every job (each its own runs and
+# ledger keys), e.g. ETH_QUEUE_SET="data.mirror=true data.reverse=true" for the augmented table.
 set -u
 if [ $# -lt 3 ]; then
   echo "usage: scripts/eth_queue.sh OUT LEDGER JOB..." >&2
@@ -23,6 +25,8 @@ cd "$(dirname "$0")/.."
 py="${PYTHON:-.venv/bin/python}"  # the interpreter with imr installed
 [ -x "$py" ] || command -v "$py" > /dev/null || py=python3
 mkdir -p "$out"
+sets=()
+for kv in ${ETH_QUEUE_SET:-}; do sets+=(--set "$kv"); done
 for job in "$@"; do
   IFS=: read -r kind scene arg seed <<< "$job"
   case "$kind" in
@@ -31,6 +35,6 @@ for job in "$@"; do
     *) echo "eth_queue: job $job: kind must be eth_ucy or abl" >&2; exit 2 ;;
   esac
   echo "[eth_queue $(date -u +%H:%M:%S)] $job" >&2
-  OMP_NUM_THREADS=1 nice -n 5 "$py" -m imr.cli "${args[@]}" --out "$out" --budget "$budget" \
+  OMP_NUM_THREADS=1 nice -n 5 "$py" -m imr.cli "${args[@]}" ${sets[@]+"${sets[@]}"} --out "$out" --budget "$budget" \
     --ledger "$ledger" > "$out/queue-${job//[:=,]/_}.log" 2>&1 || echo "eth_queue: $job failed, see its log" >&2
 done

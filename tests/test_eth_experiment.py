@@ -214,7 +214,8 @@ def test_eth_scene_subset_is_checked(tmp_path):
 
 def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     """scripts/eth_queue.sh: each job one `imr experiment` at one thread, recorded in the ledger,
-    its output in OUT/queue-<job>.log; a bad job kind is an error before anything runs."""
+    its output in OUT/queue-<job>.log, with ETH_QUEUE_SET's overrides on every job; a bad job kind
+    is an error before anything runs."""
     import os
     import subprocess
     import sys
@@ -222,7 +223,7 @@ def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     from imr.paths import REPO_ROOT
 
     script = REPO_ROOT / "scripts" / "eth_queue.sh"
-    env = {**os.environ, "ETH_QUEUE_BUDGET": "tiny", "PYTHON": sys.executable}
+    env = {**os.environ, "ETH_QUEUE_BUDGET": "tiny", "PYTHON": sys.executable, "ETH_QUEUE_SET": "data.mirror=true"}
     bad = subprocess.run(["bash", str(script), str(tmp_path / "o"), str(tmp_path / "l"), "train:zara1:0"],
                          env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "kind must be eth_ucy or abl" in bad.stderr
@@ -242,5 +243,6 @@ def test_eth_queue_script_runs_its_jobs_into_the_ledger(tmp_path, shared_data):
     assert [(a["scene"], a["seed"], a["budget"], a["machine"]["torch_threads"]) for a in runs] == [
         ("zara1", 0, "tiny", 1), ("zara1", 1, "tiny", 1), ("zara1", 1, "tiny", 1)]
     assert ["loss.regression=world" in a["overrides"] for a in runs] == [False, False, True]
+    assert all("data.mirror=true" in a["overrides"] for a in abouts)  # ETH_QUEUE_SET: every job
     for job in ("eth_ucy_zara1_0_1", "abl_zara1_loss_world_1"):
         assert "wrote" in (tmp_path / "out" / f"queue-{job}.log").read_text()
