@@ -258,16 +258,18 @@ def scene_runs(ws: Workspace, scene: str, seeds: tuple[int, ...], with_views: bo
                      "trained_by": (run.marker.get("code") or {}).get("commit")}
             rec = write_record(ws.ledger, key, runs[-1], about)
             runs[-1]["ledger"] = provenance(rec)
-    seeds_run = [r["seed"] for r in runs]
-    ens = seed_ensemble(ws, scene, seeds_run, keys, paths, test) if with_views else None
-    ens_tta = seed_ensemble(ws, scene, seeds_run, keys, views, test, views=True) if with_views else None
+    ens = ens_tta = None
+    if with_views:
+        seeds_run = [r["seed"] for r in runs]
+        ens = seed_ensemble(ws, scene, seeds_run, keys, paths, test)
+        ens_tta = seed_ensemble(ws, scene, seeds_run, keys, views, test, views=True)
     for r, key, view in zip(runs, keys, views):
         r["mirror_tta"] = mirror_tta(ws, scene, r["seed"], key, view, test) if with_views else None
     base = Baseline("constant_velocity", ETH_UCY_NUM_FUTURE, 1, 1.0 / ETH_UCY_FREQ_HZ)
     bset, bpath = ws.predict(base, test, stage_key("predict", repr(base), markers["test"]))
     cv = ws.metrics(bpath, lambda: protocol_metrics(bset, test, b.eth_bootstrap))
-    return {"runs": runs, "ensemble": ens, "ensemble_tta": ens_tta, "constant_velocity": cv, "steps_per_epoch": per_epoch,
-            "windows": {s: markers[s]["num_scenes"] for s in caches}}
+    return {"runs": runs, "ensemble": ens, "ensemble_tta": ens_tta, "constant_velocity": cv,
+            "steps_per_epoch": per_epoch, "windows": {s: markers[s]["num_scenes"] for s in caches}}
 
 
 def eth_ucy(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> ExperimentResult:

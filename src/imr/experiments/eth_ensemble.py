@@ -110,7 +110,7 @@ def seed_ensemble(ws: Workspace, scene: str, seeds: Sequence[int], ledger_keys: 
         for sub in subsets:
             if all(files_of(i) is not None for i in sub):
                 return _compute(ws, scene, [seeds[i] for i in sub], [ledger_keys[i] for i in sub],
-                                [p for i in sub for p in files_of(i)], test, views)
+                                [p for i in sub for p in files_of(i)], test, views, what)
     why = ("recorded runs only, and no ensemble of two or more of them is recorded" if ws.recorded_only else
            "fewer than two of them have predictions in this workspace, and no ensemble of them is recorded")
     ws.say(f"eth_ucy {scene}: {what} {list(seeds)} left out ({why})")
@@ -129,14 +129,14 @@ def _recorded(ws: Workspace, label: str, ledger_keys: list[str | None], views: b
 
 
 def _compute(ws: Workspace, scene: str, seeds: list[int], ledger_keys: list[str | None],
-             paths: list[Path], test: Sequence, views: bool) -> dict[str, Any]:
-    """Merge, score and (with a ledger) record the ensemble of the runs with test predictions ``paths``."""
+             paths: list[Path], test: Sequence, views: bool, what: str) -> dict[str, Any]:
+    """Merge, score and (with a ledger) record the ensemble of the runs with test predictions
+    ``paths`` (``what`` it is, for the log)."""
     about = {"scene": scene, "seeds": seeds, "budget": ws.budget.name, "overrides": list(ws.budget.eth_overrides),
              "members": sorted(k for k in ledger_keys if k is not None), "trained_by": None}
     record = None if None in ledger_keys else ensemble_key(ledger_keys, views=views)
     kind = "eth_seed_ensemble_tta_predict" if views else "eth_seed_ensemble_predict"
-    label = f"eth_ucy {scene}: ensemble of seeds {seeds}" + (" with mirror TTA" if views else "")
-    return _merge(ws, label, kind, paths, test, {"seeds": seeds, "views": 2 if views else 1}, record, about)
+    return _merge(ws, f"eth_ucy {scene}: {what} {seeds}", kind, paths, test, {"seeds": seeds, "views": 2 if views else 1}, record, about)
 
 
 def _merge(ws: Workspace, label: str, kind: str, paths: list[Path], test: Sequence, head: dict,

@@ -121,10 +121,8 @@ def ensemble_table(per_scene: Mapping[str, dict]) -> str:
     their two views) against their members' mean."""
     lines = ["| scene | protocol | seeds | ensemble minADE20 / minFDE20 | 95 % interval ADE / FDE | AV2 ADE20 | "
              "minADE1 / minFDE1 | members minADE20 / minFDE20 | k-means s |", "|---" * 9 + "|"]
-    for (s, p), (field, _) in ((sp, e) for sp in per_scene.items() for e in ENSEMBLES):
-        ens = p.get(field)
-        if not ens:
-            continue
+    found = [(s, p, p[field]) for s, p in per_scene.items() for field, _ in ENSEMBLES if p.get(field)]
+    for s, p, ens in found:
         members = [r for r in p["runs"] if r["seed"] in ens["seeds"]]
         seeds = "+".join(map(str, ens["seeds"])) + (", 2 views each" if ens.get("views", 1) == 2 else "")
         for proto in PROTOCOLS:
