@@ -51,6 +51,52 @@ def test_train_key_leaves_out_fields_added_later_at_their_neutral_value():
     assert train_key(paper, {"data": "other"}, markers[1]) != train_key(paper, *markers)
 
 
+# The settings every training key was computed over when the run ledger's records were keyed
+# (main at c5752d4, 2026-12-24), less `KEY_NEUTRAL_FIELDS`. Not a result: a list of names, so that
+# a field added later fails here until it is given a neutral value (or knowingly keyed).
+KEYED_FIELDS = {
+    "data": ("batch_size", "num_workers", "pin_memory", "shuffle", "source", "train_cache",
+             "val_batch_size", "val_cache"),
+    "model": ("a2a_neighbors", "a2a_radius", "a2m_neighbors", "a2m_radius", "activation_checkpointing",
+              "anchor", "anchor_min_step", "angle_embedding", "decoder", "decoder_history_span", "dropout",
+              "ffn_ratio", "head_dim", "hidden_dim", "min_scale", "num_agent_layers", "num_freq_bands",
+              "num_future", "num_heads", "num_history", "num_iterations", "num_layers_per_block",
+              "num_map_layers", "num_modes", "num_segments", "pl2a_neighbors", "pl2a_radius",
+              "pl2m_neighbors", "pl2m_radius", "pl2pl_neighbors", "pl2pl_radius", "time_span",
+              "traj_patch", "use_map"),
+    "loss": ("focal_gamma", "iteration_weights", "regression", "w_cls_mode", "w_cls_world", "w_mode",
+             "w_world"),
+    "optim": ("betas", "eps", "eta_min", "grad_clip_norm", "interval", "lr", "scheduler", "warmup_steps",
+              "weight_decay"),
+    "trainer": ("accelerator", "accumulate_grad_batches", "check_val_every_n_epoch",
+                "checkpoint_every_n_steps", "deterministic", "devices", "keep_step_checkpoints",
+                "limit_train_batches", "limit_val_batches", "log_every_n_steps", "max_epochs", "max_steps",
+                "monitor", "num_nodes", "num_sanity_val_steps", "precision", "strategy",
+                "val_check_interval"),
+}
+
+
+def test_every_config_field_was_keyed_from_the_start_or_has_a_neutral_value():
+    """A config field added after the ledger's runs were keyed must be in `KEY_NEUTRAL_FIELDS` at
+    the value that reproduces the code before it: otherwise every recorded and half-done run's key
+    changes, and `imr experiment ... --ledger` finds none of them (57a3e4e's
+    ``recompute_keep_inner`` did this until it was listed)."""
+    from imr.config import to_dict
+    from imr.pipeline.stages import KEY_NEUTRAL_FIELDS
+    from imr.training.run_config import load_run_config
+
+    settings = to_dict(load_run_config("configs/demo.yaml"))
+    for section, expected in KEYED_FIELDS.items():
+        keyed = {k for k in settings[section] if (section, k) not in KEY_NEUTRAL_FIELDS}
+        keyed.discard("enable_progress_bar")  # never keyed (`train_key`)
+        assert not keyed - set(expected), (
+            f"{section}: {sorted(keyed - set(expected))} added to the config: list each in "
+            "imr.pipeline.stages.KEY_NEUTRAL_FIELDS at the value that reproduces the old code, or, "
+            "if every earlier run must be retrained, add it to KEYED_FIELDS here and say so in the commit")
+        assert keyed == set(expected), f"{section}: {sorted(set(expected) - keyed)} no longer in the config"
+    assert set(settings) - set(KEYED_FIELDS) == {"seed", "name", "run_root", "nonfinite_loss"}
+
+
 def test_aggregate_fake_seed_jsons(tmp_path):
     runs = [{"multi": {"avgMinFDE6": 1.0, "num_scenes": 10}, "single": {"minFDE6": 2.0}},
             {"multi": {"avgMinFDE6": 3.0, "num_scenes": 10}, "single": {"minFDE6": 2.0}},

@@ -35,6 +35,7 @@ KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {
     ("model", "anchor_query"): False, ("model", "displacement_basis"): 0,
     ("model", "anchor_hypotheses"): [],  # as `imr.config.to_dict` writes the empty tuple
     ("data", "mirror"): False, ("data", "reverse"): False,
+    ("model", "recompute_keep_inner"): 0,
 }
 """Config fields added after runs were keyed, each at the value that reproduces the code
 before it: left out of a training key at that value (`train_key`), so finished and half-done
