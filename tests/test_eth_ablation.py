@@ -73,6 +73,8 @@ def test_every_variant_spells_its_factor_out_and_the_budget_lists_them():
         factors = {"loss": ("loss.regression",), "anchor": ("model.anchor",), "width": ("model.hidden_dim",),
                    "augment": ("data.mirror", "data.reverse")}[ablation_of(name)]
         assert any(o.startswith(f + "=") for o in overrides for f in factors), name
+        if ablation_of(name) == "augment":  # both augmentations, so the config's default cannot leak in
+            assert all(any(o.startswith(f + "=") for o in overrides) for f in factors), name
     # the same ablation's variants differ from each other
     for a in {ablation_of(v) for v in VARIANTS}:
         group = [VARIANTS[v] for v in VARIANTS if ablation_of(v) == a]

@@ -54,9 +54,10 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     # training augmentation: none, or each training window reflected with probability 1/2 (the
     # encoder is rotation invariant, so a reflection is the one rigid change it can still learn
     # from), or played backwards with probability 1/2 (a path walked the other way), or both
-    "augment=none": ("data.mirror=false",),
-    "augment=mirror": ("data.mirror=true",),
-    "augment=reverse": ("data.reverse=true",),
+    # (both fields always spelt out, so that a variant keeps its meaning when the config's default changes)
+    "augment=none": ("data.mirror=false", "data.reverse=false"),
+    "augment=mirror": ("data.mirror=true", "data.reverse=false"),
+    "augment=reverse": ("data.mirror=false", "data.reverse=true"),
     "augment=mirror_reverse": ("data.mirror=true", "data.reverse=true"),
 }
 assert tuple(VARIANTS) == ETH_VARIANTS, "imr.experiments.budgets.ETH_VARIANTS lists VARIANTS' keys"
