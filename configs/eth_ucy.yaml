@@ -15,12 +15,13 @@ data:
   batch_size: 16
   val_batch_size: 16
   num_workers: 0
-  # training augmentations, off for every run of the current headline table (docs/results.md
-  # section 5, "Reflections"). Val (univ + zara1, seeds 0-1) chose both: 0.320 m against 0.326
-  # (mirror alone) and 0.330 (none); they switch on here when the table retrained with them
-  # (`imr experiment eth_ucy --set data.mirror=true --set data.reverse=true`) has all five scenes
-  mirror: false
-  reverse: false
+  # training augmentations: each window reflected, and played backwards, each with probability
+  # 1/2 (docs/results.md section 5, "Reflections"). Val chose both: on univ + zara1 (seeds 0-1)
+  # 0.320 m minFDE20 against 0.326 (mirror alone) and 0.330 (none); over all five scenes 0.333
+  # against 0.341 without. The previous headline table trained without them: add
+  # `--set data.mirror=false --set data.reverse=false` to reproduce or extend it
+  mirror: true
+  reverse: true
 model:
   # the 32-wide model every table of docs/results.md section 5 trains (`imr experiment eth_ucy
   # --budget plateau` runs this file as it is); width 64 was level with it on univ's val
