@@ -174,6 +174,28 @@ def test_run_ledger_carries_finished_runs_to_a_fresh_workspace(tiny_runs, monkey
         run_experiment("loss_ablation", out, "tiny", ledger=ledger)
 
 
+def test_one_command_after_a_change_of_the_shipped_config_keeps_the_first_table(tiny_runs, monkeypatch, tmp_path):
+    """The folder is named after the command's options: run again after the shipped config
+    changed, it keeps the earlier table as ``<folder>@<its config digest>``; unchanged, it
+    rewrites the table in place."""
+    from imr.experiments import eth, run_experiment
+
+    out, _ = tiny_runs
+    where, empty = out / "digest", out / "digest-ledger"
+    run_experiment("eth_ucy", where, "tiny", ledger=empty, recorded_only=True, log=open(out / "dg1.log", "w"))
+    first = _results(where, "eth_ucy-recorded")["config_digest"]
+    run_experiment("eth_ucy", where, "tiny", ledger=empty, recorded_only=True, log=open(out / "dg2.log", "w"))
+    assert _results(where, "eth_ucy-recorded")["config_digest"] == first
+    assert sorted(p.name for p in where.iterdir() if p.name != "work") == ["eth_ucy-recorded"]
+    changed = tmp_path / "eth_ucy.yaml"
+    changed.write_text(eth.ETH_CONFIG.read_text().replace("reverse: true", "reverse: false", 1))
+    monkeypatch.setattr(eth, "ETH_CONFIG", changed)
+    run_experiment("eth_ucy", where, "tiny", ledger=empty, recorded_only=True, log=open(out / "dg3.log", "w"))
+    assert _results(where, "eth_ucy-recorded")["config_digest"] != first
+    assert _results(where, f"eth_ucy-recorded@{first}")["config_digest"] == first
+    assert "holds a table of another config" in (out / "dg3.log").read_text()
+
+
 def test_eth_epochs_budget_sets_steps_per_scene_and_full_validation(tiny_runs):
     import dataclasses
 

@@ -284,3 +284,46 @@ def test_train_clocks_of_old_and_new_markers():
     assert train_clocks({"train_seconds": 50.0, "resumed": False}) == {"train_seconds": 50.0, "train_cpu_seconds": None}
     new = {"train_seconds": 80.0, "train_cpu_seconds": 70.0, "resumed": True}
     assert train_clocks(new) == {"train_seconds": 80.0, "train_cpu_seconds": 70.0}
+
+
+def test_config_digest_follows_the_shipped_eth_config_and_the_budget(tmp_path, monkeypatch):
+    from imr.experiments import eth
+    from imr.experiments.budgets import get_budget
+    from imr.experiments.report import config_digest
+
+    tiny = get_budget("tiny")
+    first = config_digest("eth_ucy", tiny)
+    assert config_digest("eth_ucy", tiny) == first and config_digest("eth_ablation", tiny) != first
+    assert config_digest("eth_ucy", get_budget("plateau")) != first  # --budget is not in the folder name
+    text = eth.ETH_CONFIG.read_text()
+    same = tmp_path / "same.yaml"
+    same.write_text("# a comment changes no value\n" + text)
+    monkeypatch.setattr(eth, "ETH_CONFIG", same)
+    assert config_digest("eth_ucy", tiny) == first
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(text.replace("mirror: true", "mirror: false", 1))
+    assert changed.read_text() != text  # the shipped config trains on mirror images
+    monkeypatch.setattr(eth, "ETH_CONFIG", changed)
+    assert config_digest("eth_ucy", tiny) != first
+    assert config_digest("loss_ablation", tiny) == config_digest("loss_ablation", tiny)
+
+
+def test_a_table_of_another_config_is_kept_aside_not_replaced(tmp_path):
+    from imr.experiments.report import keep_previous_table
+
+    folder = tmp_path / "eth_ucy-seeds=0+1+2,scenes=eth"
+    assert keep_previous_table(folder, "new") is None  # nothing there yet
+    folder.mkdir()
+    (folder / "results.json").write_text(json.dumps({"config_digest": "new"}))
+    assert keep_previous_table(folder, "new") is None and folder.is_dir()  # same config: rewritten in place
+    (folder / "results.json").write_text(json.dumps({"config_digest": "old"}))
+    (folder / "figure.png").write_text("x")
+    kept = keep_previous_table(folder, "new")
+    assert kept == tmp_path / "eth_ucy-seeds=0+1+2,scenes=eth@old" and not folder.exists()
+    assert json.loads((kept / "results.json").read_text())["config_digest"] == "old" and (kept / "figure.png").is_file()
+    folder.mkdir()
+    (folder / "results.json").write_text(json.dumps({"config_digest": "old"}))
+    assert keep_previous_table(folder, "new").name.endswith("@old-2")  # the first one kept is not overwritten
+    folder.mkdir()
+    (folder / "results.json").write_text(json.dumps({"experiment": "eth_ucy"}))  # written before digests
+    assert keep_previous_table(folder, "new").name.endswith("@undigested")

@@ -155,6 +155,13 @@ def fitted_anchors(ws: Workspace, train_cache: Path, num: int, min_step: float) 
     return fitted
 
 
+def base_config_digest(overrides: tuple[str, ...]) -> str:
+    """A short hash of the ETH/UCY run config that ``overrides`` make of `ETH_CONFIG` as it reads
+    now (the YAML's values, not its comments): what a table's folder name alone cannot tell
+    apart when the shipped config changes between two invocations of one command."""
+    return stage_key("eth_base_config", apply_overrides(load_yaml(ETH_CONFIG), unfitted(list(overrides))))
+
+
 def check_overrides(overrides: tuple[str, ...]) -> None:
     """Raise `imr.config.ConfigError` (a ValueError) naming the first override of an ablation
     variant that is not ``KEY=VALUE`` of a field of the ETH/UCY run config, before any work

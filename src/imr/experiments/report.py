@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import json
 import os
 import shlex
 import sys
@@ -13,12 +14,13 @@ from typing import Callable, Sequence, TextIO
 
 from imr.experiments.budgets import get_budget
 from imr.experiments.curve import learning_curve
-from imr.experiments.eth import check_overrides, eth_ucy
+from imr.experiments.eth import base_config_digest, check_overrides, eth_ucy
 from imr.experiments.eth_ablation import eth_ablation
 from imr.experiments.runner import Workspace, write_json
 from imr.io import write_text
 from imr.experiments.specs import SYNTH_EXPERIMENTS
 from imr.pipeline.machine import machine_info
+from imr.pipeline.markers import stage_key
 
 
 def _experiments() -> dict[str, Callable]:
@@ -85,6 +87,39 @@ def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
     return items
 
 
+def config_digest(name: str, budget) -> str:
+    """A short hash of what experiment ``name`` runs under ``budget`` (its fields, the ETH/UCY
+    overrides among them) and, for the ETH/UCY experiments, of the base config those overrides
+    change (`imr.experiments.eth.base_config_digest`)."""
+    base = base_config_digest(budget.eth_overrides) if name in ETH_EXPERIMENTS else None
+    return stage_key("experiment", name, dataclasses.asdict(budget), base)
+
+
+def keep_previous_table(exp_dir: Path, digest: str) -> Path | None:
+    """Rename ``exp_dir`` to ``<exp_dir>@<its digest>`` (``@undigested`` for a table written
+    before digests; ``-2``, ``-3``... if taken) when its results.json was made by another config
+    than ``digest``; returns the new path, or None when there is nothing to keep aside. The
+    folder name holds the command's options, not the config they resolve to: without this, one
+    command run before and after a change of the shipped config (or of its --budget) would
+    replace the first table with the second."""
+    old = exp_dir / "results.json"
+    if not old.is_file():
+        return None
+    try:
+        previous = json.loads(old.read_text()).get("config_digest")
+    except (ValueError, AttributeError):  # unreadable: keep it aside too
+        previous = None
+    if previous == digest:
+        return None
+    dest = exp_dir.with_name(f"{exp_dir.name}@{previous or 'undigested'}")
+    n = 2
+    while dest.exists():
+        dest = exp_dir.with_name(f"{exp_dir.name}@{previous or 'undigested'}-{n}")
+        n += 1
+    exp_dir.rename(dest)
+    return dest
+
+
 def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", seeds: Sequence[int] | None = None,
                    log: TextIO | None = None, scenes: Sequence[str] | None = None,
                    protocol: str | None = None, forms: Sequence[str] | None = None,
@@ -148,6 +183,9 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
                    None if ledger is None else Path(ledger), recorded_only=recorded_only)
     exp_dir = out / variant_name(name, overrides or (),
                                  selection_items(seeds, scenes, protocol, forms, variants, recorded_only))
+    digest = config_digest(name, b)
+    if (kept := keep_previous_table(exp_dir, digest)) is not None:
+        ws.say(f"{name}: {exp_dir} holds a table of another config; kept it as {kept}")
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = table[name](ws, exp_dir, use_seeds)
@@ -164,7 +202,7 @@ def run_experiment(name: str, out: str | os.PathLike, budget: str = "small", see
     figs = "\n".join(f"![{f.stem}]({f.name})" for f in result.figures)
     write_text(exp_dir / "results.md", "\n".join(head) + body + "\n\n" + figs + "\n")
     write_json(exp_dir / "results.json", {"experiment": name, "budget": b.name, "seeds": list(use_seeds),
-                                          "command": cmd, "machine": machine, "date": date,
+                                          "command": cmd, "config_digest": digest, "machine": machine, "date": date,
                                           "seconds": seconds, **result.data})
     ws.say(f"{name}: wrote {exp_dir / 'results.md'} in {seconds:.0f} s")
     return exp_dir / "results.md"
