@@ -13,7 +13,8 @@
 # goes to OUT/queue-<job>.log.
 # The budget is plateau (docs/results.md, section 5); ETH_QUEUE_BUDGET overrides it (tests: tiny).
 # ETH_QUEUE_SET="key=value ..." adds those run-config overrides to every job (each its own runs and
-# ledger keys), e.g. ETH_QUEUE_SET="data.mirror=true data.reverse=true" for the augmented table.
+# ledger keys), e.g. ETH_QUEUE_SET="data.mirror=false data.reverse=false" for the table without the
+# training augmentations (the shipped config's before 7c81b67).
 set -u
 if [ $# -lt 3 ]; then
   echo "usage: scripts/eth_queue.sh OUT LEDGER JOB..." >&2
