@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence, TextIO
 
-from imr.experiments.budgets import get_budget
+from imr.experiments.budgets import Budget, get_budget
 from imr.experiments.curve import learning_curve
 from imr.experiments.eth import base_config_digest, check_overrides, eth_ucy
 from imr.experiments.eth_ablation import eth_ablation
@@ -87,7 +87,7 @@ def selection_items(seeds: Sequence[int] | None, scenes: Sequence[str] | None,
     return items
 
 
-def config_digest(name: str, budget) -> str:
+def config_digest(name: str, budget: Budget) -> str:
     """A short hash of what experiment ``name`` runs under ``budget`` (its fields, the ETH/UCY
     overrides among them) and, for the ETH/UCY experiments, of the base config those overrides
     change (`imr.experiments.eth.base_config_digest`)."""
