@@ -111,11 +111,10 @@ def keep_previous_table(exp_dir: Path, digest: str) -> Path | None:
         previous = None
     if previous == digest:
         return None
-    dest = exp_dir.with_name(f"{exp_dir.name}@{previous or 'undigested'}")
-    n = 2
+    name = f"{exp_dir.name}@{previous or 'undigested'}"
+    dest, n = exp_dir.with_name(name), 2
     while dest.exists():
-        dest = exp_dir.with_name(f"{exp_dir.name}@{previous or 'undigested'}-{n}")
-        n += 1
+        dest, n = exp_dir.with_name(f"{name}-{n}"), n + 1
     exp_dir.rename(dest)
     return dest
 
