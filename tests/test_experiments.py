@@ -292,7 +292,7 @@ def test_config_digest_follows_the_shipped_eth_config_and_the_budget(tmp_path, m
     from imr.experiments.report import config_digest
 
     tiny = get_budget("tiny")
-    first = config_digest("eth_ucy", tiny)
+    first, synth = config_digest("eth_ucy", tiny), config_digest("loss_ablation", tiny)
     assert config_digest("eth_ucy", tiny) == first and config_digest("eth_ablation", tiny) != first
     assert config_digest("eth_ucy", get_budget("plateau")) != first  # --budget is not in the folder name
     text = eth.ETH_CONFIG.read_text()
@@ -305,7 +305,7 @@ def test_config_digest_follows_the_shipped_eth_config_and_the_budget(tmp_path, m
     assert changed.read_text() != text  # the shipped config trains on mirror images
     monkeypatch.setattr(eth, "ETH_CONFIG", changed)
     assert config_digest("eth_ucy", tiny) != first
-    assert config_digest("loss_ablation", tiny) == config_digest("loss_ablation", tiny)
+    assert config_digest("loss_ablation", tiny) == synth  # the synthetic experiments do not read it
 
 
 def test_a_table_of_another_config_is_kept_aside_not_replaced(tmp_path):
