@@ -214,6 +214,23 @@ def test_anchor_ablation_rows_and_shared_default_run(tiny_runs):
     assert r["per_seed"]["none_best"][0]["multi"] != r["per_seed"]["none"][0]["multi"]
 
 
+def test_each_finished_runs_marker_holds_its_last_checkpoints_step_and_clocks(tiny_runs):
+    """train_stage takes the step and clocks from the save callback instead of unpickling
+    last.ckpt: over every tiny run (synthetic ones without validation, ETH/UCY ones validated
+    after every batch, so best.ckpt is written at the last step too) they are last.ckpt's."""
+    from imr.inference.checkpoint import safe_torch_load
+    from imr.pipeline.markers import read_marker
+
+    out, _ = tiny_runs
+    lasts = sorted(out.glob("**/checkpoints/last.ckpt"))
+    assert any("eth_ucy" in str(p) for p in lasts) and any("eth_ucy" not in str(p) for p in lasts)
+    for last in lasts:
+        marker, ckpt = read_marker(last.parent.parent), safe_torch_load(last)
+        assert marker["done"] and marker["checkpoint"] == str(last), last
+        for k in ("global_step", "epoch", "train_seconds", "train_cpu_seconds"):
+            assert marker[k] == ckpt[k], (last, k, marker[k], ckpt[k])
+
+
 def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):
     import imr.pipeline.stages
     from imr.experiments import run_experiment

@@ -27,7 +27,7 @@ from imr.experiments.plots import curve_plot
 from imr.experiments.runner import TrainedRun, Workspace
 from imr.experiments.specs import BEST_PAPER_FORM, IMR_DEFAULT, LANE_FORM, PAPER_FORM, ExperimentResult
 from imr.experiments.tables import flatten
-from imr.inference.checkpoint import load_model, safe_torch_load
+from imr.inference.checkpoint import model_from_checkpoint, safe_torch_load
 from imr.inference.predict import open_scenes
 from imr.pipeline.markers import stage_key
 
@@ -74,8 +74,9 @@ def curve_points(ws: Workspace, run: TrainedRun) -> list[dict]:
     points = []
     for step, ckpt in step_checkpoints(run):
         key = stage_key("predict", run.marker, d["marker"]["val"], ckpt.name)
-        seconds = float(safe_torch_load(ckpt).get("train_seconds", float("nan")))
-        pset, path = ws.predict(load_model(ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}")
+        state = safe_torch_load(ckpt)  # once, for its clock and (unless reused) its predictions
+        seconds = float(state.get("train_seconds", float("nan")))
+        pset, path = ws.predict(model_from_checkpoint(state, ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}")
         metrics = ws.metrics(path, lambda p=pset: evaluate(p, ws.truth(), "both"))
         points.append(flatten(metrics) | {"step": step, "train_seconds": seconds})
     return points

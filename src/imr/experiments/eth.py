@@ -51,7 +51,6 @@ from imr.experiments.eth_ensemble import mirror_tta, seed_ensemble
 from imr.experiments.runner import CPU_TRAINER, TrainedRun, Workspace
 from imr.experiments.specs import ExperimentResult
 from imr.inference.baselines import Baseline
-from imr.inference.checkpoint import load_model
 from imr.paths import REPO_ROOT, shared_data_dir
 from imr.io import write_text
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
@@ -202,7 +201,7 @@ def run_predictions(ws: Workspace, run: TrainedRun, markers: dict, test: SceneCa
     on the test windows' mirror images, reflected back (the second view of `mirror_tta`)."""
     ckpt = run.checkpoint("best")  # selected on this split's val/ only (trainer.monitor)
     key = stage_key("predict", run.marker, markers["test"], ckpt.name, *(["mirror"] if mirror else []))
-    return ws.predict(load_model(ckpt), test, key, f"imr:{ckpt}", mirror=mirror)
+    return ws.predict(ckpt, test, key, f"imr:{ckpt}", mirror=mirror)
 
 
 def finished_run_predictions(ws: Workspace, cfg, markers: dict, test: SceneCache, mirror: bool = False) -> Path | None:

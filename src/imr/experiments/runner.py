@@ -34,7 +34,7 @@ from imr.evaluation.evaluate import METRICS_VERSION, evaluate
 from imr.experiments.budgets import Budget
 from imr.inference.baselines import Baseline
 from imr.io import write_text
-from imr.inference.checkpoint import load_model
+from imr.inference.checkpoint import model_or_load
 from imr.inference.predict import num_future_of, open_scenes, predict
 from imr.inference.predictions import read_predictions
 from imr.paths import REPO_ROOT
@@ -161,7 +161,8 @@ class Workspace:
     def predict(self, model, scenes, key: str, source: str = "", iterations: int | None = None,
                 mirror: bool = False):
         """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key;
-        ``mirror``: made on the scenes' mirror images and reflected back)."""
+        ``mirror``: made on the scenes' mirror images and reflected back). ``model``: a predictor,
+        or a checkpoint path, loaded only if the predictions are not reused (`predict_stage`)."""
         path = self.root / "predictions" / f"{key}.parquet"
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)
@@ -179,7 +180,7 @@ class Workspace:
                             mirror: bool = False):
         if done(path, key) is not None and path.is_file():
             return read_predictions(path)
-        pset = predict(model, scenes, path, batch_size=self.budget.predict_batch_size, iterations=iterations,
+        pset = predict(model_or_load(model), scenes, path, batch_size=self.budget.predict_batch_size, iterations=iterations,
                        progress=False, source=source, mirror=mirror)
         write_marker(path, {"key": key, "done": True, "num_scenes": len(pset)})
         return pset
@@ -202,7 +203,7 @@ class Workspace:
         d = self.synth()
         ckpt = run.checkpoint("last")
         key = stage_key("predict", run.marker, d["marker"]["val"], iterations)
-        pset, path = self.predict(load_model(ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}", iterations)
+        pset, path = self.predict(ckpt, open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}", iterations)
         return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset, path
 
     def oracle_metrics(self) -> dict:

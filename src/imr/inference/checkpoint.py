@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import pickle
 from collections.abc import Callable
 from pathlib import Path
@@ -217,12 +218,28 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> to
     if path.suffix == ".safetensors":
         model_cfg, state = _load_safetensors(path)
     elif path.suffix == ".ckpt":
-        ckpt = safe_torch_load(path)
-        model_cfg, state = model_config_from_checkpoint(ckpt, path), model_state_from_checkpoint(ckpt, path)
+        return model_from_checkpoint(safe_torch_load(path), path, map_location)
     else:
         raise ValueError(f"{path}: expected a .ckpt (imr train) or .safetensors (imr export) file")
+    config_file = sidecar_path(path) if sidecar_path(path).is_file() else path
+    return _build(model_cfg, state, path, config_file, map_location)
+
+
+def model_or_load(model: Any) -> Any:
+    """``model`` itself, or `load_model` of it where it is a path (a checkpoint to load only when needed)."""
+    return load_model(model) if isinstance(model, (str, os.PathLike)) else model
+
+
+def model_from_checkpoint(ckpt: dict, path: str | Path, map_location: str | torch.device = "cpu") -> torch.nn.Module:
+    """`load_model` of the already loaded training checkpoint ``ckpt`` (read from ``path``, named in errors)."""
+    path = Path(path)
+    return _build(model_config_from_checkpoint(ckpt, path), model_state_from_checkpoint(ckpt, path), path, path,
+                  map_location)
+
+
+def _build(model_cfg, state: dict, path: Path, config_file: Path, map_location) -> torch.nn.Module:
+    """``IMR(model_cfg)`` holding ``state``, in eval mode; a mismatch names ``path`` and ``config_file``."""
     model = IMR(model_cfg)
-    config_file = sidecar_path(path) if path.suffix == ".safetensors" and sidecar_path(path).is_file() else path
     mismatch = state_mismatch(model.state_dict(), state)
     if mismatch:
         raise CheckpointError(f"{path}: weights do not match the model config in {config_file}: {mismatch}; "

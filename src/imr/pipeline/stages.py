@@ -18,14 +18,14 @@ from imr.config import to_dict
 from imr.data.cache import SceneCache, prep
 from imr.data.synth import generate_dataset, scenario_id
 from imr.evaluation.evaluate import load_ground_truth
-from imr.inference.checkpoint import safe_torch_load
+from imr.inference.checkpoint import model_or_load
 from imr.inference.oracle import predict_oracle
 from imr.inference.predict import open_scenes, predict
 from imr.inference.predictions import read_predictions
 from imr.paths import REPO_ROOT
 from imr.pipeline.machine import code_version
 from imr.pipeline.markers import done, read_marker, stage_key, write_marker
-from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, train
+from imr.training.train import CHECKPOINT_DIR, LAST_CKPT, SavedCheckpointFields, train
 
 
 KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {
@@ -134,11 +134,12 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     run_dir.mkdir(parents=True, exist_ok=True)
     write_marker(run_dir, {"key": key, "done": False})
     t0 = time.perf_counter()
-    train(run_cfg, run_dir=None if resume else run_dir, resume=run_dir if resume else None)
+    saved = SavedCheckpointFields()  # last.ckpt's clocks and step, without unpickling it again
+    train(run_cfg, run_dir=None if resume else run_dir, resume=run_dir if resume else None, callbacks=[saved])
     seconds = time.perf_counter() - t0
-    if not last.is_file():
+    if not last.is_file() or not saved.fields:
         raise RuntimeError(f"training ended without {last}; see the Lightning output above")
-    ckpt = safe_torch_load(last)
+    ckpt = saved.fields
     # the checkpoint's clocks span every resume (`imr.training.train.TrainClock`); this call's
     # own seconds only where the checkpoint predates them
     cpu = float(ckpt.get("train_cpu_seconds", math.nan))
@@ -175,12 +176,16 @@ def oracle_stage(raw: Path, raw_marker: dict, out_dir: Path, kind: str) -> tuple
 def predict_stage(model, scenes, out_file: Path, key: str, batch_size: int, progress: bool,
                   source: str = "", mirror: bool = False):
     """Predictions of ``model`` on ``scenes`` in ``out_file`` (reused if its marker matches ``key``;
-    ``mirror``: made on the mirror images, `imr.inference.predict.predict`).
+    ``mirror``: made on the mirror images, `imr.inference.predict.predict`). ``model``: the
+    predictor, or the path of the checkpoint to load it from (`model_or_load`), loaded only when
+    the predictions are not reused: unpickling a training checkpoint (weights and AdamW state,
+    ~3100 tensors for a 0.1 M-parameter model) costs ~0.5 s, most of a rerun of the tiny experiments.
 
     Returns ``(PredictionSet, reused)``.
     """
     if done(out_file, key) is not None and out_file.is_file():
         return read_predictions(out_file), True
+    model = model_or_load(model)
     out_file.parent.mkdir(parents=True, exist_ok=True)
     pset = predict(model, scenes, out_file, batch_size=batch_size, progress=progress, source=source, mirror=mirror)
     write_marker(out_file, {"key": key, "done": True, "num_scenes": len(pset), "created": time.time()})

@@ -148,6 +148,23 @@ class TrainClock(Callback):
         self._start = None
 
 
+class SavedCheckpointFields(Callback):
+    """The plain fields of the run's latest checkpoint (``global_step``, ``epoch``, `TrainClock`'s
+    ``train_seconds`` / ``train_cpu_seconds``) in ``fields``, so a caller of `train` need not
+    unpickle last.ckpt for them. Extra callbacks come after `TrainClock` in `build_trainer`,
+    so its clocks are in the dict when this one reads it. The latest save of a run is its
+    last.ckpt: each checkpoint callback writes last.ckpt after its own file, and a best.ckpt
+    written in the same hook records the same step."""
+
+    KEYS = ("global_step", "epoch", "train_seconds", "train_cpu_seconds")
+
+    def __init__(self) -> None:
+        self.fields: dict[str, float | int] = {}
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        self.fields = {k: checkpoint[k] for k in self.KEYS if k in checkpoint}
+
+
 class _NoAdvertisement(logging.Filter):
     """Drops Lightning's "try installing litlogger" tip, printed by every Trainer."""
 
