@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -229,6 +230,30 @@ def test_each_finished_runs_marker_holds_its_last_checkpoints_step_and_clocks(ti
         assert marker["done"] and marker["checkpoint"] == str(last), last
         for k in ("global_step", "epoch", "train_seconds", "train_cpu_seconds"):
             assert marker[k] == ckpt[k], (last, k, marker[k], ckpt[k])
+
+
+def test_a_run_killed_after_its_last_checkpoint_gets_its_marker_without_training(tiny_runs, tmp_path):
+    """A run killed between its final save and its marker: the resume saves nothing (the
+    callback sees no checkpoint), so train_stage reads the step and clocks from last.ckpt."""
+    from imr.experiments.budgets import BUDGETS
+    from imr.experiments.runner import Workspace
+    from imr.pipeline.markers import write_marker
+    from imr.pipeline.stages import train_stage
+
+    out, _ = tiny_runs
+    ws = Workspace(out / "work" / "tiny", BUDGETS["tiny"], log=open(tmp_path / "log", "w"))
+    d = ws.synth()
+    cfg = ws.synth_config((), 0)
+    run_dir, first, reused = train_stage(cfg, tmp_path, d["marker"]["train"], d["marker"]["val"])
+    assert not reused and first["global_step"] > 0
+    last = Path(first["checkpoint"])
+    written = last.stat().st_mtime_ns
+    write_marker(run_dir, {"key": first["key"], "done": False})  # as if killed before the marker
+    again_dir, again, reused = train_stage(cfg, tmp_path, d["marker"]["train"], d["marker"]["val"])
+    assert again_dir == run_dir and not reused and again["resumed"] and again["done"]
+    assert last.stat().st_mtime_ns == written  # nothing trained or saved again
+    for k in ("global_step", "epoch", "train_seconds", "train_cpu_seconds"):
+        assert again[k] == first[k], k
 
 
 def test_second_run_reuses_every_sub_run(tiny_runs, monkeypatch):

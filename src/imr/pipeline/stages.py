@@ -18,7 +18,7 @@ from imr.config import to_dict
 from imr.data.cache import SceneCache, prep
 from imr.data.synth import generate_dataset, scenario_id
 from imr.evaluation.evaluate import load_ground_truth
-from imr.inference.checkpoint import model_or_load
+from imr.inference.checkpoint import model_or_load, safe_torch_load
 from imr.inference.oracle import predict_oracle
 from imr.inference.predict import open_scenes, predict
 from imr.inference.predictions import read_predictions
@@ -137,9 +137,10 @@ def train_stage(run_cfg, out: Path, train_marker: dict, val_marker: dict) -> tup
     saved = SavedCheckpointFields()  # last.ckpt's clocks and step, without unpickling it again
     train(run_cfg, run_dir=None if resume else run_dir, resume=run_dir if resume else None, callbacks=[saved])
     seconds = time.perf_counter() - t0
-    if not last.is_file() or not saved.fields:
+    if not last.is_file():
         raise RuntimeError(f"training ended without {last}; see the Lightning output above")
-    ckpt = saved.fields
+    # nothing saved in this call: a run killed after its final checkpoint, before its marker
+    ckpt = saved.fields or safe_torch_load(last)
     # the checkpoint's clocks span every resume (`imr.training.train.TrainClock`); this call's
     # own seconds only where the checkpoint predates them
     cpu = float(ckpt.get("train_cpu_seconds", math.nan))
