@@ -100,6 +100,7 @@ trainer:
   limit_val_batches: 1.0
   num_sanity_val_steps: 2
   checkpoint_every_n_steps: 1000
+  keep_epoch_checkpoints: true   # checkpoints/epoch=N.ckpt for each of the 60 epochs
   monitor: val/avgBrierMinFDE6
   enable_progress_bar: true
 nonfinite_loss: error

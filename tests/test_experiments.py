@@ -31,22 +31,26 @@ def test_mean_std_is_sample_std_over_finite_values():
 def test_train_key_leaves_out_fields_added_later_at_their_neutral_value():
     """A field added after runs were keyed (`KEY_NEUTRAL_FIELDS`) does not change the key of a
     config that keeps the old behaviour, so those runs are still found and resumed; any other
-    value, and any other setting, does change it; the progress bar does not."""
+    value, and any other setting, does change it; the progress bar and the kept epoch checkpoints
+    do not."""
     from imr.config import to_dict
     from imr.pipeline.markers import stage_key
-    from imr.pipeline.stages import KEY_NEUTRAL_FIELDS, train_key
+    from imr.pipeline.stages import KEY_NEUTRAL_FIELDS, UNKEYED_TRAINER_FIELDS, train_key
     from imr.training.run_config import load_run_config
 
     markers = ({"data": "train"}, {"data": "val"})
     paper = load_run_config("configs/demo.yaml", ["model.anchor=none"])
     old = to_dict(paper)  # the settings as keyed before world_frames existed
-    old["trainer"].pop("enable_progress_bar")
+    for name in UNKEYED_TRAINER_FIELDS:
+        old["trainer"].pop(name)
     for section, name in KEY_NEUTRAL_FIELDS:
         old[section].pop(name)
     assert train_key(paper, *markers) == stage_key("train", old, *markers)
     fan = load_run_config("configs/demo.yaml", ["model.anchor=none", "model.world_frames=fan"])
     quiet = load_run_config("configs/demo.yaml", ["model.anchor=none", "trainer.enable_progress_bar=false"])
     assert train_key(quiet, *markers) == train_key(paper, *markers)
+    lean = load_run_config("configs/demo.yaml", ["model.anchor=none", "trainer.keep_epoch_checkpoints=false"])
+    assert train_key(lean, *markers) == train_key(paper, *markers)
     assert train_key(fan, *markers) != train_key(paper, *markers)
     assert train_key(load_run_config("configs/demo.yaml"), *markers) != train_key(paper, *markers)
     assert train_key(paper, {"data": "other"}, markers[1]) != train_key(paper, *markers)
@@ -83,13 +87,13 @@ def test_every_config_field_was_keyed_from_the_start_or_has_a_neutral_value():
     changes, and `imr experiment ... --ledger` finds none of them (57a3e4e's
     ``recompute_keep_inner`` did this until it was listed)."""
     from imr.config import to_dict
-    from imr.pipeline.stages import KEY_NEUTRAL_FIELDS
+    from imr.pipeline.stages import KEY_NEUTRAL_FIELDS, UNKEYED_TRAINER_FIELDS
     from imr.training.run_config import load_run_config
 
     settings = to_dict(load_run_config("configs/demo.yaml"))
     for section, expected in KEYED_FIELDS.items():
         keyed = {k for k in settings[section] if (section, k) not in KEY_NEUTRAL_FIELDS}
-        keyed.discard("enable_progress_bar")  # never keyed (`train_key`)
+        keyed -= set(UNKEYED_TRAINER_FIELDS)  # never keyed (`train_key`)
         assert not keyed - set(expected), (
             f"{section}: {sorted(keyed - set(expected))} added to the config: list each in "
             "imr.pipeline.stages.KEY_NEUTRAL_FIELDS at the value that reproduces the old code, or, "

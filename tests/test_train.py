@@ -228,7 +228,9 @@ def test_overfits_one_scene(cache, tmp_path, one_torch_thread):
     least two thirds (measured: 24.1 -> 5.0 m on one thread, -> 6.2 m on two, whose float
     reductions differ) and its loss by at least half (30.3 -> 11.1). The
     error is the scale-free check: the Laplace NLL has no zero and its starting value depends
-    on the scales the heads start from, so a fixed "% of the loss" means little alone."""
+    on the scales the heads start from, so a fixed "% of the loss" means little alone.
+    With ``keep_epoch_checkpoints=false`` its 80 one-batch epochs write last.ckpt only (best.ckpt
+    has no val metric to rank by), half the checkpoint writes that took 48 of the test's 84 s."""
     from imr.inference.checkpoint import load_model
     from imr.model.imr import IMR
 
@@ -236,9 +238,10 @@ def test_overfits_one_scene(cache, tmp_path, one_torch_thread):
     cfg = tiny_config(cache, tmp_path, [
         "trainer.max_steps=80", "trainer.limit_val_batches=0", "trainer.limit_train_batches=1",
         "optim.lr=0.04", "optim.scheduler=constant", "optim.weight_decay=0.0", "model.dropout=0.0",
-        "data.shuffle=false", "trainer.max_epochs=-1",
+        "data.shuffle=false", "trainer.max_epochs=-1", "trainer.keep_epoch_checkpoints=false",
     ])
     run = train(cfg, callbacks=[rec])
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.ckpt"]
     untrained = IMR(cfg.model)
     untrained.load_state_dict(rec.initial)
     before, after = _min_ade(untrained, cache), _min_ade(load_model(run / "checkpoints" / "last.ckpt"), cache)
@@ -266,6 +269,22 @@ def test_killed_mid_epoch_resumes_to_identical_weights(cache, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert {p.name for p in (crashed / "checkpoints").iterdir()} >= {"last.ckpt", "best.ckpt", "epoch=2.ckpt"}
     assert not [p for p in (crashed / "checkpoints").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_without_epoch_checkpoints_last_ckpt_is_still_written_every_epoch(cache, tmp_path):
+    """``trainer.keep_epoch_checkpoints=false`` keeps no epoch=N.ckpt, but a run killed in its third
+    one-batch epoch still resumes from the second epoch's last.ckpt (Lightning writes ``save_last``
+    at an epoch's end only after a top-k save, which an empty top-k never makes)."""
+    cfg = tiny_config(cache, tmp_path, ["trainer.max_epochs=-1", "trainer.max_steps=3", "trainer.limit_train_batches=1",
+                                        "trainer.limit_val_batches=0", "trainer.keep_epoch_checkpoints=false"])
+    run = tmp_path / "killed"
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        train(cfg, run_dir=run, callbacks=[Crash(at=2)])
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.ckpt"]
+    assert safe_torch_load(run / "checkpoints" / "last.ckpt")["global_step"] == 2
+    train(cfg, resume=run)
+    assert safe_torch_load(run / "checkpoints" / "last.ckpt")["global_step"] == 3
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.ckpt"]
 
 
 def _nan_after(monkeypatch, bad_steps: set[int]):

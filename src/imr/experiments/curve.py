@@ -106,8 +106,8 @@ def train_form(ws: Workspace, form: str, seed: int) -> TrainedRun:
     b = ws.budget
     every = b.curve_every or max(1, b.max_steps // 4)
     label, overrides = FORMS[form]
-    cfg = ws.synth_config(overrides + ("trainer.keep_step_checkpoints=true",
-                                       f"trainer.checkpoint_every_n_steps={every}"), seed)
+    cfg = ws.synth_config(overrides + ("trainer.keep_step_checkpoints=true", "trainer.keep_epoch_checkpoints=false",
+                                       f"trainer.checkpoint_every_n_steps={every}"), seed)  # scored: step=N only
     d = ws.synth()
     return ws.train(cfg, d["marker"]["train"], d["marker"]["val"], f"{label} seed={seed}")
 

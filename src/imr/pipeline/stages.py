@@ -41,12 +41,17 @@ KEY_NEUTRAL_FIELDS: dict[tuple[str, str], object] = {
 before it: left out of a training key at that value (`train_key`), so finished and half-done
 runs (resumable across sessions) keep their keys when a field is added."""
 
+UNKEYED_TRAINER_FIELDS = ("enable_progress_bar", "keep_epoch_checkpoints")
+"""Trainer fields never in a training key: how progress looks and which epochs' checkpoints are
+kept do not change what a run learns."""
+
 
 def train_key(run_cfg, train_marker: dict, val_marker: dict) -> str:
-    """The key of a training run: its settings (not how progress looks; not the
+    """The key of a training run: its settings (not `UNKEYED_TRAINER_FIELDS`; not the
     `KEY_NEUTRAL_FIELDS` at their neutral values) and the markers of its data."""
     settings = to_dict(run_cfg)
-    settings["trainer"].pop("enable_progress_bar", None)  # how it looks does not change what it learns
+    for name in UNKEYED_TRAINER_FIELDS:
+        settings["trainer"].pop(name, None)
     for (section, name), neutral in KEY_NEUTRAL_FIELDS.items():
         if settings.get(section, {}).get(name, neutral) == neutral:
             settings.get(section, {}).pop(name, None)

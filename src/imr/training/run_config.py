@@ -142,6 +142,10 @@ class TrainerConfig:
     keep_step_checkpoints: bool = False
     """with checkpoint_every_n_steps, also keep each of them as checkpoints/step=N.ckpt (learning
     curves); every checkpoint records the training seconds so far (``train_seconds``)"""
+    keep_epoch_checkpoints: bool = True
+    """keep each epoch's checkpoint as checkpoints/epoch=N.ckpt (false: an epoch refreshes only
+    last.ckpt and best.ckpt, half the writes of a run of many one-batch epochs; what the run
+    learns does not depend on it, so it is not part of a training key)"""
     monitor: str = "val/avgBrierMinFDE6"
     """validation metric (lower is better) that picks best.ckpt: val/<name><K>, K = num_modes or 1"""
     enable_progress_bar: bool = True

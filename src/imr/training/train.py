@@ -5,7 +5,7 @@ A run folder holds::
     config.yaml                 the resolved RunConfig (reload with load_run_config)
     checkpoints/last.ckpt       the latest state (every epoch, and every
                                 trainer.checkpoint_every_n_steps steps if set)
-    checkpoints/epoch=N.ckpt    one per epoch
+    checkpoints/epoch=N.ckpt    one per epoch (none with trainer.keep_epoch_checkpoints=false)
     checkpoints/best.ckpt       lowest trainer.monitor so far (e.g. val/avgBrierMinFDE6)
     config.resume-K.yaml        the resolved config of the K-th resume, if it differs
                                 from the checkpoint's (config.yaml is never rewritten)
@@ -94,7 +94,8 @@ def write_config(cfg: RunConfig, path: Path) -> None:
 
 
 def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint]:
-    """Best-by-monitor, per-epoch (epoch=N + last), and optional every-n-steps (last).
+    """Best-by-monitor, per-epoch (epoch=N unless ``keep_epoch_checkpoints`` is false, + last), and
+    optional every-n-steps (last).
 
     The best one comes first: callbacks of one kind run in list order at the end of an epoch,
     and every checkpoint stores every callback's state, so last.ckpt then records this epoch's
@@ -104,8 +105,13 @@ def checkpoint_callbacks(cfg: RunConfig, ckpt_dir: Path) -> list[ModelCheckpoint
     common = dict(dirpath=ckpt_dir, enable_version_counter=False, auto_insert_metric_name=False)
     out = [
         ModelCheckpoint(filename="best", monitor=cfg.trainer.monitor, mode="min", save_top_k=1, **common),
-        ModelCheckpoint(filename="epoch={epoch}", save_top_k=-1, every_n_epochs=1, save_last=True, **common),
     ]
+    # keep_epoch_checkpoints=false: the epoch's checkpoint is last.ckpt itself. Not save_top_k=0
+    # with save_last: Lightning (2.6) refreshes last.ckpt at an epoch's end only after a top-k save,
+    # so last.ckpt would be written once, when training ends, and a killed run could not resume.
+    keep = cfg.trainer.keep_epoch_checkpoints
+    out.append(ModelCheckpoint(filename="epoch={epoch}" if keep else "last", save_top_k=-1, every_n_epochs=1,
+                               save_last=keep, **common))
     every = cfg.trainer.checkpoint_every_n_steps
     if every > 0:  # keep_step_checkpoints: step=N.ckpt kept beside last (save_top_k=-1)
         keep = cfg.trainer.keep_step_checkpoints
