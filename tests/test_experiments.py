@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from experiment_helpers import results as _results
 from imr.experiments.tables import aggregate, cell, markdown_table, mean_std
@@ -144,9 +145,9 @@ def test_learning_curve_scores_every_kept_checkpoint_with_the_oracle_row(tiny_ru
     assert gap_fraction(5.0, 10.0, 0.0) == 0.5 and gap_fraction(10.0, 10.0, 0.0) == 0.0
 
 
-def test_learning_curve_forms_subset_reuses_the_runs(tiny_runs):
+def test_learning_curve_forms_subset_reuses_the_runs(tiny_runs, monkeypatch):
     """``--forms kinematic`` scores that form only, from the run the two-form experiment trained
-    (how two processes train the forms side by side)."""
+    (how two processes train the forms side by side), reading none of its checkpoints."""
     from imr.experiments import run_experiment
     from imr.experiments.curve import FORMS
 
@@ -154,8 +155,13 @@ def test_learning_curve_forms_subset_reuses_the_runs(tiny_runs):
     full = _results(out, "learning_curve")["curves"]
     before = full[FORMS["kinematic"][0]]
     log = out / "forms.log"
+    loads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **k: loads.append(a[0]) or real_load(*a, **k))
     with open(log, "w") as f:
         run_experiment("learning_curve", out, "tiny", forms=["kinematic"], log=f)
+    assert loads == []  # its checkpoints' clocks and predictions are on disk: no checkpoint is read
+    monkeypatch.undo()
     r = _results(out, "learning_curve-forms=kinematic")  # its own table: the full one is kept
     assert list(r["curves"]) == [FORMS["kinematic"][0]] and r["curves"][FORMS["kinematic"][0]] == before
     assert _results(out, "learning_curve")["curves"] == full and len(full) > 1

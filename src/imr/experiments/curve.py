@@ -18,13 +18,14 @@ oracle)``: 0 = no better than the hand-set anchors, 1 = the limit of the synthet
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 from imr.evaluation.evaluate import evaluate
 from imr.experiments.budgets import CURVE_FORMS
 from imr.experiments.plots import curve_plot
-from imr.experiments.runner import TrainedRun, Workspace
+from imr.experiments.runner import TrainedRun, Workspace, write_json
 from imr.experiments.specs import BEST_PAPER_FORM, IMR_DEFAULT, LANE_FORM, PAPER_FORM, ExperimentResult
 from imr.experiments.tables import flatten
 from imr.inference.checkpoint import model_from_checkpoint, safe_torch_load
@@ -68,15 +69,32 @@ def step_checkpoints(run: TrainedRun) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def _cached_seconds(path: Path, key: str) -> float | None:
+    """The ``train_seconds`` that `curve_points` wrote for ``key`` at ``path``, else None."""
+    try:
+        cached = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    if cached.get("key") != key:
+        return None
+    seconds = cached.get("train_seconds")
+    return float("nan") if seconds is None else float(seconds)  # NaN is written as null
+
+
 def curve_points(ws: Workspace, run: TrainedRun) -> list[dict]:
     """One flattened metric dict per kept checkpoint of ``run`` (+ ``step``, ``train_seconds``)."""
     d = ws.synth()
     points = []
     for step, ckpt in step_checkpoints(run):
         key = stage_key("predict", run.marker, d["marker"]["val"], ckpt.name)
-        state = safe_torch_load(ckpt)  # once, for its clock and (unless reused) its predictions
-        seconds = float(state.get("train_seconds", float("nan")))
-        pset, path = ws.predict(model_from_checkpoint(state, ckpt), open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}")
+        clock = ws.prediction_path(key).with_suffix(".clock.json")  # its training seconds, read once
+        seconds, model = _cached_seconds(clock, key), ckpt  # a path: loaded only if not reused
+        if seconds is None:
+            state = safe_torch_load(ckpt)  # once, for its clock and (unless reused) its predictions
+            seconds = float(state.get("train_seconds", float("nan")))
+            model = model_from_checkpoint(state, ckpt)
+            write_json(clock, {"key": key, "train_seconds": seconds})
+        pset, path = ws.predict(model, open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}")
         metrics = ws.metrics(path, lambda p=pset: evaluate(p, ws.truth(), "both"))
         points.append(flatten(metrics) | {"step": step, "train_seconds": seconds})
     return points

@@ -163,7 +163,7 @@ class Workspace:
         """Predictions of ``model`` on ``scenes`` in ``predictions/<key>.parquet`` (reused by key;
         ``mirror``: made on the scenes' mirror images and reflected back). ``model``: a predictor,
         or a checkpoint path, loaded only if the predictions are not reused (`predict_stage`)."""
-        path = self.root / "predictions" / f"{key}.parquet"
+        path = self.prediction_path(key)
         before = torch.get_num_threads()
         torch.set_num_threads(self.budget.threads)
         try:
@@ -175,6 +175,10 @@ class Workspace:
         finally:
             torch.set_num_threads(before)
         return pset, path
+
+    def prediction_path(self, key: str) -> Path:
+        """Where `predict` keeps the predictions of ``key``."""
+        return self.root / "predictions" / f"{key}.parquet"
 
     def _predict_iterations(self, model, scenes, path: Path, key: str, iterations: int, source: str,
                             mirror: bool = False):
