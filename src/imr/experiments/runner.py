@@ -202,12 +202,15 @@ class Workspace:
         write_json(out, {"key": key, "version": METRICS_VERSION, "metrics": result})
         return result
 
-    def model_metrics(self, run: TrainedRun, iterations: int | None = None) -> tuple[dict, Any, Path]:
-        """Val-split predictions and `imr.evaluation.evaluate.evaluate` metrics of ``run``'s last.ckpt."""
+    def model_metrics(self, run: TrainedRun, iterations: int | None = None,
+                      model: Any = None) -> tuple[dict, Any, Path]:
+        """Val-split predictions and `imr.evaluation.evaluate.evaluate` metrics of ``run``'s last.ckpt
+        (``model``: that checkpoint already loaded, else it is loaded only if the predictions are new)."""
         d = self.synth()
         ckpt = run.checkpoint("last")
         key = stage_key("predict", run.marker, d["marker"]["val"], iterations)
-        pset, path = self.predict(ckpt, open_scenes(d["cache"]["val"]), key, f"imr:{ckpt}", iterations)
+        pset, path = self.predict(ckpt if model is None else model, open_scenes(d["cache"]["val"]), key,
+                                  f"imr:{ckpt}", iterations)
         return self.metrics(path, lambda: evaluate(pset, self.truth(), "both")), pset, path
 
     def oracle_metrics(self) -> dict:

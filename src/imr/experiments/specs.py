@@ -170,7 +170,7 @@ def decoder_ablation(ws: Workspace, out: Path, seeds: tuple[int, ...]) -> Experi
         for name, run in runs.items():
             model = load_model(run.checkpoint("last"))
             for n in range(1, model.max_iterations + 1):
-                m, _, _ = ws.model_metrics(run, iterations=n)
+                m, _, _ = ws.model_metrics(run, iterations=n, model=model)  # loaded once, for its latency too
                 lat = forward_latency(model, scenes, b.predict_batch_size, b.latency_batches, n, b.latency_repeats)
                 sweep.append({"decoder": name, "iterations": n, "latency_ms": lat,
                               **{k.split("/")[-1]: v for k, v in _flat(m).items()
