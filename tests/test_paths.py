@@ -39,4 +39,5 @@ def test_concurrent_atomic_writes_of_one_file_use_distinct_temp_names(tmp_path):
         assert a != b
         a.write_text("a")
         b.write_text("b")
-    assert path.read_text() == "a" and sorted  # the last to finish wins; no temp file is left(p.name for p in tmp_path.iterdir()) == ["out.json"]
+    assert path.read_text() == "a"  # the last to finish wins
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]  # and no temp file is left
