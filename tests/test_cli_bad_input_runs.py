@@ -16,8 +16,9 @@ import pytest
 import yaml
 
 from imr.inference.checkpoint import export_weights, sidecar_path
+from imr.io import write_json
 from imr.config import to_dict
-from imr.data.cache_format import INDEX_NAME, write_json
+from imr.data.cache_format import INDEX_NAME
 from imr.data.cache_prep import build_index
 from imr.training.model_size import TINY_MODEL
 from imr.training.train import train

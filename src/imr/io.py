@@ -3,7 +3,7 @@
 `atomic_output(path)` yields a temp path (``mkstemp``: unique, so concurrent writers of the same
 file never share a temp name); on success it replaces ``path`` with ``os.replace`` (after an
 ``fsync`` when asked), on any error the temp file is removed and ``path`` keeps its content.
-`write_text` / `write_bytes` are the common cases.
+`write_text` / `write_bytes` / `write_json` are the common cases.
 """
 
 from __future__ import annotations
@@ -12,7 +12,9 @@ import contextlib
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
+
+import orjson
 
 TMP_SUFFIX = ".tmp"
 
@@ -55,3 +57,15 @@ def write_bytes(path: str | os.PathLike, data: bytes, fsync: bool = False) -> Pa
     with atomic_output(path, fsync=fsync) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+_JSON_OPTIONS = (orjson.OPT_INDENT_2 | orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY
+                 | orjson.OPT_NON_STR_KEYS | orjson.OPT_APPEND_NEWLINE)
+
+
+def write_json(path: str | os.PathLike, obj: Any, fsync: bool = False) -> Path:
+    """``obj`` as JSON at ``path``, atomically; returns the path. The project's one JSON writer:
+    keys sorted, two-space indent, a final newline; NaN and infinities written as ``null``
+    (strict JSON, which every reader accepts); NumPy arrays and scalars as numbers; any other
+    object as ``float(obj)`` (0-d tensors), else a `TypeError` naming its type."""
+    return write_bytes(path, orjson.dumps(obj, default=float, option=_JSON_OPTIONS), fsync=fsync)

@@ -13,13 +13,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from imr import io
 from imr.config import ConfigError, apply_overrides, from_dict
 from imr.data.av2 import read_scenario
 from imr.data.cache import SceneCache
@@ -99,8 +97,3 @@ def synth_scenes(num: int, seed: int = 0) -> list[Scene]:
     with tempfile.TemporaryDirectory(prefix="imr_bench_synth_") as tmp:
         generate_dataset(tmp, num, seed, progress=False)
         return [read_scenario(d) for d in scenario_dirs(Path(tmp))]
-
-
-def write_json(path: Path, obj: dict) -> None:
-    """Write ``obj`` as indented JSON, atomically (temp file in the same folder, then replace)."""
-    io.write_text(path, json.dumps(obj, indent=2))

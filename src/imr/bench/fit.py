@@ -22,7 +22,8 @@ from pathlib import Path
 
 import torch
 
-from imr.bench.common import add_config_arguments, synth_scenes, write_json
+from imr.bench.common import add_config_arguments, synth_scenes
+from imr.io import write_json
 from imr.data.dataset import collate
 from imr.model.imr import IMR
 from imr.evaluation.metrics_torch import final_displacement

@@ -41,7 +41,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from imr.batch import Batch
-from imr.bench.common import add_config_arguments, model_config, read_scenes, write_json
+from imr.bench.common import add_config_arguments, model_config, read_scenes
+from imr.io import write_json
 from imr.data.dataset import collate
 from imr.training.loss import LossConfig, compute_loss
 from imr.model import IMR

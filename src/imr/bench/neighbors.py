@@ -28,13 +28,12 @@ from pathlib import Path
 import torch
 
 from imr.batch import Batch
-from imr.bench.common import (
-    add_config_arguments, model_config, read_scenes, synth_scenes, write_json,
-)
+from imr.bench.common import add_config_arguments, model_config, read_scenes, synth_scenes
 from imr.data.dataset import collate
 from imr.data.scene import Scene
 from imr.model.config import ModelConfig
 from imr.model.neighbors import count_in_radius, temporal_neighbors
+from imr.io import write_json
 from imr.paths import shared_data_dir
 
 MAX_DROPPED = 0.01  # recommended E keeps >= 99 % of in-radius pairs

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from imr.commands._errors import USER_ERRORS, fail
-from imr.io import atomic_output
+from imr.io import write_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,12 +20,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="minADE at the minFDE mode (fde, AV2 convention) or its own argmin (own)")
     parser.add_argument("--pooling", choices=["actor", "scene"], default="actor",
                         help="actorMR/actorCR pooled over all actors (default) or averaged per scene")
-
-
-def write_json(obj: dict, path: Path) -> None:
-    """``obj`` as indented JSON at ``path``, atomically."""
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_results(results))
     if args.json is not None:
         try:
-            write_json(results, args.json)
+            write_json(args.json, results)
         except OSError as e:
             return fail("eval", e)
         print(f"imr eval: wrote {args.json}", file=sys.stderr)

@@ -23,10 +23,10 @@ from imr.data.cache_format import (
     read_json,
     shard_path,
     status_path,
-    write_json,
 )
 from imr.data.cache_inputs import PREP_VERSION, READABLE_PREP_VERSIONS, fingerprint, unchanged
 from imr.data.scene import Scene, SceneError
+from imr.io import write_json
 
 
 def _load_reader(spec: str) -> Callable[[Path], Any]:
@@ -103,7 +103,7 @@ def build_chunk(job: dict) -> dict:
     if ids:
         size = writer.write(shard_path(out, chunk))
         status["shard"], status["shard_bytes"] = shard_path(out, chunk).name, size
-    write_json(status_path(out, chunk), status)  # the commit marker, after the shard
+    write_json(status_path(out, chunk), status, fsync=True)  # the commit marker, after the shard
     return status
 
 

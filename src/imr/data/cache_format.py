@@ -29,7 +29,7 @@ from safetensors.numpy import save as save_safetensors
 from safetensors.numpy import save_file as save_safetensors_file
 
 from imr.data.scene import Agents, MapFeatures, Scene
-from imr.io import atomic_output, write_bytes
+from imr.io import atomic_output
 
 FORMAT_NAME = "imr-scene-cache"
 FORMAT_VERSION = 1
@@ -49,10 +49,6 @@ def shard_path(out: Path, chunk: int) -> Path:
 
 def status_path(out: Path, chunk: int) -> Path:
     return out / f"shard-{chunk:06d}.json"
-
-
-def write_json(path: Path, obj: Any) -> None:
-    write_bytes(path, fsync=True, data=orjson.dumps(obj, option=orjson.OPT_INDENT_2 | orjson.OPT_SORT_KEYS))
 
 
 def read_json(path: Path) -> Any:

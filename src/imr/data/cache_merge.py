@@ -22,10 +22,11 @@ import shutil
 import time
 from pathlib import Path
 
-from imr.data.cache_format import INDEX_NAME, CacheError, read_index, status_path, write_json
+from imr.data.cache_format import INDEX_NAME, CacheError, read_index, status_path
 from imr.data.cache_inputs import check_out_folder, duplicate_scenario_id
 from imr.data.cache_chunk import finished_status
 from imr.data.cache_prep import CacheLock, PrepSummary, build_index, remove_stale_chunks
+from imr.io import write_json
 
 MERGE_KEYS = ("source", "shard_size", "num_inputs", "inputs_sha256", "num_chunks")
 """Index fields every part must share (one split, one --shard-size)."""
@@ -121,7 +122,7 @@ def merge_caches(parts: list[Path], out: Path, *, overwrite: bool = False) -> Pr
         for src, dst in copies:
             _copy_into(src, dst)
         remove_stale_chunks(out, index["num_chunks"])
-        write_json(out / INDEX_NAME, index)
+        write_json(out / INDEX_NAME, index, fsync=True)
     return PrepSummary(
         num_inputs=index["num_inputs"],
         num_scenes=index["num_scenes"],

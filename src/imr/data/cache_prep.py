@@ -30,10 +30,10 @@ except ImportError:  # not POSIX (Windows): CacheLock does not lock
 
 from tqdm import tqdm
 
-from imr.data.cache_format import FORMAT_NAME, FORMAT_VERSION, INDEX_NAME, write_json
+from imr.data.cache_format import FORMAT_NAME, FORMAT_VERSION, INDEX_NAME
 from imr.data.cache_chunk import build_chunk, finished_status, stale_inputs
 from imr.data.cache_inputs import CHUNK_FILE_RE, TMP_FILE_RE, check_out_folder, duplicate_scenario_id
-from imr.io import TMP_SUFFIX
+from imr.io import TMP_SUFFIX, write_json
 
 # source -> "module:function" reading one input into a Scene or a list of Scenes.
 READERS: dict[str, str] = {
@@ -271,7 +271,7 @@ def prep(
                 "part": list(shard) if shard is not None else None}
         index = build_index(meta, list(statuses.values()))
         _check_result(index, raw, sum(len(chunks[c]) for c in mine), list(statuses.values()))
-        write_json(out / INDEX_NAME, index)
+        write_json(out / INDEX_NAME, index, fsync=True)
     summary = PrepSummary(
         num_inputs=sum(len(chunks[c]) for c in mine),
         num_scenes=index["num_scenes"],

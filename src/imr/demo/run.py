@@ -29,7 +29,6 @@ picked on the same val set, which would flatter IMR.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import sys
 import time
@@ -39,7 +38,7 @@ from typing import Any, Iterator
 
 import torch
 
-from imr.io import write_text
+from imr.io import write_json
 from imr.constants import AV2_NUM_FUTURE
 from imr.demo.config import DemoConfig, DemoError
 from imr.demo.report import BASELINE_LABELS, ORACLE, DemoResult, draw_gallery, write_report
@@ -165,7 +164,7 @@ def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
         metrics = {name: evaluate(p, truth, "both") for name, p in preds.items()}
         metrics[ORACLE] = oracle_metrics(evaluate(oracle["multi"], truth, "both"),
                                          evaluate(oracle["single"], truth, "single"))
-        _write_json(out / "metrics.json", metrics)
+        write_json(out / "metrics.json", metrics)
 
     with stage("gallery", f"{cfg.num_gallery} val scenes -> {out / 'figures'}", again) as st:
         figures, st["reused"] = draw_gallery(out / "figures", truth, preds, model, cfg.num_gallery,
@@ -178,7 +177,3 @@ def _run_stages(cfg: DemoConfig, out: Path, log) -> Path:
         report = write_report(result)
     print(f"\nimr demo: finished in {time.perf_counter() - t_start:.1f} s -> {report}", file=log, flush=True)
     return report
-
-
-def _write_json(path: Path, data: Any) -> None:
-    write_text(path, json.dumps(data, indent=1, sort_keys=True, default=float))

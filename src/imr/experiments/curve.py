@@ -25,7 +25,8 @@ from pathlib import Path
 from imr.evaluation.evaluate import evaluate
 from imr.experiments.budgets import CURVE_FORMS
 from imr.experiments.plots import curve_plot
-from imr.experiments.runner import TrainedRun, Workspace, write_json
+from imr.experiments.runner import TrainedRun, Workspace
+from imr.io import write_json
 from imr.experiments.specs import BEST_PAPER_FORM, IMR_DEFAULT, LANE_FORM, PAPER_FORM, ExperimentResult
 from imr.experiments.tables import flatten
 from imr.inference.checkpoint import model_from_checkpoint, safe_torch_load

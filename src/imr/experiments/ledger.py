@@ -21,7 +21,7 @@ import json
 from pathlib import Path
 
 from imr.evaluation.evaluate import METRICS_VERSION
-from imr.experiments.runner import write_json
+from imr.io import write_json
 from imr.pipeline.machine import code_version, machine_info
 from imr.pipeline.markers import stage_key
 from imr.pipeline.stages import train_key

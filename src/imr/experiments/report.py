@@ -16,8 +16,8 @@ from imr.experiments.budgets import Budget, get_budget
 from imr.experiments.curve import learning_curve
 from imr.experiments.eth import base_config_digest, check_overrides, eth_ucy
 from imr.experiments.eth_ablation import eth_ablation
-from imr.experiments.runner import Workspace, write_json
-from imr.io import write_text
+from imr.experiments.runner import Workspace
+from imr.io import write_json, write_text
 from imr.experiments.specs import SYNTH_EXPERIMENTS
 from imr.pipeline.machine import machine_info
 from imr.pipeline.markers import stage_key

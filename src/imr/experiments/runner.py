@@ -33,7 +33,7 @@ from imr.constants import AV2_NUM_FUTURE
 from imr.evaluation.evaluate import METRICS_VERSION, evaluate
 from imr.experiments.budgets import Budget
 from imr.inference.baselines import Baseline
-from imr.io import write_text
+from imr.io import write_json
 from imr.inference.checkpoint import model_or_load
 from imr.inference.predict import num_future_of, open_scenes, predict
 from imr.inference.predictions import read_predictions
@@ -51,21 +51,6 @@ CPU_TRAINER = (
     "trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto", "trainer.precision='32'",
     "trainer.enable_progress_bar=false", "trainer.num_sanity_val_steps=0", "data.num_workers=0",
 )
-
-
-def write_json(path: Path, data: Any) -> None:
-    """``data`` as JSON at ``path``, atomically (NaN written as null)."""
-    write_text(path, json.dumps(_nan_to_none(data), indent=1, sort_keys=True, default=float))
-
-
-def _nan_to_none(x: Any) -> Any:
-    if isinstance(x, float) and x != x:
-        return None
-    if isinstance(x, dict):
-        return {k: _nan_to_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_nan_to_none(v) for v in x]
-    return x
 
 
 @dataclass
